@@ -1,0 +1,212 @@
+"""The real environment: a MuJoCo differential-drive robot among cylinder obstacles.
+
+Action ``u = [v, omega]`` (m/s, rad/s), observation the measured pose
+``[x, y, psi]`` (psi wrapped to [-pi, pi)). Nothing else is observed: the
+controller sees the pose, the learner sees the cost in ``info``.
+
+Disturbances, eq. (36)-(37). At each control step (Ts, physics sub-stepped) the
+env draws ``d1 ~ N(0, sigma1^2)`` and ``d2 ~ N(0, sigma2^2)`` from its seeded
+``np_random``. The input actually applied is ``u + Gamma1`` with
+``Gamma1 = v [d1, d2]``. The paper then adds ``Gamma2 = Ts v [0, 0, d2]`` to the
+heading after the step; here it is realised as an extra yaw rate
+``Gamma2 / Ts = v d2`` held over the step, so the commanded wheel speeds carry
+``v_a = v (1 + d1)`` and ``omega_a = omega + 2 v d2`` and the heading moves by
+``2 Ts v d2`` beyond the command (to first order), through the wheels, the
+contacts and the robot's inertia rather than by teleporting the pose. The wheel
+speeds follow from differential-drive inverse kinematics with the wheel radius
+and track width read from the model; the velocity servos' torque limits and the
+wheel/floor friction (slip) decide what the robot really does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from . import render as render_mod
+from .reference import reference
+from .scenario import Scenario, load
+from .world import World, build
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def yaw_of(quat: np.ndarray) -> float:
+    """Heading of a MuJoCo quaternion (w, x, y, z)."""
+    w, x, y, z = quat
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def true_safety(position: np.ndarray, scenario: Scenario, footprint: float) -> np.ndarray:
+    """h_true^i = ||p - c_i||^2 - (r_i + r_robot)^2 for every obstacle (the real CBFs)."""
+    if not scenario.obstacles:
+        return np.zeros(0)
+    centers = np.array([o.center for o in scenario.obstacles])
+    radii = np.array([o.radius for o in scenario.obstacles]) + footprint
+    return np.sum((position[None, :2] - centers) ** 2, axis=1) - radii ** 2
+
+
+def clearance(position: np.ndarray, scenario: Scenario, footprint: float) -> float:
+    """Smallest gap (m) between the robot's footprint and any obstacle; inf without obstacles."""
+    if not scenario.obstacles:
+        return float("inf")
+    centers = np.array([o.center for o in scenario.obstacles])
+    radii = np.array([o.radius for o in scenario.obstacles]) + footprint
+    return float(np.min(np.linalg.norm(position[None, :2] - centers, axis=1) - radii))
+
+
+class ScbfEnv(gym.Env):
+    """Gymnasium env of a scenario; ``render_mode="rgb_array"`` gives a top-down view.
+
+    ``info`` per step: ``cost`` (1.0 when the robot touches or enters an obstacle),
+    ``collision`` (from MuJoCo's contact list), ``h_true`` (per obstacle),
+    ``min_clearance`` (m, smallest over the step's physics sub-steps),
+    ``disturbance`` ([d1, d2] drawn), ``applied_input`` ([v_a, omega_a]),
+    ``t`` (s, after the step) and ``x_ref`` (the reference pose at that time).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, scenario: str | Scenario = "tracking", render_mode: str | None = None,
+                 noise: bool | None = None, friction: float | None = None, episode_steps: int | None = None,
+                 width: int = 480, height: int = 360):
+        self.scenario = load(scenario)
+        if noise is not None:
+            self.scenario = self.scenario.replace(noise=dataclasses.replace(self.scenario.noise, enabled=bool(noise)))
+        if friction is not None:
+            self.scenario = self.scenario.replace(physics=dataclasses.replace(self.scenario.physics,
+                                                                              friction=float(friction)))
+        if episode_steps is not None:
+            self.scenario = self.scenario.replace(episode_steps=int(episode_steps))
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": 1.0 / self.scenario.Ts}
+        self.world: World = build(self.scenario)
+        self.model = self.world.model
+        self.data = mujoco.MjData(self.model)
+        self.substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
+        self.footprint = self.world.geometry.footprint_radius
+        low, high = self.scenario.inputs.low, self.scenario.inputs.high
+        self.action_space = gym.spaces.Box(np.array(low), np.array(high), dtype=np.float64)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
+        self._width, self._height = width, height
+        self._renderer: render_mod.SceneRenderer | None = None
+        self.overlay: render_mod.Overlay = render_mod.Overlay()
+        self.step_count = 0
+
+    # ------------------------------------------------------------------ state
+    def pose(self) -> np.ndarray:
+        """Measured pose [x, y, psi] of the chassis."""
+        q = self.data.qpos[self.world.root_qpos:self.world.root_qpos + 7]
+        return np.array([q[0], q[1], wrap_angle(yaw_of(q[3:7]))])
+
+    @property
+    def time(self) -> float:
+        return self.step_count * self.scenario.Ts
+
+    def _touching_obstacle(self) -> bool:
+        ncon = self.data.ncon
+        if ncon == 0 or self.world.obstacle_geoms.size == 0:
+            return False
+        pairs = self.data.contact.geom[:ncon]
+        hits_obstacle = np.isin(pairs, self.world.obstacle_geoms)
+        hits_robot = np.isin(pairs, self.world.robot_geoms)
+        touching = (hits_obstacle[:, 0] & hits_robot[:, 1]) | (hits_obstacle[:, 1] & hits_robot[:, 0])
+        return bool(np.any(touching & (self.data.contact.dist[:ncon] <= 0.0)))
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        mujoco.mj_resetData(self.model, self.data)
+        if options and "x0" in options:
+            x, y, psi = np.asarray(options["x0"], dtype=float)
+            q = self.data.qpos[self.world.root_qpos:self.world.root_qpos + 7]
+            q[:2] = x, y
+            q[3:7] = np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2)
+        mujoco.mj_forward(self.model, self.data)
+        self.step_count = 0
+        self.overlay = render_mod.Overlay()
+        return self.pose(), {"t": 0.0}
+
+    def wheel_speeds(self, v: float, omega: float) -> np.ndarray:
+        """Differential-drive inverse kinematics: (v, omega) -> (left, right) wheel rad/s."""
+        g = self.world.geometry
+        half = g.track_width / 2
+        return np.array([v - omega * half, v + omega * half]) / g.wheel_radius
+
+    def _drive(self, target: np.ndarray) -> None:
+        """Motor driver: move both wheel-speed set points toward the target together, at most
+        ``physics.wheel_accel`` (m/s^2 at the rim) per wheel, scaling both by the same fraction so
+        the ratio of the wheels, i.e. the curvature, is kept while the tyres keep their grip."""
+        ctrl = self.data.ctrl[list(self.world.actuators)]
+        delta = target - ctrl
+        largest = np.max(np.abs(delta))
+        limit = self.scenario.physics.wheel_accel * self.model.opt.timestep / self.world.geometry.wheel_radius
+        if largest > limit:
+            delta *= limit / largest
+        self.data.ctrl[list(self.world.actuators)] = ctrl + delta
+
+    def step(self, action):
+        u = np.clip(np.asarray(action, dtype=float).reshape(2), self.action_space.low, self.action_space.high)
+        v, omega = u
+        noise = self.scenario.noise
+        if noise.enabled:
+            d1 = self.np_random.normal(0.0, noise.sigma1)
+            d2 = self.np_random.normal(0.0, noise.sigma2)
+        else:
+            d1 = d2 = 0.0
+        gamma1 = v * np.array([d1, d2])                    # eq. (37)
+        gamma2_rate = v * d2                               # Gamma2 / Ts, eq. (37)
+        applied = np.array([v + gamma1[0], omega + gamma1[1] + gamma2_rate])
+        target = self.wheel_speeds(*applied)
+
+        collision = False
+        min_gap = np.inf
+        for _ in range(self.substeps):
+            self._drive(target)
+            mujoco.mj_step(self.model, self.data)
+            collision = collision or self._touching_obstacle()
+            min_gap = min(min_gap, clearance(self.data.qpos[self.world.root_qpos:], self.scenario, self.footprint))
+        self.step_count += 1
+
+        pose = self.pose()
+        h_true = true_safety(pose, self.scenario, self.footprint)
+        unsafe = collision or min_gap <= 0.0
+        info = {
+            "t": self.time,
+            "cost": 1.0 if unsafe else 0.0,
+            "collision": collision,
+            "h_true": h_true,
+            "min_clearance": float(min_gap),
+            "disturbance": np.array([d1, d2]),
+            "applied_input": applied,
+            "x_ref": reference(self.scenario, np.array([self.time]))[0][0],
+        }
+        truncated = self.step_count >= self.scenario.episode_steps
+        reward = -info["cost"]
+        return pose, reward, False, truncated, info
+
+    # ------------------------------------------------------------------ rendering
+    def set_overlay(self, overlay: "render_mod.Overlay") -> None:
+        """Controller-provided drawings (believed circles, predicted path) for the next frames."""
+        self.overlay = overlay
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = render_mod.SceneRenderer(self.world, self.scenario, self._width, self._height)
+        return self._renderer.frame(self.data, self.overlay)
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

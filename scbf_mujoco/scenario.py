@@ -1,0 +1,477 @@
+"""Scenario files: load, validate and write experiment descriptions.
+
+A scenario (``scenarios/*.toml``) holds everything one experiment of the paper's
+section V needs: sampling time, horizon of the episode, initial pose, the task
+(reference trajectory or goal), the real obstacles and the radii the controller
+*believes*, the disturbance levels of eq. (37), the controller's settings and the
+learner's. Loading checks every field; a bad file raises :class:`ScenarioError`
+with one message naming the file, the field and what is wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+BACKOFF_KINDS = ("cantelli", "gaussian")
+TASK_KINDS = ("tracking", "goal")
+
+
+class ScenarioError(ValueError):
+    """A scenario file or name that cannot be used; the message says where and why."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static cylinder: true radius (the physics) and the radius the controller believes."""
+
+    center: tuple[float, float]
+    radius: float
+    believed_radius: float
+    height: float = 0.3
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Disturbance levels of eq. (37): d1 ~ N(0, sigma1^2), d2 ~ N(0, sigma2^2)."""
+
+    sigma1: float = 0.3
+    sigma2: float = 0.4
+    enabled: bool = True
+
+
+@dataclass(frozen=True)
+class Physics:
+    """MuJoCo settings that change the real robot's behaviour."""
+
+    friction: float = 1.0
+    timestep: float = 0.002
+    wheel_accel: float = 5.0
+
+
+@dataclass(frozen=True)
+class InputBounds:
+    """Box bounds of u = [v, omega] (m/s, rad/s), eq. (21e)."""
+
+    v: tuple[float, float] = (0.0, 1.0)
+    omega: tuple[float, float] = (-1.5, 1.5)
+
+    @property
+    def low(self) -> tuple[float, float]:
+        return (self.v[0], self.omega[0])
+
+    @property
+    def high(self) -> tuple[float, float]:
+        return (self.v[1], self.omega[1])
+
+
+@dataclass(frozen=True)
+class Task:
+    """Trajectory tracking along waypoints at constant speed, or reaching a goal."""
+
+    kind: str
+    waypoints: tuple[tuple[float, float], ...] = ()
+    speed: float = 0.0
+    goal: tuple[float, float] = (0.0, 0.0)
+    goal_tolerance: float = 0.1
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Settings of the stochastic CBF-MPC (21) and the initial values of theta."""
+
+    horizon: int = 20
+    gamma: float = 1.0
+    backoff: str = "cantelli"
+    kappa: tuple[float, ...] = (0.3, 0.01)
+    slack_penalty: float = 1000.0
+    Q: tuple[float, float, float] = (10.0, 10.0, 1.0)
+    R: tuple[float, float] = (1.0, 0.5)
+    P: tuple[float, float, float] = (10.0, 10.0, 1.0)
+    lqr_Q: tuple[float, float, float] = (1.0, 1.0, 0.5)
+    lqr_R: tuple[float, float] = (1.0, 1.0)
+    lqr_speed: float = 0.5
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Settings of the DPG learner (section IV) and its RL cost L(x, u) of eq. (27)."""
+
+    rl_steps: int = 20
+    episodes_per_step: int = 4
+    learning_rate: float = 0.02
+    discount: float = 0.97
+    exploration_std: tuple[float, float] = (0.05, 0.15)
+    exploration_decay: float = 0.97
+    tracking_weight: float = 1.0
+    input_weight: float = 0.01
+    collision_penalty: float = 50.0
+    violation_penalty: float = 50.0
+    critic_ridge: float = 1e-6
+    learn: tuple[str, ...] = ("all",)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment of the paper's section V, as loaded from a file."""
+
+    name: str
+    description: str
+    Ts: float
+    episode_steps: int
+    x0: tuple[float, float, float]
+    epsilon: float
+    task: Task
+    obstacles: tuple[Obstacle, ...]
+    robot_radius: float | None = None
+    noise: Noise = field(default_factory=Noise)
+    physics: Physics = field(default_factory=Physics)
+    inputs: InputBounds = field(default_factory=InputBounds)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
+    source: str = "<memory>"
+
+    def replace(self, **changes: Any) -> "Scenario":
+        return dataclasses.replace(self, **changes)
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+class _Reader:
+    """Typed access to one TOML table, with messages that name the field."""
+
+    def __init__(self, table: Mapping[str, Any], path: str, source: str):
+        if not isinstance(table, Mapping):
+            raise ScenarioError(f"{source}: {path or 'top level'}: must be a table, got {type(table).__name__}")
+        self.table = table
+        self.path = path
+        self.source = source
+        self.used: set[str] = set()
+
+    def where(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def fail(self, key: str, problem: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {self.where(key)}: {problem}")
+
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def raw(self, key: str, default: Any = ...) -> Any:
+        self.used.add(key)
+        if key not in self.table:
+            if default is ...:
+                raise self.fail(key, "is required but missing")
+            return default
+        return self.table[key]
+
+    def number(self, key: str, default: Any = ..., *, gt: float | None = None, ge: float | None = None,
+               lt: float | None = None, le: float | None = None) -> float:
+        value = self.raw(key, default)
+        return self._check_number(key, value, gt, ge, lt, le)
+
+    def _check_number(self, key: str, value: Any, gt, ge, lt, le) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.fail(key, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise self.fail(key, f"must be finite, got {value!r}")
+        if gt is not None and not value > gt:
+            raise self.fail(key, f"must be > {gt:g}, got {value:g}")
+        if ge is not None and not value >= ge:
+            raise self.fail(key, f"must be >= {ge:g}, got {value:g}")
+        if lt is not None and not value < lt:
+            raise self.fail(key, f"must be < {lt:g}, got {value:g}")
+        if le is not None and not value <= le:
+            raise self.fail(key, f"must be <= {le:g}, got {value:g}")
+        return value
+
+    def integer(self, key: str, default: Any = ..., *, ge: int | None = None) -> int:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(key, f"must be an integer, got {value!r}")
+        if ge is not None and value < ge:
+            raise self.fail(key, f"must be >= {ge}, got {value}")
+        return value
+
+    def boolean(self, key: str, default: Any = ...) -> bool:
+        value = self.raw(key, default)
+        if not isinstance(value, bool):
+            raise self.fail(key, f"must be true or false, got {value!r}")
+        return value
+
+    def string(self, key: str, default: Any = ..., *, choices: tuple[str, ...] | None = None) -> str:
+        value = self.raw(key, default)
+        if not isinstance(value, str):
+            raise self.fail(key, f"must be a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.fail(key, f"must be one of {', '.join(choices)}, got {value!r}")
+        return value
+
+    def vector(self, key: str, length: int | None, default: Any = ..., **bounds: float | None) -> tuple[float, ...]:
+        value = self.raw(key, default)
+        if not isinstance(value, (list, tuple)) or (length is not None and len(value) != length):
+            size = f"{length} numbers" if length is not None else "a list of numbers"
+            raise self.fail(key, f"must be {size}, got {value!r}")
+        return tuple(self._check_number(key, v, bounds.get("gt"), bounds.get("ge"), bounds.get("lt"),
+                                        bounds.get("le")) for v in value)
+
+    def interval(self, key: str, default: Any = ...) -> tuple[float, float]:
+        lo, hi = self.vector(key, 2, default)
+        if not lo < hi:
+            raise self.fail(key, f"must be [low, high] with low < high, got {[lo, hi]}")
+        return (lo, hi)
+
+    def sub(self, key: str, required: bool = False) -> "_Reader":
+        value = self.raw(key, ... if required else {})
+        return _Reader(value, self.where(key), self.source)
+
+    def finish(self) -> None:
+        unknown = sorted(set(self.table) - self.used)
+        if unknown:
+            raise self.fail(unknown[0], "unknown key (check the spelling; see scenarios/tracking.toml for all keys)")
+
+
+def _parse_obstacle(r: _Reader) -> Obstacle:
+    center = r.vector("center", 2)
+    radius = r.number("radius", gt=0.0)
+    believed = r.number("believed_radius", radius, gt=0.0)
+    height = r.number("height", 0.3, gt=0.0)
+    r.finish()
+    return Obstacle(center=(center[0], center[1]), radius=radius, believed_radius=believed, height=height)
+
+
+def _parse_task(r: _Reader) -> Task:
+    kind = r.string("kind", choices=TASK_KINDS)
+    if kind == "tracking":
+        points = r.raw("waypoints")
+        if not isinstance(points, list) or len(points) < 2:
+            raise r.fail("waypoints", "must be a list of at least two [x, y] points")
+        waypoints = []
+        for i, point in enumerate(points):
+            if (not isinstance(point, list) or len(point) != 2
+                    or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in point)):
+                raise r.fail(f"waypoints[{i}]", f"must be an [x, y] pair of numbers, got {point!r}")
+            waypoints.append((float(point[0]), float(point[1])))
+        if any(math.dist(a, b) == 0.0 for a, b in zip(waypoints, waypoints[1:])):
+            raise r.fail("waypoints", "consecutive waypoints must differ")
+        speed = r.number("speed", gt=0.0)
+        r.finish()
+        return Task(kind=kind, waypoints=tuple(waypoints), speed=speed)
+    goal = r.vector("goal", 2)
+    tol = r.number("goal_tolerance", 0.1, gt=0.0)
+    r.finish()
+    return Task(kind=kind, goal=(goal[0], goal[1]), goal_tolerance=tol)
+
+
+def _parse_controller(r: _Reader, n_obstacles: int) -> ControllerConfig:
+    d = ControllerConfig()
+    c = ControllerConfig(
+        horizon=r.integer("horizon", d.horizon, ge=2),
+        gamma=r.number("gamma", d.gamma, gt=0.0, le=1.0),
+        backoff=r.string("backoff", d.backoff, choices=BACKOFF_KINDS),
+        kappa=r.vector("kappa", None, d.kappa, gt=0.0, le=1.0),
+        slack_penalty=r.number("slack_penalty", d.slack_penalty, gt=0.0),
+        Q=r.vector("Q", 3, d.Q, ge=0.0),
+        R=r.vector("R", 2, d.R, gt=0.0),
+        P=r.vector("P", 3, d.P, ge=0.0),
+        lqr_Q=r.vector("lqr_Q", 3, d.lqr_Q, gt=0.0),
+        lqr_R=r.vector("lqr_R", 2, d.lqr_R, gt=0.0),
+        lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
+    )
+    if not c.kappa:
+        raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")
+    r.finish()
+    return c
+
+
+def _parse_learning(r: _Reader) -> LearningConfig:
+    d = LearningConfig()
+    learn = r.raw("learn", list(d.learn))
+    if not isinstance(learn, list) or not learn or not all(isinstance(s, str) for s in learn):
+        raise r.fail("learn", f"must be a non-empty list of parameter groups, got {learn!r}")
+    cfg = LearningConfig(
+        rl_steps=r.integer("rl_steps", d.rl_steps, ge=0),
+        episodes_per_step=r.integer("episodes_per_step", d.episodes_per_step, ge=1),
+        learning_rate=r.number("learning_rate", d.learning_rate, gt=0.0),
+        discount=r.number("discount", d.discount, gt=0.0, le=1.0),
+        exploration_std=r.vector("exploration_std", 2, d.exploration_std, ge=0.0),
+        exploration_decay=r.number("exploration_decay", d.exploration_decay, gt=0.0, le=1.0),
+        tracking_weight=r.number("tracking_weight", d.tracking_weight, ge=0.0),
+        input_weight=r.number("input_weight", d.input_weight, ge=0.0),
+        collision_penalty=r.number("collision_penalty", d.collision_penalty, ge=0.0),
+        violation_penalty=r.number("violation_penalty", d.violation_penalty, ge=0.0),
+        critic_ridge=r.number("critic_ridge", d.critic_ridge, ge=0.0),
+        learn=tuple(learn),
+    )
+    r.finish()
+    return cfg
+
+
+def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
+    """Validate a scenario given as nested dicts (a parsed TOML document)."""
+    top = _Reader(data, "", source)
+    name = top.string("name")
+    description = top.string("description", "")
+    Ts = top.number("Ts", gt=0.0, le=1.0)
+    episode_steps = top.integer("episode_steps", ge=1)
+    x0 = top.vector("x0", 3)
+    epsilon = top.number("epsilon", gt=0.0, lt=1.0)
+    task = _parse_task(top.sub("task", required=True))
+
+    obstacles_raw = top.raw("obstacles", [])
+    if not isinstance(obstacles_raw, list):
+        raise top.fail("obstacles", "must be an array of tables ([[obstacles]])")
+    obstacles = tuple(_parse_obstacle(_Reader(o, f"obstacles[{i}]", source)) for i, o in enumerate(obstacles_raw))
+
+    robot = top.sub("robot")
+    robot_radius = robot.number("radius", None, gt=0.0) if robot.has("radius") else None
+    robot.finish()
+
+    nr = top.sub("noise")
+    noise = Noise(sigma1=nr.number("sigma1", 0.3, ge=0.0), sigma2=nr.number("sigma2", 0.4, ge=0.0),
+                  enabled=nr.boolean("enabled", True))
+    nr.finish()
+    pr = top.sub("physics")
+    physics = Physics(friction=pr.number("friction", 1.0, gt=0.0),
+                      timestep=pr.number("timestep", 0.002, gt=0.0, le=0.01),
+                      wheel_accel=pr.number("wheel_accel", Physics.wheel_accel, gt=0.0))
+    pr.finish()
+    if abs(Ts / physics.timestep - round(Ts / physics.timestep)) > 1e-9:
+        raise top.fail("Ts", f"must be a whole multiple of physics.timestep ({physics.timestep:g}), got {Ts:g}")
+    ir = top.sub("inputs")
+    inputs = InputBounds(v=ir.interval("v", [0.0, 1.0]), omega=ir.interval("omega", [-1.5, 1.5]))
+    ir.finish()
+    controller = _parse_controller(top.sub("controller"), len(obstacles))
+    learning = _parse_learning(top.sub("learning"))
+    top.finish()
+
+    scenario = Scenario(name=name, description=description, Ts=Ts, episode_steps=episode_steps,
+                        x0=(x0[0], x0[1], x0[2]), epsilon=epsilon, task=task, obstacles=obstacles,
+                        robot_radius=robot_radius, noise=noise, physics=physics, inputs=inputs,
+                        controller=controller, learning=learning, source=source)
+    check_geometry(scenario, footprint=robot_radius or 0.0)
+    return scenario
+
+
+def check_geometry(scenario: Scenario, footprint: float) -> None:
+    """Reject a start pose inside (or touching) an obstacle, given the robot's footprint radius."""
+    for i, obs in enumerate(scenario.obstacles):
+        gap = math.dist(scenario.x0[:2], obs.center) - obs.radius - footprint
+        if gap <= 0.0:
+            raise ScenarioError(f"{scenario.source}: x0: the start pose is inside obstacles[{i}] "
+                                f"(centre {list(obs.center)}, radius {obs.radius:g} + robot {footprint:g})")
+
+
+def available() -> list[str]:
+    """Names of the scenarios shipped in ``scenarios/``."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """A scenario name from ``scenarios/`` or a path to a file of the user's."""
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix == ".toml" or path.parent != Path(".") or path.exists():
+        if not path.is_file():
+            raise ScenarioError(f"{text}: no such scenario file")
+        return path
+    candidate = SCENARIO_DIR / f"{text}.toml"
+    if not candidate.is_file():
+        raise ScenarioError(f"unknown scenario {text!r}: choose one of {', '.join(available())} "
+                            "or give the path to a .toml file")
+    return candidate
+
+
+def load(name_or_path: str | Path | Scenario) -> Scenario:
+    """Load and validate a scenario by name (``tracking``) or by path."""
+    if isinstance(name_or_path, Scenario):
+        return name_or_path
+    path = resolve(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ScenarioError(f"{path}: cannot read: {err}") from None
+    return parse(data, source=str(path))
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The scenario as nested plain data, in the layout of a scenario file."""
+    d = dataclasses.asdict(scenario)
+    d.pop("source")
+    robot_radius = d.pop("robot_radius")
+    d["robot"] = {} if robot_radius is None else {"radius": robot_radius}
+    task = d["task"]
+    if task["kind"] == "tracking":
+        d["task"] = {"kind": "tracking", "waypoints": task["waypoints"], "speed": task["speed"]}
+    else:
+        d["task"] = {"kind": "goal", "goal": task["goal"], "goal_tolerance": task["goal_tolerance"]}
+    return _plain(d)
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def dumps_toml(data: Mapping[str, Any]) -> str:
+    """Write nested plain data (tables, arrays of tables, scalars, lists) as TOML."""
+    lines: list[str] = []
+
+    def emit(table: Mapping[str, Any], prefix: str) -> None:
+        subtables = []
+        for key, value in table.items():
+            if isinstance(value, Mapping):
+                subtables.append((key, value, False))
+            elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
+                subtables.append((key, value, True))
+            else:
+                lines.append(f"{key} = {_toml_value(value)}")
+        for key, value, is_array in subtables:
+            name = f"{prefix}{key}"
+            if is_array:
+                for item in value:
+                    lines.extend(["", f"[[{name}]]"])
+                    emit(item, name + ".")
+            else:
+                lines.extend(["", f"[{name}]"])
+                emit(value, name + ".")
+
+    emit(data, "")
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def to_toml(scenario: Scenario) -> str:
+    """The scenario as a scenario file that :func:`load` reads back to an equal scenario."""
+    return dumps_toml(to_dict(scenario))

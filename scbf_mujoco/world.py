@@ -1,0 +1,89 @@
+"""Build the MuJoCo world of a scenario: the robot of ``models/diffdrive.xml``
+plus the scenario's cylinder obstacles, friction and time step (via MjSpec)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from .scenario import Scenario, ScenarioError, check_geometry
+
+MODEL_PATH = Path(__file__).resolve().parent.parent / "models" / "diffdrive.xml"
+OBSTACLE_PREFIX = "obstacle_"
+WHEEL_NAMES = ("left_wheel", "right_wheel")
+
+
+@dataclass(frozen=True)
+class RobotGeometry:
+    """Kinematic constants read from the model (not duplicated in code)."""
+
+    wheel_radius: float
+    track_width: float
+    footprint_radius: float
+
+
+@dataclass(frozen=True)
+class World:
+    """A compiled model and the indices the environment needs."""
+
+    model: mujoco.MjModel
+    geometry: RobotGeometry
+    root_qpos: int
+    root_qvel: int
+    chassis_body: int
+    actuators: tuple[int, int]
+    robot_geoms: np.ndarray
+    obstacle_geoms: np.ndarray
+
+
+def _robot_geometry(spec: mujoco.MjSpec) -> RobotGeometry:
+    left, right = (spec.body(name) for name in WHEEL_NAMES)
+    wheel = spec.geom("left_wheel")
+    chassis = spec.geom("chassis")
+    return RobotGeometry(wheel_radius=float(wheel.size[0]),
+                         track_width=float(np.linalg.norm(np.asarray(left.pos) - np.asarray(right.pos))),
+                         footprint_radius=float(chassis.size[0]))
+
+
+def build(scenario: Scenario, model_path: Path = MODEL_PATH) -> World:
+    """Compile the scenario's world; obstacles are static cylinders with real collision geometry."""
+    spec = mujoco.MjSpec.from_file(str(model_path))
+    spec.option.timestep = scenario.physics.timestep
+    if scenario.robot_radius is not None:
+        geometry = _robot_geometry(spec)
+        needed = geometry.track_width / 2 + spec.geom("left_tyre").size[1]
+        if scenario.robot_radius < needed:
+            raise ScenarioError(f"{scenario.source}: robot.radius: must enclose the wheels "
+                                f"(>= {needed:g} m), got {scenario.robot_radius:g}")
+        spec.geom("chassis").size[0] = scenario.robot_radius
+    friction = scenario.physics.friction
+    for name in WHEEL_NAMES:
+        spec.geom(name).friction = [friction, 0.005, 0.0001]
+    spec.geom("floor").friction = [friction, 0.005, 0.0001]
+    geometry = _robot_geometry(spec)
+    check_geometry(scenario, geometry.footprint_radius)
+
+    for i, obstacle in enumerate(scenario.obstacles):
+        geom = spec.worldbody.add_geom()
+        geom.name = f"{OBSTACLE_PREFIX}{i}"
+        geom.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+        geom.size = [obstacle.radius, obstacle.height / 2, 0.0]
+        geom.pos = [obstacle.center[0], obstacle.center[1], obstacle.height / 2]
+        geom.rgba = [0.85, 0.2, 0.15, 1.0]
+
+    model = spec.compile()
+    x0, y0, psi0 = scenario.x0
+    chassis_body = model.body("chassis").id
+    joint = model.joint("root")
+    model.qpos0[joint.qposadr[0]:joint.qposadr[0] + 7] = [x0, y0, model.body_pos[chassis_body][2],
+                                                          np.cos(psi0 / 2), 0.0, 0.0, np.sin(psi0 / 2)]
+    robot_bodies = {chassis_body, model.body("left_wheel").id, model.body("right_wheel").id}
+    robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in robot_bodies])
+    obstacle_geoms = np.array([model.geom(f"{OBSTACLE_PREFIX}{i}").id for i in range(len(scenario.obstacles))],
+                              dtype=int)
+    return World(model=model, geometry=geometry, root_qpos=int(joint.qposadr[0]), root_qvel=int(joint.dofadr[0]),
+                 chassis_body=chassis_body, actuators=(model.actuator("left_wheel").id, model.actuator("right_wheel").id),
+                 robot_geoms=robot_geoms, obstacle_geoms=obstacle_geoms)

@@ -1,0 +1,130 @@
+"""The MuJoCo environment against the physics it claims: kinematics, noise, contacts, video."""
+
+import numpy as np
+import pytest
+import gymnasium as gym
+from gymnasium.utils.env_checker import check_env
+
+import scbf_mujoco  # noqa: F401  (registers the ids)
+from scbf_mujoco.env import ScbfEnv, wrap_angle
+from scbf_mujoco.render import video_frame_count, write_video
+from scbf_mujoco.scenario import load
+
+IDS = ["scbf_mujoco/Tracking-v0", "scbf_mujoco/PathPlanning-v0"]
+
+
+def open_field(**kwargs) -> ScbfEnv:
+    """The tracking world without obstacles, for measurements over long drives."""
+    return ScbfEnv(load("tracking").replace(obstacles=()), episode_steps=10**6, **kwargs)
+
+
+def rk4_unicycle(x, u, duration, h=0.001):
+    """Independent reference: eq. (35) integrated finely with RK4."""
+    def f(s):
+        return np.array([u[0] * np.cos(s[2]), u[0] * np.sin(s[2]), u[1]])
+    x = np.array(x, float)
+    for _ in range(int(round(duration / h))):
+        k1 = f(x); k2 = f(x + h / 2 * k1); k3 = f(x + h / 2 * k2); k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+@pytest.mark.parametrize("env_id", IDS)
+def test_check_env_passes(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.unwrapped.metadata["render_fps"] == pytest.approx(1 / env.unwrapped.scenario.Ts)
+    assert env.observation_space.shape == (3,)
+    env.close()
+
+
+@pytest.mark.parametrize("u", [(0.5, 0.5), (0.4, 0.0), (0.3, -0.8), (0.8, 1.2)])
+def test_calibration_matches_rk4_unicycle_within_5_percent(u):
+    env = open_field(noise=False)
+    x0, _ = env.reset(seed=0)
+    for _ in range(20):                      # 2 s at Ts = 0.1
+        x, *_ = env.step(u)
+    predicted = rk4_unicycle(x0, u, 2.0)
+    travelled = u[0] * 2.0
+    error = np.linalg.norm(x[:2] - predicted[:2]) / travelled
+    print(f"u={u}: position error {100 * error:.2f}% of {travelled:.2f} m")
+    assert error < 0.05
+
+
+def test_noise_statistics_match_paper_model():
+    """Eq. (37) realised by the physics: std of forward-velocity and yaw-rate deviations."""
+    v = 0.3
+    sigma1, sigma2 = 0.3, 0.4
+    env = open_field()
+    env.reset(seed=7)
+    Ts = env.scenario.Ts
+    p0 = env.pose()
+    dv, dw = [], []
+    for k in range(2200):
+        p1, *_ = env.step([v, 0.0])
+        dpsi = wrap_angle(p1[2] - p0[2])
+        heading = p0[2] + dpsi / 2
+        if k >= 10:
+            dv.append((p1[:2] - p0[:2]) @ [np.cos(heading), np.sin(heading)] / Ts - v)
+            dw.append(dpsi / Ts)
+        p0 = p1
+    ratio_v = np.std(dv) / (sigma1 * v)
+    ratio_w = np.std(dw) / (2 * sigma2 * v)  # the same d2 in Gamma1 and Gamma2
+    print(f"realised/expected std: forward velocity {ratio_v:.3f}, yaw rate {ratio_w:.3f}")
+    assert abs(ratio_v - 1) <= 0.15
+    assert abs(ratio_w - 1) <= 0.15
+    assert abs(np.mean(dv)) < 0.1 * sigma1 * v * 3
+
+
+def test_driving_into_an_obstacle_is_a_collision():
+    env = ScbfEnv("tracking", noise=False)
+    env.reset(seed=0)
+    infos = [env.step([0.5, 0.0])[-1] for _ in range(60)]
+    hits = [i for i in infos if i["collision"]]
+    assert hits, "no contact reported while driving into the obstacle"
+    assert all(i["cost"] == 1.0 for i in hits)
+    assert min(np.min(i["h_true"]) for i in hits) < 0.0
+    assert min(i["min_clearance"] for i in hits) <= 0.0
+    assert infos[0]["cost"] == 0.0 and not infos[0]["collision"]
+
+
+def test_same_seed_same_actions_same_trajectory():
+    actions = np.random.default_rng(3).uniform([0.0, -1.0], [1.0, 1.0], size=(40, 2))
+    runs = []
+    for _ in range(2):
+        env = ScbfEnv("path_planning")
+        env.reset(seed=11)
+        runs.append(np.array([env.step(a)[0] for a in actions]))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    env = ScbfEnv("path_planning")
+    env.reset(seed=12)
+    other = np.array([env.step(a)[0] for a in actions])
+    assert not np.allclose(other, runs[0])
+
+
+def test_frame_shows_robot_and_obstacles_and_video_has_expected_frames(tmp_path):
+    env = ScbfEnv("tracking", render_mode="rgb_array", width=320, height=240)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8
+    rgb = frame.astype(int)
+    red = (rgb[..., 0] - rgb[..., 1] > 70) & (rgb[..., 0] - rgb[..., 2] > 70)
+    blue = (rgb[..., 2] - rgb[..., 0] > 70) & (rgb[..., 2] - rgb[..., 1] > 30)
+    assert red.sum() > 200, "obstacles not visible"
+    assert blue.sum() > 20, "robot not visible"
+    frames = [frame] + [env.step([0.4, 0.0]) and env.render() for _ in range(29)]
+    path = write_video(tmp_path / "clip.mp4", frames, fps=env.metadata["render_fps"])
+    assert path.stat().st_size > 1000
+    assert video_frame_count(path) == 30
+
+
+def test_record_video_wrapper(tmp_path):
+    env = gym.make("scbf_mujoco/PathPlanning-v0", render_mode="rgb_array", episode_steps=12, width=160, height=120)
+    env = gym.wrappers.RecordVideo(env, str(tmp_path), episode_trigger=lambda e: True, disable_logger=True)
+    env.reset(seed=0)
+    done = False
+    while not done:
+        *_, terminated, truncated, _ = env.step(env.action_space.sample())
+        done = terminated or truncated
+    env.close()
+    assert list(tmp_path.glob("*.mp4"))

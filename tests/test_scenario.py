@@ -1,0 +1,79 @@
+"""Scenario files: every kind of bad input is rejected with a message naming the field."""
+
+import re
+from pathlib import Path
+
+import pytest
+
+from scbf_mujoco.scenario import SCENARIO_DIR, ScenarioError, available, load, to_toml
+
+TRACKING = (SCENARIO_DIR / "tracking.toml").read_text()
+
+
+def test_shipped_scenarios_load_and_round_trip(tmp_path):
+    assert {"tracking", "path_planning"} <= set(available())
+    for name in available():
+        scenario = load(name)
+        path = tmp_path / f"{name}.toml"
+        path.write_text(to_toml(scenario))
+        again = load(path)
+        assert again.replace(source="x") == scenario.replace(source="x")
+
+
+def test_paper_values():
+    tracking, planning = load("tracking"), load("path_planning")
+    assert tracking.x0 == (0.5, 0.0, 0.0) and tracking.epsilon == 0.1
+    assert planning.epsilon == 0.3
+    assert all(o.believed_radius < o.radius for o in tracking.obstacles)
+    assert all(o.believed_radius == o.radius for o in planning.obstacles)
+    assert tracking.noise.sigma1 == 0.3 and tracking.noise.sigma2 == 0.4
+
+
+def edit(pattern: str, replacement: str) -> str:
+    text, n = re.subn(pattern, replacement, TRACKING, count=1, flags=re.M)
+    assert n == 1, pattern
+    return text
+
+
+BAD = [
+    (edit(r"^epsilon = .*$", "epsilon = 1.5"), "epsilon", "< 1"),
+    (edit(r"^epsilon = .*$", "epsilon = 0"), "epsilon", "> 0"),
+    (edit(r"^epsilon = .*$", 'epsilon = "small"'), "epsilon", "number"),
+    (edit(r"^radius = 0.35", "radius = -0.2"), "obstacles[0].radius", "> 0"),
+    (edit(r"^believed_radius = 0.22", "believed_radius = 0"), "obstacles[0].believed_radius", "> 0"),
+    (edit(r"^x0 = .*$", "x0 = [2.5, 0.1, 0.0]"), "x0", "inside obstacles[0]"),
+    (edit(r"^x0 = .*$", "x0 = [0.5, 0.0]"), "x0", "3 numbers"),
+    (edit(r"^Ts = .*$", "Ts = 0.1\ncolour = 'red'"), "colour", "unknown key"),
+    (edit(r"^sigma1 = .*$", "sigma1 = 0.3\nsigma3 = 1"), "noise.sigma3", "unknown key"),
+    (edit(r"^kind = .*$", 'kind = "dance"'), "task.kind", "one of"),
+    (edit(r"^speed = .*$", "speed = -1"), "task.speed", "> 0"),
+    (edit(r"^v = .*$", "v = [1.0, 0.0]"), "inputs.v", "low < high"),
+    (edit(r"^backoff = .*$", 'backoff = "chebyshev"'), "controller.backoff", "one of"),
+    (edit(r"^kappa = .*$", "kappa = [1.5]"), "controller.kappa", "<= 1"),
+    (edit(r"^horizon = .*$", "horizon = 2.5"), "controller.horizon", "integer"),
+    (edit(r"^episode_steps = .*$", "episode_steps = 0"), "episode_steps", ">= 1"),
+    (edit(r"^friction = .*$", "friction = 0"), "physics.friction", "> 0"),
+    (edit(r"^rl_steps = .*$", "rl_steps = -3"), "learning.rl_steps", ">= 0"),
+    (TRACKING.replace('name = "tracking"\n', ""), "name", "required"),
+    ("this is = = not toml", "", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text,field,problem", BAD, ids=[f"{b[1] or 'syntax'}-{i}" for i, b in enumerate(BAD)])
+def test_bad_file_names_file_field_and_problem(tmp_path, text, field, problem):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ScenarioError) as err:
+        load(path)
+    message = str(err.value)
+    assert message.startswith(str(path)), message
+    assert f": {field}:" in message or not field, message
+    assert problem in message, message
+    assert "\n" not in message
+
+
+def test_unknown_name_and_missing_file():
+    with pytest.raises(ScenarioError, match="unknown scenario 'trackin'.*tracking"):
+        load("trackin")
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load(Path("/nonexistent/x.toml"))
