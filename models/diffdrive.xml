@@ -20,8 +20,9 @@
     <geom name="floor" type="plane" size="0 0 0.05" material="grid" friction="1.0 0.005 0.0001"/>
     <body name="chassis" pos="0 0 0.05">
       <freejoint name="root"/>
-      <!-- Footprint: a cylinder enclosing the wheels, so the robot's collision shape is a disc. -->
-      <geom name="chassis" type="cylinder" size="0.15 0.04" pos="0 0 0.03" mass="0.4" rgba="0.15 0.35 0.8 1"/>
+      <!-- Footprint: a cylinder enclosing the wheels, so the robot's collision shape is a disc;
+           a smooth bumper (low friction, priority over the obstacle's) slides along obstacles. -->
+      <geom name="chassis" type="cylinder" size="0.15 0.04" pos="0 0 0.03" mass="0.4" friction="0.2 0.005 0.0001" priority="2" rgba="0.15 0.35 0.8 1"/>
       <!-- The battery is the heavy part and sits low, just behind the axle: a low centre of
            mass keeps the load on the drive wheels when the robot accelerates. -->
       <geom name="battery" type="box" size="0.06 0.08 0.012" pos="-0.012 0 -0.02" mass="1.6" rgba="0.3 0.3 0.3 1" contype="0" conaffinity="0"/>

@@ -48,6 +48,14 @@ def _robot_geometry(spec: mujoco.MjSpec) -> RobotGeometry:
                          footprint_radius=float(chassis.size[0]))
 
 
+def robot_geometry(scenario: Scenario, model_path: Path = MODEL_PATH) -> RobotGeometry:
+    """The robot's kinematic constants for a scenario (footprint overridden by ``robot.radius``)."""
+    geometry = _robot_geometry(mujoco.MjSpec.from_file(str(model_path)))
+    if scenario.robot_radius is not None:
+        geometry = RobotGeometry(geometry.wheel_radius, geometry.track_width, scenario.robot_radius)
+    return geometry
+
+
 def build(scenario: Scenario, model_path: Path = MODEL_PATH) -> World:
     """Compile the scenario's world; obstacles are static cylinders with real collision geometry."""
     spec = mujoco.MjSpec.from_file(str(model_path))

@@ -40,7 +40,7 @@ BAD = [
     (edit(r"^epsilon = .*$", "epsilon = 0"), "epsilon", "> 0"),
     (edit(r"^epsilon = .*$", 'epsilon = "small"'), "epsilon", "number"),
     (edit(r"^radius = 0.35", "radius = -0.2"), "obstacles[0].radius", "> 0"),
-    (edit(r"^believed_radius = 0.22", "believed_radius = 0"), "obstacles[0].believed_radius", "> 0"),
+    (edit(r"^believed_radius = 0.28", "believed_radius = 0"), "obstacles[0].believed_radius", "> 0"),
     (edit(r"^x0 = .*$", "x0 = [2.5, 0.1, 0.0]"), "x0", "inside obstacles[0]"),
     (edit(r"^x0 = .*$", "x0 = [0.5, 0.0]"), "x0", "3 numbers"),
     (edit(r"^Ts = .*$", "Ts = 0.1\ncolour = 'red'"), "colour", "unknown key"),

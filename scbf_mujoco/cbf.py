@@ -1,0 +1,73 @@
+"""Safety functions, the parameterized discrete CBF (7)-(8) and its stochastic
+back-off (13), (19), (20). Everything works on CasADi symbols and numbers alike."""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import casadi as ca
+from scipy.special import erfinv
+
+BACKOFFS = ("cantelli", "gaussian")
+
+
+def backoff(eps: float, kind: str = "cantelli") -> float:
+    """Back-off coefficient beta_i: Cantelli sqrt((1-eps)/eps) (Prop. 1), or Gaussian
+    sqrt(2) erfinv(1 - 2 eps), eq. (19)."""
+    if kind not in BACKOFFS:
+        raise ValueError(f"back-off kind must be one of {', '.join(BACKOFFS)}, got {kind!r}")
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 < eps < 1.0:
+        raise ValueError(f"probability level eps must be in (0, 1), got {eps!r}")
+    if kind == "cantelli":
+        return math.sqrt((1.0 - eps) / eps)
+    return math.sqrt(2.0) * float(erfinv(1.0 - 2.0 * eps))
+
+
+def safety(x, center: Sequence, radius):
+    """h_a(x) = (x - cx)^2 + (y - cy)^2 - r^2: the (approximate) circle safety function."""
+    return (x[0] - center[0]) ** 2 + (x[1] - center[1]) ** 2 - radius ** 2
+
+
+def safety_gradient(x, center: Sequence):
+    """dh_a/dx as a row [2(x - cx), 2(y - cy), 0]."""
+    return ca.horzcat(2 * (x[0] - center[0]), 2 * (x[1] - center[1]), 0)
+
+
+def _count(coeffs) -> int:
+    return coeffs.numel() if hasattr(coeffs, "numel") else len(coeffs)
+
+
+def kappa(h, coeffs):
+    """Polynomial class-K function of eq. (7b)-(8): sum_j theta_j h^(2j-1)."""
+    return sum(coeffs[j] * h ** (2 * j + 1) for j in range(_count(coeffs)))
+
+
+def kappa_prime(h, coeffs):
+    """d kappa / d h."""
+    return sum((2 * j + 1) * coeffs[j] * h ** (2 * j) for j in range(_count(coeffs)))
+
+
+def cbf(x_k, x_next, center: Sequence, radius, coeffs):
+    """CBF^theta(h_a(x_k)) = h_a(x_{k+1}) - h_a(x_k) + kappa_theta(h_a(x_k)), eq. (7a)."""
+    h_k = safety(x_k, center, radius)
+    return safety(x_next, center, radius) - h_k + kappa(h_k, coeffs)
+
+
+def cbf_gradient(x_k, x_next, center: Sequence, radius, coeffs):
+    """C_i of eq. (20): dh/dx at x_{k+1} - dh/dx at x_k + kappa'(h(x_k)) dh/dx at x_k."""
+    h_k = safety(x_k, center, radius)
+    grad_k = safety_gradient(x_k, center)
+    return safety_gradient(x_next, center) - grad_k + kappa_prime(h_k, coeffs) * grad_k
+
+
+def variance_floor() -> float:
+    """Floor under C Sigma C^T inside the square root: iterates of the NLP may have an
+    indefinite Sigma, where sqrt would give NaN; 1e-10 m^4 changes no converged back-off."""
+    return 1e-10
+
+
+def stochastic_margin(C, Sigma, beta: float):
+    """Right-hand side of (13)/(21d): beta sqrt(C Sigma C^T), guarded against indefinite Sigma."""
+    variance = ca.mtimes([C, Sigma, C.T])
+    return beta * ca.sqrt(ca.fmax(variance, 0.0) + variance_floor())

@@ -1,0 +1,263 @@
+"""The stochastic parameterized CBF-MPC (21) as a CasADi NLP with optimal-control structure.
+
+Decision variables, ordered stage by stage as FATROP wants them:
+``s_0, w_0, s_1, w_1, ..., s_N`` with the stage state ``s_k = [x_k (3), vech(Sigma_k) (6)]``
+and the stage control ``w_k = [u_bar_k (2), delta_k (n_obs)]``. Every constraint
+involves one stage only: the CBF (7a) uses ``x_{k+1} = f(x_k, u_k)`` written out
+in terms of stage k, and ``C_i`` of (20) likewise.
+
+Pre-stabilising feedback (21b), (23): the applied input is
+``u_k = u_bar_k + K_theta e_k`` with ``K_theta = K + K_hat`` and ``e_k`` the pose
+error expressed in the reference's own frame, ``e = [R(psi_ref)^T (p - p_ref), psi - psi_ref]``.
+In that frame the unicycle's linearisation (24b) does not depend on the
+reference heading, so the single time-invariant K of (23) is the right gain
+along a whole (curved) path; in world coordinates it would be right for one
+heading only. The input bounds (21e) hold for the applied input.
+
+Parameters ``p = [x0 (3), x_ref (3 (N+1)), u_ref (2 N), theta]``: theta last, so
+its sensitivities are the trailing columns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from . import cbf
+from .dynamics import NU, NX, disturbed_step, lqr_gain, reference_frame_linearisation
+from .params import ThetaLayout, layout
+from .scenario import Scenario
+
+NS = NX + 6          # stage state: pose + the 6 entries of the symmetric Sigma
+TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def sym_from_vech(v) -> ca.SX:
+    """Symmetric 3x3 matrix from its 6 upper-triangle entries."""
+    return ca.vertcat(ca.horzcat(v[0], v[1], v[2]), ca.horzcat(v[1], v[3], v[4]), ca.horzcat(v[2], v[4], v[5]))
+
+
+def vech(S) -> ca.SX:
+    return ca.vertcat(*[S[i, j] for i, j in TRIU])
+
+
+def vech_to_matrix(v: np.ndarray) -> np.ndarray:
+    """Numeric version of :func:`sym_from_vech`; works on (..., 6) arrays."""
+    v = np.asarray(v)
+    out = np.empty(v.shape[:-1] + (3, 3))
+    for n, (i, j) in enumerate(TRIU):
+        out[..., i, j] = v[..., n]
+        out[..., j, i] = v[..., n]
+    return out
+
+
+def reference_error(x, x_ref):
+    """Pose error in the reference's frame: [R(psi_ref)^T (p - p_ref), psi - psi_ref]."""
+    c, s = ca.cos(x_ref[2]), ca.sin(x_ref[2])
+    dx, dy = x[0] - x_ref[0], x[1] - x_ref[1]
+    return ca.vertcat(c * dx + s * dy, -s * dx + c * dy, x[2] - x_ref[2])
+
+
+@dataclass(frozen=True)
+class Theta:
+    """theta split into the symbols each part of (21) uses."""
+
+    Q: ca.SX
+    R: ca.SX
+    P: ca.SX
+    K_hat: ca.SX
+    Lambda: ca.SX
+    d_bar: ca.SX
+    M: ca.SX
+    kappa: list
+    radius: ca.SX
+
+
+def split_theta(theta: ca.SX, lay: ThetaLayout, n_obs: int) -> Theta:
+    part = {g: theta[lay.index(g).tolist()] for g in ("Q", "R", "P", "K_hat", "Lambda", "d_bar", "M")}
+    kappa_idx = lay.index("kappa")
+    p_terms = len(kappa_idx) // max(n_obs, 1)
+    kappa = [theta[kappa_idx[o * p_terms:(o + 1) * p_terms].tolist()] for o in range(n_obs)]
+    radius = theta[lay.index("radius").tolist()] if n_obs else ca.SX(0, 1)
+    return Theta(Q=part["Q"], R=part["R"], P=part["P"], K_hat=ca.reshape(part["K_hat"], 3, 2).T,
+                 Lambda=part["Lambda"], d_bar=part["d_bar"], M=part["M"], kappa=kappa, radius=radius)
+
+
+@dataclass(frozen=True)
+class Ocp:
+    """The NLP of (21) with everything a solver and a sensitivity analysis need."""
+
+    scenario: Scenario
+    horizon: int
+    beta: float
+    footprint: float
+    layout: ThetaLayout
+    K: np.ndarray               # LQR gain of eq. (23), applied to the reference-frame error
+    w: ca.MX                    # decision variables
+    p: ca.MX                    # parameters
+    f: ca.MX                    # cost (21a)
+    g: ca.MX                    # constraints (21b)-(21f)
+    lbg: np.ndarray
+    ubg: np.ndarray
+    equality: np.ndarray        # which rows of g are equalities
+    n_obs: int
+    state_index: np.ndarray     # (N+1, NS) positions of s_k in w
+    control_index: np.ndarray   # (N, NU + n_obs) positions of w_k in w
+    theta_offset: int           # theta = p[theta_offset:]
+    outputs: ca.Function        # (w, p) -> poses (N+1,3), applied inputs (N,2), vech Sigma (N+1,6), slacks
+    initial_guess: ca.Function  # p -> w from a closed-loop rollout of the nominal model
+
+    @property
+    def n_w(self) -> int:
+        return self.w.numel()
+
+    def pack_parameters(self, x0: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        return np.concatenate([x0, x_ref.reshape(-1), u_ref.reshape(-1), theta])
+
+
+def build(scenario: Scenario, horizon: int, backoff: str, footprint: float, symbolic: str = "MX") -> Ocp:
+    """Formulate (21) for a scenario: N = horizon, back-off kind, robot footprint radius (m).
+
+    ``symbolic="MX"`` builds the NLP from calls of per-stage SX functions (compact generated
+    code); ``"SX"`` inlines everything (one flat expression graph)."""
+    N = horizon
+    Ts = scenario.Ts
+    lay = layout(scenario)
+    n_obs = len(scenario.obstacles)
+    beta = cbf.backoff(scenario.epsilon, backoff)
+    cc = scenario.controller
+    A_r, B_r = reference_frame_linearisation(Ts, cc.lqr_speed)
+    K, _ = lqr_gain(A_r, B_r, np.diag(cc.lqr_Q), np.diag(cc.lqr_R))       # eq. (23)-(24)
+    u_lo, u_hi = np.array(scenario.inputs.low), np.array(scenario.inputs.high)
+    centers = [o.center for o in scenario.obstacles]
+    slack_penalty = cc.slack_penalty
+    gamma = cc.gamma
+
+    # One stage, eq. (21b)-(21d), (22), as an SX function of its own symbols; the NLP calls it
+    # per stage, so generated code holds each stage derivative once, not N times.
+    theta = ca.SX.sym("theta", lay.size)
+    th = split_theta(theta, lay, n_obs)
+    K_theta = ca.DM(K) + th.K_hat
+    safe_radius = th.radius + footprint                  # believed obstacle radius + robot footprint
+    Lambda = ca.diag(th.Lambda)
+
+    # One stage as a function of its own symbols, eq. (21b)-(21d), (22).
+    xs, Ss = ca.SX.sym("x", NX), ca.SX.sym("S", 6)
+    ubar, delta = ca.SX.sym("ubar", NU), ca.SX.sym("delta", n_obs)
+    xr = ca.SX.sym("xr", NX)
+    err = reference_error(xs, xr)
+    u_applied = ubar + K_theta @ err
+    x_next = disturbed_step(xs, u_applied, th.d_bar, Ts)                    # eq. (21b)
+    A_cl = ca.jacobian(x_next, xs)                                          # eq. (22), feedback included
+    dsym = ca.SX.sym("d", 3)
+    G = ca.substitute(ca.jacobian(disturbed_step(xs, u_applied, dsym, Ts), dsym), dsym, th.d_bar)
+    Sigma = sym_from_vech(Ss)
+    Sigma_next = A_cl @ Sigma @ A_cl.T + G @ Lambda @ G.T                  # eq. (21c)
+    cbf_rows = []
+    for i in range(n_obs):
+        value = cbf.cbf(xs, x_next, centers[i], safe_radius[i], th.kappa[i])           # eq. (7a)
+        C = cbf.cbf_gradient(xs, x_next, centers[i], safe_radius[i], th.kappa[i])      # eq. (20)
+        cbf_rows.append(value + delta[i] - cbf.stochastic_margin(C, Sigma, beta))      # eq. (21d) >= 0
+    stage = ca.Function("stage", [xs, Ss, ubar, delta, xr, theta],
+                        [x_next, vech(Sigma_next), u_applied, ca.vertcat(*cbf_rows)])
+    # Sigma_0 = Sigma_hat = 0 is known: the first stage takes the constant, which keeps its (zero)
+    # back-off away from the square root's floor, where the curvature would be ~1e15.
+    stage_first = ca.Function("stage_first", [xs, ubar, delta, xr, theta],
+                              stage(xs, ca.DM.zeros(6), ubar, delta, xr, theta))
+    # Stage cost gamma^k (L_theta + phi_theta + p^T delta), eq. (21a), (25), (26).
+    ur, k_sym = ca.SX.sym("ur", NU), ca.SX.sym("k")
+    du = u_applied - ur
+    L = err.T @ ca.diag(th.Q) @ err + du.T @ ca.diag(th.R) @ du                   # L_theta, eq. (25)
+    # The Hessian of L in x is T^T 2Q T, T the rotation into the reference frame, and
+    # trace(T^T 2Q T M Sigma) = trace(2Q M T Sigma T^T): eq. (26).
+    c, sn = ca.cos(xr[2]), ca.sin(xr[2])
+    T = ca.vertcat(ca.horzcat(c, sn, 0), ca.horzcat(-sn, c, 0), ca.horzcat(0, 0, 1))
+    phi = ca.trace(2 * ca.diag(th.Q) @ ca.diag(th.M) @ T @ Sigma @ T.T)
+    stage_cost = ca.Function("stage_cost", [xs, Ss, ubar, delta, xr, ur, theta, k_sym],
+                             [gamma ** k_sym * (L + phi + slack_penalty * ca.sum1(delta))])
+    terminal = ca.Function("terminal", [xs, xr, theta],
+                           [(lambda e: e.T @ ca.diag(th.P) @ e)(reference_error(xs, xr))])
+
+    sym = ca.MX if symbolic == "MX" else ca.SX
+    x0 = sym.sym("x0", NX)
+    x_ref = sym.sym("x_ref", NX, N + 1)
+    u_ref = sym.sym("u_ref", NU, N)
+    theta_p = sym.sym("theta", lay.size)
+    K_theta_p = ca.DM(K) + split_theta(theta_p, lay, n_obs).K_hat
+
+    w_parts, g_parts, lbg, ubg = [], [], [], []
+    state_index, control_index = [], []
+    cost = 0
+    offset = 0
+
+    def new(name, n):
+        nonlocal offset
+        v = sym.sym(name, n)
+        w_parts.append(v)
+        idx = np.arange(offset, offset + n)
+        offset += n
+        return v, idx
+
+    def constrain(expr, lo, hi):
+        g_parts.append(expr)
+        lbg.extend(np.broadcast_to(lo, (expr.numel(),)))
+        ubg.extend(np.broadcast_to(hi, (expr.numel(),)))
+
+    s, idx = new("s0", NS)
+    state_index.append(idx)
+    constrain(s - ca.vertcat(x0, sym.zeros(6)), 0.0, 0.0)                 # x_0 = x, Sigma_0 = Sigma_hat = 0
+    for k in range(N):
+        wk, idx = new(f"w{k}", NU + n_obs)
+        control_index.append(idx)
+        xk, Sk, ubk, dk = s[:NX], s[NX:], wk[:NU], wk[NU:]
+        if k == 0:
+            xn, Sn, uk, cbf_k = stage_first(xk, ubk, dk, x_ref[:, k], theta_p)
+        else:
+            xn, Sn, uk, cbf_k = stage(xk, Sk, ubk, dk, x_ref[:, k], theta_p)
+        cost += stage_cost(xk, Sk, ubk, dk, x_ref[:, k], u_ref[:, k], theta_p, k)               # eq. (21a)
+        s_next, idx = new(f"s{k + 1}", NS)
+        state_index.append(idx)
+        constrain(s_next - ca.vertcat(xn, Sn), 0.0, 0.0)                    # eq. (21b), (21c)
+        constrain(uk, u_lo, u_hi)                                            # eq. (21e)
+        if n_obs:
+            constrain(cbf_k, 0.0, np.inf)                                    # eq. (21d)
+            constrain(dk, 0.0, np.inf)                                       # eq. (21f)
+        s = s_next
+    cost += gamma ** N * terminal(s[:NX], x_ref[:, N], theta_p)                # T_theta
+
+    w = ca.vertcat(*w_parts)
+    g = ca.vertcat(*g_parts)
+    p = ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref), theta_p)
+    state_index = np.array(state_index)
+    control_index = np.array(control_index)
+    lbg, ubg = np.array(lbg, float), np.array(ubg, float)
+
+    poses = ca.horzcat(*[w[idx[:NX].tolist()] for idx in state_index]).T
+    sigmas = ca.horzcat(*[w[idx[NX:].tolist()] for idx in state_index]).T
+    inputs, slacks = [], []
+    for k, idx in enumerate(control_index):
+        xk = w[state_index[k][:NX].tolist()]
+        inputs.append(w[idx[:NU].tolist()] + K_theta_p @ reference_error(xk, x_ref[:, k]))
+        slacks.append(w[idx[NU:].tolist()])
+    outputs = ca.Function("outputs", [w, p], [poses, ca.horzcat(*inputs).T, sigmas, ca.horzcat(*slacks).T],
+                          ["w", "p"], ["poses", "inputs", "sigmas", "slacks"])
+
+    # Initial guess: the pre-stabilised nominal model driven by u_ref, slacks at what makes (21d) hold.
+    guess, s = [], ca.vertcat(x0, sym.zeros(6))
+    for k in range(N):
+        xk, Sk = s[:NX], s[NX:]
+        err_k = reference_error(xk, x_ref[:, k])
+        ubar_k = ca.fmin(ca.fmax(u_ref[:, k] + K_theta_p @ err_k, u_lo), u_hi) - K_theta_p @ err_k
+        xn, Sn, _, cbf_k = stage(xk, Sk, ubar_k, ca.DM.zeros(n_obs), x_ref[:, k], theta_p)
+        delta_k = ca.fmax(-cbf_k, 0) + 1e-3 if n_obs else sym.zeros(0)
+        guess += [s, ubar_k, delta_k]
+        s = ca.vertcat(xn, Sn)
+    guess.append(s)
+    initial_guess = ca.Function("initial_guess", [p], [ca.vertcat(*guess)], ["p"], ["w"])
+
+    return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, layout=lay, K=K, w=w, p=p, f=cost,
+               g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, n_obs=n_obs, state_index=state_index,
+               control_index=control_index, theta_offset=p.numel() - lay.size, outputs=outputs,
+               initial_guess=initial_guess)

@@ -1,0 +1,234 @@
+"""The stochastic CBF-MPC against independent references: scipy, Monte Carlo, finite differences."""
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.optimize
+import scipy.stats
+
+from scbf_mujoco import cbf
+from scbf_mujoco.dynamics import disturbed_step, lqr_gain, reference_frame_linearisation, rk4, rk4_unicycle
+from scbf_mujoco.env import ScbfEnv
+from scbf_mujoco.mpc import StochasticCbfMpc
+from scbf_mujoco.ocp import reference_error
+from scbf_mujoco.params import ThetaError, layout, load_json, save_json
+from scbf_mujoco.rollout import run_episode
+from scbf_mujoco.scenario import load
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return StochasticCbfMpc("path_planning", compiled=False)
+
+
+@pytest.mark.parametrize("eps", [0.01, 0.05, 0.1, 0.3, 0.5, 0.9])
+def test_backoffs_match_scipy(eps):
+    gaussian = scipy.stats.norm.ppf(1 - eps)                      # P(N(0,1) > beta) = eps
+    cantelli = scipy.optimize.brentq(lambda b: 1 / (1 + b * b) - eps, 0.0, 1e3)   # Cantelli bound = eps
+    assert cbf.backoff(eps, "gaussian") == pytest.approx(gaussian, rel=1e-10, abs=1e-12)
+    assert cbf.backoff(eps, "cantelli") == pytest.approx(cantelli, rel=1e-10)
+
+
+@pytest.mark.parametrize("eps", [0.0, 1.0, -0.1, 1.5, float("nan"), "0.1"])
+def test_backoff_rejects_bad_eps(eps):
+    with pytest.raises(ValueError):
+        cbf.backoff(eps, "cantelli")
+    with pytest.raises(ValueError):
+        cbf.backoff(0.1, "chebyshev")
+
+
+def test_closed_form_rk4_is_rk4():
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    f = ca.Function("f", [x, u], [rk4(x, u, 0.1) - rk4_unicycle(x, u, 0.1)])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        assert np.max(np.abs(np.array(f(rng.normal(size=3), rng.normal(size=2))))) < 1e-14
+
+
+def test_lqr_gain_matches_scipy_dare():
+    A, B = reference_frame_linearisation(0.1, 0.4)
+    Q, R = np.diag([1.0, 1.0, 0.5]), np.diag([1.0, 1.0])
+    K, X = lqr_gain(A, B, Q, R)
+    X_scipy = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K_scipy = -np.linalg.solve(R + B.T @ X_scipy @ B, B.T @ X_scipy @ A)
+    np.testing.assert_allclose(X, X_scipy, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(K, K_scipy, rtol=1e-8, atol=1e-12)
+    assert np.all(np.abs(np.linalg.eigvals(A + B @ K)) < 1)
+
+
+def test_cbf_gradient_and_kappa_prime_match_finite_differences():
+    rng = np.random.default_rng(1)
+    center, radius, coeffs = (1.0, -0.5), 0.45, [0.4, 0.02]
+    xk, xn = ca.SX.sym("xk", 3), ca.SX.sym("xn", 3)
+    value = ca.Function("v", [xk, xn], [cbf.cbf(xk, xn, center, radius, coeffs)])
+    grad = ca.Function("C", [xk, xn], [cbf.cbf_gradient(xk, xn, center, radius, coeffs)])
+    h = ca.SX.sym("h")
+    kappa = ca.Function("k", [h], [cbf.kappa(h, coeffs)])
+    kappa_prime = ca.Function("kp", [h], [cbf.kappa_prime(h, coeffs)])
+    step = 1e-6
+    for _ in range(10):
+        a = rng.normal(size=3)
+        b = a + rng.normal(scale=0.1, size=3)
+        # C_i of eq. (20): the CBF's change when both x_k and x_{k+1} move by the same deviation
+        fd = np.array([(float(value(a + step * e, b + step * e)) - float(value(a - step * e, b - step * e)))
+                       / (2 * step) for e in np.eye(3)])
+        np.testing.assert_allclose(np.array(grad(a, b)).ravel(), fd, rtol=1e-6, atol=1e-8)
+        hv = rng.uniform(-2, 2)
+        fd_k = (float(kappa(hv + step)) - float(kappa(hv - step))) / (2 * step)
+        assert float(kappa_prime(hv)) == pytest.approx(fd_k, rel=1e-6)
+        # eq. (7a) by hand
+        ha = lambda x: (x[0] - center[0]) ** 2 + (x[1] - center[1]) ** 2 - radius ** 2
+        by_hand = ha(b) - ha(a) + coeffs[0] * ha(a) + coeffs[1] * ha(a) ** 3
+        assert float(value(a, b)) == pytest.approx(by_hand, rel=1e-12)
+
+
+def test_square_root_guard_is_finite_for_indefinite_covariance():
+    C = ca.DM([[1.0, -2.0, 0.5]])
+    indefinite = ca.DM(np.diag([-1.0, -0.5, 0.1]))
+    margin = float(cbf.stochastic_margin(C, indefinite, 2.0))
+    assert np.isfinite(margin) and margin >= 0
+    S = ca.SX.sym("S", 3, 3)
+    g = ca.Function("g", [S], [ca.jacobian(cbf.stochastic_margin(C, S, 2.0), ca.vec(S))])
+    assert np.all(np.isfinite(np.array(g(indefinite))))
+
+
+def test_covariance_propagation_matches_monte_carlo_of_linearised_model(planner):
+    """Sigma_k of the solved NLP (21c) against deviations sampled through the linearised closed loop."""
+    ctrl = planner
+    ctrl.reset()
+    solution = ctrl.solve(np.array([0.3, -0.2, 0.2]), 0.0)
+    assert solution.stats.success
+    theta = ctrl.theta0
+    lay = ctrl.layout
+    Lambda = np.diag(theta[lay.index("Lambda")])
+    d_bar = theta[lay.index("d_bar")]
+    K = ctrl.ocp.K + theta[lay.index("K_hat")].reshape(2, 3)
+    p = solution.p
+    N = ctrl.horizon
+    x_ref = p[3:3 + 3 * (N + 1)].reshape(N + 1, 3)
+    x, d = ca.SX.sym("x", 3), ca.SX.sym("d", 3)
+    ubar = ca.SX.sym("ubar", 2)
+    xr = ca.SX.sym("xr", 3)
+    step = ca.Function("F", [x, ubar, d, xr], [disturbed_step(x, ubar + K @ reference_error(x, xr), d, ctrl.scenario.Ts)])
+
+    def numeric_jacobian(fun, z, eps=1e-6):
+        return np.column_stack([(np.array(fun(z + eps * e)).ravel() - np.array(fun(z - eps * e)).ravel()) / (2 * eps)
+                                for e in np.eye(z.size)])
+
+    rng = np.random.default_rng(2)
+    samples = 40000
+    dev = np.zeros((samples, 3))
+    poses = solution.poses
+    ubars = solution.inputs - np.array([K @ np.array(reference_error(poses[k], x_ref[k])).ravel() for k in range(N)])
+    for k in range(6):
+        A = numeric_jacobian(lambda z: step(z, ubars[k], d_bar, x_ref[k]), poses[k])
+        G = numeric_jacobian(lambda z: step(poses[k], ubars[k], z, x_ref[k]), d_bar)
+        noise = rng.multivariate_normal(np.zeros(3), Lambda, size=samples)
+        dev = dev @ A.T + noise @ G.T
+        empirical = np.cov(dev.T)
+        predicted = solution.covariances[k + 1]
+        # sampling error of a covariance entry ~ sqrt((S_ii S_jj + S_ij^2) / n)
+        tol = 5 * np.sqrt((np.outer(np.diag(predicted), np.diag(predicted)) + predicted ** 2) / samples)
+        assert np.all(np.abs(empirical - predicted) <= tol + 1e-12), (k, empirical, predicted)
+
+
+def test_fatrop_and_ipopt_agree(planner):
+    x = np.array([0.8, 0.3, -0.1])
+    ipopt = StochasticCbfMpc("path_planning", solver="ipopt", compiled=False)
+    a = planner.solve(x, 1.0)
+    b = ipopt.solve(x, 1.0)
+    assert a.stats.solver == "fatrop" and b.stats.solver == "ipopt"
+    np.testing.assert_allclose(a.inputs, b.inputs, atol=1e-4)
+
+
+def test_fallbacks_when_solvers_are_made_to_fail(planner):
+    ctrl = planner
+    ctrl.reset()
+    x = np.array([0.0, 0.0, 0.0])
+    u = ctrl.act(x, 0.0)
+    assert ctrl.last_solution.stats.solver == "fatrop" and not ctrl.last_solution.stats.fallback
+    plan = ctrl.last_solution.inputs.copy()
+    ctrl.fail_solvers = {"fatrop"}
+    try:
+        u_ipopt = ctrl.act(x, 0.0)
+        st = ctrl.last_solution.stats
+        assert st.solver == "ipopt" and st.fallback and st.success
+        np.testing.assert_allclose(u_ipopt, u, atol=1e-4)
+        ctrl.fail_solvers = {"fatrop", "ipopt"}
+        ctrl.act(x, 0.0)                                   # ipopt's plan becomes the previous plan
+        ctrl.fail_solvers = {"fatrop", "ipopt"}
+        u_last = ctrl.act(x, 0.1)
+        st = ctrl.last_solution.stats
+        assert st.solver == "previous_plan" and st.fallback and not st.success
+        assert np.all(np.isfinite(u_last))
+    finally:
+        ctrl.fail_solvers = set()
+    ctrl.reset()
+    ctrl.fail_solvers = {"fatrop", "ipopt"}
+    try:
+        u_first = ctrl.act(x, 0.0)                         # no plan yet: the pre-stabilising feedback
+        assert ctrl.last_solution.stats.solver == "previous_plan"
+        low, high = ctrl.scenario.inputs.low, ctrl.scenario.inputs.high
+        assert np.all(u_first >= low) and np.all(u_first <= high)
+    finally:
+        ctrl.fail_solvers = set()
+    assert plan.shape == (ctrl.horizon, 2)
+
+
+def test_closed_loop_episode_has_no_nan(planner):
+    env = ScbfEnv("path_planning", episode_steps=60)
+    episode = run_episode(env, planner, seed=5)
+    assert episode.poses.shape == (61, 3) and episode.inputs.shape == (60, 2)
+    assert np.all(np.isfinite(episode.poses)) and np.all(np.isfinite(episode.inputs))
+    m = episode.metrics
+    for key in ("collision_steps", "min_clearance", "tracking_rmse", "closed_loop_cost", "solve_ms_median",
+                "solve_ms_p95", "fallbacks"):
+        assert np.isfinite(m[key])
+    assert m["fallbacks"] <= 3
+    low, high = planner.scenario.inputs.low, planner.scenario.inputs.high
+    assert np.all(episode.policy_inputs >= np.array(low) - 1e-6) and np.all(episode.policy_inputs <= np.array(high) + 1e-6)
+    # the robot made progress towards the goal
+    goal = np.array(planner.scenario.task.goal)
+    assert np.linalg.norm(episode.poses[-1, :2] - goal) < np.linalg.norm(episode.poses[0, :2] - goal) - 1.0
+
+
+def test_theta_layout_and_json_round_trip(tmp_path, planner):
+    lay = layout(load("tracking"))
+    assert lay.size == len(set(lay.names))
+    assert np.all(lay.lower <= lay.initial) and np.all(lay.initial <= lay.upper)
+    assert np.all(lay.lower[lay.index("kappa")] > 0) and np.all(lay.upper[lay.index("kappa")] <= 1)
+    assert np.all(lay.lower[lay.index("Lambda")] > 0) and np.all(lay.lower[lay.index("radius")] > 0)
+    np.testing.assert_allclose(lay.initial[lay.index("Lambda")], [0.09, 0.16, 0.16])
+    assert np.all(lay.initial[lay.index("d_bar")] == 0) and np.all(lay.initial[lay.index("M")] == 0)
+    theta = lay.project(lay.initial + np.random.default_rng(0).normal(size=lay.size))
+    path = save_json(tmp_path / "theta.json", lay, theta)
+    np.testing.assert_array_equal(load_json(path, lay), theta)
+    import json
+    data = json.loads(path.read_text())
+    del data["theta"]["radius_0"]
+    (tmp_path / "missing.json").write_text(json.dumps(data))
+    with pytest.raises(ThetaError, match="missing entries radius_0"):
+        load_json(tmp_path / "missing.json", lay)
+    data["theta"]["radius_0"] = 99.0
+    (tmp_path / "bounds.json").write_text(json.dumps(data))
+    with pytest.raises(ThetaError, match="radius_0 = 99 is outside its bounds"):
+        load_json(tmp_path / "bounds.json", lay)
+    data["theta"]["radius_0"] = 0.3
+    data["theta"]["colour"] = 1.0
+    (tmp_path / "extra.json").write_text(json.dumps(data))
+    with pytest.raises(ThetaError, match="unknown entries colour"):
+        load_json(tmp_path / "extra.json", lay)
+    ctrl = planner
+    assert ctrl.theta_names == list(layout(ctrl.scenario).names)
+    lo, hi = ctrl.theta_bounds
+    assert lo.shape == hi.shape == ctrl.theta0.shape
+
+
+def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
+    monkeypatch.setenv("SCBF_MUJOCO_CACHE", str(tmp_path))
+    x = np.array([0.5, 0.1, 0.0])
+    compiled = StochasticCbfMpc("path_planning", horizon=5, compiled=True)
+    plain = StochasticCbfMpc("path_planning", horizon=5, compiled=False)
+    assert list(tmp_path.glob("nlp_*.so"))
+    np.testing.assert_allclose(compiled.solve(x, 0.0).inputs, plain.solve(x, 0.0).inputs, atol=1e-8)
