@@ -56,3 +56,28 @@ def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:
                        check=True, capture_output=True)
         os.replace(partial, library)       # atomic: a half-written library is never loaded
     return library
+
+
+def compiled_function(function: ca.Function, quiet: bool = False) -> ca.Function:
+    """``function`` compiled to C and loaded back (``casadi.external``), cached like the NLP."""
+    directory = cache_dir()
+    directory.mkdir(parents=True, exist_ok=True)
+    name = function.name()
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)
+        try:
+            function.generate(f"{name}.c")
+        finally:
+            os.chdir(cwd)
+        source = Path(tmp) / f"{name}.c"
+        digest = hashlib.sha256(source.read_bytes()).hexdigest()[:20]
+        library = directory / f"{name}_{digest}.so"
+        if not library.exists():
+            if not quiet:
+                print(f"scbf_mujoco: compiling {name} once; cached in {directory}", file=sys.stderr, flush=True)
+            partial = Path(tmp) / library.name
+            subprocess.run([os.environ.get("CC", "gcc"), "-O1", "-shared", "-fPIC", str(source), "-o", str(partial)],
+                           check=True, capture_output=True)
+            os.replace(partial, library)
+    return ca.external(name, str(library))

@@ -23,6 +23,7 @@ from .dynamics import NU, NX
 from .params import ThetaLayout
 from .reference import reference
 from .scenario import Scenario, load
+from .sensitivity import PolicySensitivity, SensitivityStats
 from .world import robot_geometry
 
 SOLVERS = ("fatrop", "ipopt")
@@ -104,6 +105,8 @@ class StochasticCbfMpc:
         self.last_solution: Solution | None = None
         self.history: list[SolveStats] = []
         self.fail_solvers: set[str] = set()   # for tests: solvers made to fail on purpose
+        self._sensitivity: PolicySensitivity | None = None
+        self.last_sensitivity: SensitivityStats | None = None
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -205,6 +208,30 @@ class StochasticCbfMpc:
         self.last_solution = solution
         self.history.append(solution.stats)
         return solution.inputs[0].copy()
+
+    # ------------------------------------------------------------------ sensitivities
+    def policy_jacobian_of(self, solution: Solution) -> tuple[np.ndarray, bool]:
+        """d pi / d theta (2, n_theta) at a solution, and whether it is defined there (eq. 34)."""
+        if self._sensitivity is None:
+            self._sensitivity = PolicySensitivity(self.ocp, compiled=self.compiled)
+        if not solution.stats.success:
+            self.last_sensitivity = SensitivityStats(False, "the NLP was not solved", 0, 0, 0.0)
+            return np.zeros((NU, self.layout.size)), False
+        jac, stats = self._sensitivity.jacobian(solution.w, solution.lam_g, solution.p)
+        self.last_sensitivity = stats
+        if not stats.ok:
+            return np.zeros_like(jac), False
+        return jac, True
+
+    def policy_jacobian(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
+        """d pi_theta(x) / d theta, shape (2, n_theta), consistent with :meth:`act`.
+
+        Solves the NLP at (x, t, theta) like ``act`` (warm-started, without changing the
+        controller's plan). Where the derivative is undefined (failed solve, weakly active
+        constraint) ``last_sensitivity.ok`` is False and the entries are NaN."""
+        solution = self.solve(x, t, theta)
+        jac, ok = self.policy_jacobian_of(solution)
+        return jac if ok else np.full_like(jac, np.nan)
 
     def believed_circles(self, theta: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
         """(cx, cy, believed radius + footprint) per obstacle, for drawing."""

@@ -1,0 +1,347 @@
+"""Learn theta from MuJoCo rollouts: MPC-based deterministic policy gradient (section IV).
+
+One RL step:
+  1. run ``episodes_per_step`` episodes of the MPC policy with centred exploration,
+     recording the RL cost L (27), the policy pi_theta(x_k) and d pi / d theta (34);
+  2. fit the compatible critic (30)-(31), (32) on the batch: the baseline
+     ``V^nu(x) = Upsilon(x)^T nu`` by LSTD(0), then the advantage weights ``w`` by
+     least squares of ``Psi_k^T w`` on the TD errors
+     ``L_k + gamma V(x_{k+1}) - V(x_k)``, with ``Psi_k = d pi / d theta^T (u_k - pi(x_k))``
+     (both problems solved with ``lstsq``, never through normal equations);
+  3. take the policy gradient (29) with the compatible critic,
+     ``grad J = mean_k d pi_k/d theta^T d pi_k/d theta w``, normalise it with an Adam
+     step scaled per parameter, and step ``theta <- Proj(theta - alpha step)`` (28),
+     the projection keeping theta inside its bounds.
+
+A transition whose solve failed, or whose derivative is undefined, is dropped and
+ends its TD segment. A NaN stops the RL step with :class:`LearningError` before
+theta changes. After every RL step the state is checkpointed atomically; a run
+resumed from its checkpoint gives the same theta as an uninterrupted one.
+
+Seeds: RL step i, episode b of a run with seed s uses noise seed
+``s * 1_000_003 + 1000 i + b`` and exploration seed ``+ 500``. Evaluation seeds
+(:mod:`scbf_mujoco.evaluation`) start at 10**9 and never meet these.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .env import ScbfEnv, wrap_angle
+from .mpc import StochasticCbfMpc
+from .reference import reference
+from .rollout import Episode, run_episode
+from .scenario import Scenario, load
+
+CHECKPOINT = "checkpoint.json"
+
+
+class LearningError(RuntimeError):
+    """Learning cannot go on (a NaN, nothing left to learn from); theta was not changed."""
+
+
+# ----------------------------------------------------------------------------- exploration
+
+
+class CentredExploration:
+    """Gaussian perturbation of u kept inside the input bounds without bias.
+
+    Each component is drawn from N(0, std^2) truncated to [-m, m], m the distance of
+    u to the nearer bound: a symmetric truncation, so the perturbation has mean zero
+    (clipping to the bounds would not) and the applied input never leaves the box."""
+
+    def __init__(self, std: np.ndarray, low: np.ndarray, high: np.ndarray, seed: int):
+        self.std = np.asarray(std, dtype=float)
+        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, u: np.ndarray, k: int = 0) -> np.ndarray:
+        margin = np.maximum(np.minimum(u - self.low, self.high - u), 0.0)
+        z = np.zeros_like(u)
+        for i in range(u.size):
+            if self.std[i] <= 0 or margin[i] <= 1e-9:
+                continue
+            for _ in range(50):
+                candidate = self.rng.normal(0.0, self.std[i])
+                if abs(candidate) <= margin[i]:
+                    z[i] = candidate
+                    break
+        return u + z
+
+
+# ----------------------------------------------------------------------------- critic
+
+
+def value_features(scenario: Scenario, pose: np.ndarray, t: float) -> np.ndarray:
+    """Upsilon(x) of eq. (31): [1, e, the quadratic monomials of e, per obstacle d and d^2,
+    tau, tau^2], with e the pose error in the reference frame at time t (for a goal: to the
+    goal), d the distance to the obstacle's centre (no radius: the learner does not know
+    the true ones) and tau = t / episode length (the tracking task is time-varying)."""
+    x_ref = reference(scenario, np.array([t]))[0][0]
+    c, s = np.cos(x_ref[2]), np.sin(x_ref[2])
+    dx, dy = pose[0] - x_ref[0], pose[1] - x_ref[1]
+    e = np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_angle(pose[2] - x_ref[2]))])
+    quad = np.array([e[i] * e[j] for i in range(3) for j in range(i, 3)])
+    dists = [np.hypot(pose[0] - o.center[0], pose[1] - o.center[1]) for o in scenario.obstacles]
+    obstacle = np.array([f for d in dists for f in (d, d * d)])
+    tau = t / (scenario.Ts * scenario.episode_steps)
+    return np.concatenate([[1.0], e, quad, obstacle, [tau, tau * tau]])
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Transitions of one RL step (segments already cut at failed solves)."""
+
+    features: np.ndarray       # Upsilon(x_k), (n, n_v)
+    next_features: np.ndarray  # Upsilon(x_{k+1}), (n, n_v)
+    costs: np.ndarray          # L_k, (n,)
+    psi: np.ndarray            # Psi_k = dpi/dtheta^T (u_k - pi_k), (n, n_theta)
+    jacobians: np.ndarray      # dpi/dtheta, (n, 2, n_theta)
+    dropped: int
+
+
+def batch_from_episodes(scenario: Scenario, episodes: list[Episode]) -> Batch:
+    """Transitions with a defined derivative; a failed one is dropped and ends its segment."""
+    feats, nxt, costs, psi, jacs, dropped = [], [], [], [], [], 0
+    for ep in episodes:
+        for k in range(len(ep.costs)):
+            usable = ep.stats[k].success and bool(ep.jacobian_ok[k])
+            if not usable:
+                dropped += 1
+                continue
+            t = k * scenario.Ts
+            feats.append(value_features(scenario, ep.poses[k], t))
+            nxt.append(value_features(scenario, ep.poses[k + 1], t + scenario.Ts))
+            costs.append(ep.costs[k])
+            J = ep.jacobians[k]
+            psi.append(J.T @ (ep.inputs[k] - ep.policy_inputs[k]))
+            jacs.append(J)
+    if not costs:
+        raise LearningError("no usable transition in this RL step (every solve or derivative failed)")
+    return Batch(np.array(feats), np.array(nxt), np.array(costs), np.array(psi), np.array(jacs), dropped)
+
+
+def lstd_value(features: np.ndarray, next_features: np.ndarray, costs: np.ndarray, gamma: float,
+               ridge: float = 0.0) -> np.ndarray:
+    """nu of V(x) = Upsilon(x)^T nu by LSTD(0): sum Upsilon_k (Upsilon_k - gamma Upsilon_k')^T nu
+    = sum Upsilon_k L_k, solved with lstsq (plus a ridge row block when ridge > 0)."""
+    A = features.T @ (features - gamma * next_features)
+    b = features.T @ costs
+    if ridge > 0:
+        A = np.vstack([A, np.sqrt(ridge) * np.eye(A.shape[1])])
+        b = np.concatenate([b, np.zeros(A.shape[1])])
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def compatible_weights(psi: np.ndarray, td_errors: np.ndarray, ridge: float = 0.0) -> np.ndarray:
+    """w of A^w = Psi^T w (30): least squares of Psi_k^T w on the TD errors, eq. (32)."""
+    A, b = psi, td_errors
+    if ridge > 0:
+        A = np.vstack([A, np.sqrt(ridge) * np.eye(A.shape[1])])
+        b = np.concatenate([b, np.zeros(A.shape[1])])
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def policy_gradient(jacobians: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """grad J = mean_k dpi_k/dtheta^T dpi_k/dtheta w, eq. (29) with the compatible critic (30)."""
+    return np.einsum("kui,kuj,j->i", jacobians, jacobians, w) / len(jacobians)
+
+
+# ----------------------------------------------------------------------------- update
+
+
+@dataclass
+class Adam:
+    """Adam-normalised steps: the size of a step is ~alpha * scale whatever the gradient's size."""
+
+    scale: np.ndarray
+    beta1: float = 0.9
+    beta2: float = 0.999
+    m: np.ndarray | None = None
+    v: np.ndarray | None = None
+    t: int = 0
+
+    def step(self, grad: np.ndarray, lr: float) -> np.ndarray:
+        if self.m is None:
+            self.m, self.v = np.zeros_like(grad), np.zeros_like(grad)
+        self.t += 1
+        self.m = self.beta1 * self.m + (1 - self.beta1) * grad
+        self.v = self.beta2 * self.v + (1 - self.beta2) * grad * grad
+        m_hat = self.m / (1 - self.beta1 ** self.t)
+        v_hat = self.v / (1 - self.beta2 ** self.t)
+        return lr * self.scale * m_hat / (np.sqrt(v_hat) + 1e-15)
+
+    def state(self) -> dict:
+        return {"m": None if self.m is None else self.m.tolist(), "v": None if self.v is None else self.v.tolist(),
+                "t": self.t}
+
+    def load(self, state: dict) -> None:
+        self.m = None if state["m"] is None else np.array(state["m"])
+        self.v = None if state["v"] is None else np.array(state["v"])
+        self.t = int(state["t"])
+
+
+def parameter_scale(theta0: np.ndarray) -> np.ndarray:
+    """Per-parameter step scale: relative for sizeable entries, 0.1 for those that start near 0."""
+    return np.maximum(np.abs(theta0), 0.1)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class LearningResult:
+    """theta per RL step (steps + 1, n_theta; row 0 the initial), J and diagnostics per step."""
+
+    theta_names: list[str]
+    thetas: list[np.ndarray] = field(default_factory=list)
+    J: list[float] = field(default_factory=list)
+    collisions: list[int] = field(default_factory=list)
+    diagnostics: list[dict] = field(default_factory=list)
+    paths: list[list[list[float]]] = field(default_factory=list)   # one episode's path per step
+    wall_s: float = 0.0
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.thetas[-1]
+
+    def to_json(self) -> dict:
+        return {"theta_names": self.theta_names, "thetas": [t.tolist() for t in self.thetas], "J": self.J,
+                "collisions": self.collisions, "diagnostics": self.diagnostics, "paths": self.paths,
+                "wall_s": self.wall_s}
+
+    @classmethod
+    def from_json(cls, data: dict) -> "LearningResult":
+        return cls(theta_names=list(data["theta_names"]), thetas=[np.array(t) for t in data["thetas"]],
+                   J=list(data["J"]), collisions=list(data["collisions"]), diagnostics=list(data["diagnostics"]),
+                   paths=list(data.get("paths", [])), wall_s=float(data.get("wall_s", 0.0)))
+
+
+def training_seed(seed: int, step: int, episode: int) -> int:
+    return seed * 1_000_003 + 1000 * step + episode
+
+
+def _write_checkpoint(out_dir: Path, result: LearningResult, adam: Adam, seed: int, step: int) -> None:
+    payload = {"version": 1, "seed": seed, "next_step": step, "adam": adam.state(), "result": result.to_json()}
+    tmp = out_dir / (CHECKPOINT + ".tmp")
+    tmp.write_text(json.dumps(payload))
+    os.replace(tmp, out_dir / CHECKPOINT)
+
+
+def read_checkpoint(out_dir: str | Path) -> dict:
+    path = Path(out_dir) / CHECKPOINT
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise LearningError(f"{path}: no checkpoint to resume from") from None
+    except json.JSONDecodeError as err:
+        raise LearningError(f"{path}: checkpoint is not valid JSON ({err})") from None
+
+
+def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, adam: Adam, mask: np.ndarray,
+            step: int, seed: int) -> tuple[np.ndarray, dict, list[Episode]]:
+    """One RL step: rollouts, critic, gradient, projected update. Returns the new theta."""
+    scenario = env.scenario
+    lc = scenario.learning
+    std = np.asarray(lc.exploration_std) * lc.exploration_decay ** step
+    episodes = []
+    start = time.perf_counter()
+    for b in range(lc.episodes_per_step):
+        s = training_seed(seed, step, b)
+        explore = CentredExploration(std, env.action_space.low, env.action_space.high, seed=s + 500)
+        episodes.append(run_episode(env, controller, theta, seed=s, explore=explore, sensitivities=True))
+    batch = batch_from_episodes(scenario, episodes)
+    gamma = lc.discount
+    nu = lstd_value(batch.features, batch.next_features, batch.costs, gamma, lc.critic_ridge)
+    td = batch.costs + gamma * batch.next_features @ nu - batch.features @ nu
+    w = compatible_weights(batch.psi[:, mask], td, lc.critic_ridge)
+    w_full = np.zeros(theta.size)
+    w_full[mask] = w
+    grad = policy_gradient(batch.jacobians, w_full)
+    grad[~mask] = 0.0
+    for name, value in (("critic", nu), ("advantage weights", w), ("gradient", grad)):
+        if not np.all(np.isfinite(value)):
+            raise LearningError(f"RL step {step}: NaN or inf in the {name}; theta left unchanged")
+    delta = adam.step(grad, lc.learning_rate)
+    delta[~mask] = 0.0
+    new_theta = controller.layout.project(theta - delta)                       # eq. (28), projected
+    costs = [ep.costs for ep in episodes]
+    J = float(np.mean([np.sum(gamma ** np.arange(len(c)) * c) for c in costs]))
+    diagnostics = {
+        "step": step, "J": J, "collisions": int(sum(ep.metrics["collided"] for ep in episodes)),
+        "transitions": int(len(batch.costs)), "dropped": int(batch.dropped),
+        "grad_norm": float(np.linalg.norm(grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
+        "td_rmse": float(np.sqrt(np.mean(td ** 2))),
+        "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),
+        "fallbacks": int(sum(ep.metrics["fallbacks"] for ep in episodes)),
+        "exploration_std": std.tolist(), "wall_s": time.perf_counter() - start,
+    }
+    return new_theta, diagnostics, episodes
+
+
+def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, out_dir: str | Path | None = None,
+          resume: bool = False, theta0: np.ndarray | None = None, controller: StochasticCbfMpc | None = None,
+          backoff: str | None = None, progress: bool = True,
+          on_step: Callable[[int, LearningResult], None] | None = None) -> LearningResult:
+    """Run DPG on a scenario for ``rl_steps`` (default: the scenario's) RL steps.
+
+    ``out_dir`` receives ``checkpoint.json`` after every step; ``resume=True`` continues
+    from it. ``on_step(step, result)`` is called after each checkpoint."""
+    scenario = load(scenario)
+    steps = scenario.learning.rl_steps if rl_steps is None else int(rl_steps)
+    controller = controller or StochasticCbfMpc(scenario, backoff=backoff)
+    env = ScbfEnv(controller.scenario)
+    lay = controller.layout
+    mask = lay.mask(scenario.learning.learn)
+    theta = lay.check(controller.theta0 if theta0 is None else theta0)
+    adam = Adam(scale=parameter_scale(theta))
+    result = LearningResult(theta_names=list(lay.names), thetas=[theta.copy()])
+    first = 0
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    if resume:
+        if out is None:
+            raise LearningError("resume needs the output folder of the run to continue")
+        state = read_checkpoint(out)
+        if state.get("seed") != seed:
+            raise LearningError(f"{out}: the checkpoint was made with seed {state.get('seed')}, not {seed}")
+        result = LearningResult.from_json(state["result"])
+        if result.theta_names != list(lay.names):
+            raise LearningError(f"{out}: the checkpoint's theta does not fit this scenario's controller")
+        adam = Adam(scale=parameter_scale(result.thetas[0]))
+        adam.load(state["adam"])
+        theta = result.theta.copy()
+        first = int(state["next_step"])
+    bar = None
+    if progress and steps > first:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=steps, initial=first, desc="learning", unit="RL step", dynamic_ncols=True)
+    started = time.perf_counter() - result.wall_s
+    try:
+        for step in range(first, steps):
+            theta, diag, episodes = rl_step(env, controller, theta, adam, mask, step, seed)
+            result.thetas.append(theta.copy())
+            result.J.append(diag["J"])
+            result.collisions.append(diag["collisions"])
+            result.diagnostics.append(diag)
+            result.paths.append(np.round(episodes[0].poses[:, :2], 4).tolist())
+            result.wall_s = time.perf_counter() - started
+            if out is not None:
+                _write_checkpoint(out, result, adam, seed, step + 1)
+            if bar is not None:
+                bar.set_postfix(J=f"{diag['J']:.2f}", collisions=f"{diag['collisions']}/{len(episodes)}")
+                bar.update(1)
+            if on_step is not None:
+                on_step(step, result)
+    finally:
+        if bar is not None:
+            bar.close()
+    return result

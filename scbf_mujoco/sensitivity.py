@@ -1,0 +1,113 @@
+"""d pi_theta / d theta by the implicit function theorem on the KKT conditions, eq. (33)-(34).
+
+Why an explicit KKT system and not CasADi's differentiable ``nlpsol``: FATROP and
+IPOPT stop at an interior point, where the multipliers of inactive constraints
+are small but nonzero; CasADi's parametric derivative then depends on a
+``min_lam`` threshold and cannot be computed from a compiled FATROP solver at all.
+Here the active set is decided explicitly from the solution, and the
+derivative is the one of the active-set KKT system
+
+    [ H    J_A^T ] [ dw/dtheta   ]     [ d(grad_w L)/dtheta ]
+    [ J_A  0     ] [ dlam/dtheta ] = - [ d g_A / dtheta     ]          (34)
+
+with L = f + lam^T g (33), J_A the Jacobian of the equalities and the active
+inequalities. A constraint counts as active when its multiplier exceeds its
+slack (at an interior-point solution one of the two is ~0); when both are tiny
+(< ``degenerate_tol``) it is weakly active, the active set can change under any
+perturbation and the derivative is undefined: the result says so.
+
+Only d u_0 / d theta is needed, so the system is solved once in adjoint form
+with two right-hand sides instead of n_theta times, by a sparse QR inside one
+CasADi function (compiled like the NLP when compilation is on).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from . import codegen
+from .dynamics import NU
+from .ocp import Ocp
+
+
+@dataclass(frozen=True)
+class SensitivityStats:
+    """Whether d pi / d theta is defined at a solution, and how it was obtained."""
+
+    ok: bool
+    reason: str          # "" when ok; else what made the derivative undefined
+    active: int          # active inequality constraints
+    weakly_active: int
+    ms: float
+
+
+class PolicySensitivity:
+    """The KKT system (34) of an :class:`~scbf_mujoco.ocp.Ocp` as one CasADi function.
+
+    The active set enters as a 0/1 mask ``m`` over the rows of g, so the matrix has a fixed
+    sparsity and the function can be compiled: an inactive row j reads ``-dlam_j = 0``,
+
+        [ H       J^T D ]            D = diag(m),
+        [ D J     D - I ]
+
+    and the adjoint solve with the two rows of d u_0 / d w gives d u_0 / d theta.
+    """
+
+    def __init__(self, ocp: Ocp, degenerate_tol: float = 1e-5, compiled: bool = False):
+        self.ocp = ocp
+        self.degenerate_tol = degenerate_tol
+        w, p, f, g = ocp.w, ocp.p, ocp.f, ocp.g
+        n_g = g.numel()
+        lam = ca.MX.sym("lam", n_g)
+        mask = ca.MX.sym("mask", n_g)
+        lagrangian = f + ca.dot(lam, g)                                      # eq. (33)
+        grad_w = ca.gradient(lagrangian, w)
+        theta_cols = slice(ocp.theta_offset, p.numel())
+        u0 = ocp.outputs(w, p)[1][0, :].T                                    # pi_theta = u_bar_0 + K_theta e_0
+        pieces = ca.Function(
+            "kkt_pieces", [w, lam, p],
+            [ca.jacobian(grad_w, w), ca.jacobian(g, w), ca.jacobian(grad_w, p)[:, theta_cols],
+             ca.jacobian(g, p)[:, theta_cols], ca.jacobian(u0, w), ca.jacobian(u0, p)[:, theta_cols], g],
+        ).expand()
+        H, J, Lwp, gp, Uw, Up, _ = pieces(w, lam, p)
+        D = ca.diag(mask)
+        kkt = ca.blockcat([[H, J.T @ D], [D @ J, D - ca.MX.eye(n_g)]])
+        adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr")   # kkt is symmetric
+        jac = -adjoint.T @ ca.vertcat(Lwp, D @ gp) + Up
+        self._jacobian = ca.Function("policy_jacobian", [w, lam, p, mask], [jac])
+        self.ocp_g = ca.Function("constraints", [w, p], [g]).expand()
+        if compiled:
+            self._jacobian = codegen.compiled_function(self._jacobian)
+            self.ocp_g = codegen.compiled_function(self.ocp_g)
+        self.n_theta = ocp.layout.size
+
+    def jacobian(self, w: np.ndarray, lam_g: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, SensitivityStats]:
+        """d u_0 / d theta (2, n_theta) at the solution (w, lam_g) for parameters p."""
+        start = time.perf_counter()
+        lbg, ubg, eq = self.ocp.lbg, self.ocp.ubg, self.ocp.equality
+        lam = np.asarray(lam_g).ravel()
+        g = np.asarray(self.ocp_g(w, p)).ravel()
+        slack = np.minimum(np.where(np.isfinite(lbg), g - lbg, np.inf), np.where(np.isfinite(ubg), ubg - g, np.inf))
+        inequality = ~eq
+        active = inequality & (np.abs(lam) > slack)
+        weak = inequality & (np.maximum(np.abs(lam), np.abs(slack)) < self.degenerate_tol)
+        mask = (eq | active).astype(float)
+        reason = ""
+        try:
+            jac = np.asarray(self._jacobian(w, lam, p, mask))
+        except RuntimeError:                    # the QR found the KKT matrix singular (LICQ fails)
+            jac = np.full((NU, self.n_theta), np.nan)
+            reason = "singular KKT matrix: the active constraints are linearly dependent"
+        if reason:
+            pass
+        elif weak.any():
+            reason = f"{int(weak.sum())} weakly active constraint(s): the active set may change"
+        elif not np.all(np.isfinite(jac)):
+            reason = "singular KKT matrix or non-finite derivative"
+        stats = SensitivityStats(ok=not reason, reason=reason, active=int(active.sum()), weakly_active=int(weak.sum()),
+                                 ms=1000 * (time.perf_counter() - start))
+        return jac, stats

@@ -1,0 +1,180 @@
+"""The learner: sensitivities against finite differences, the critic against known answers,
+bounds, checkpoints, and a short run that must improve the policy."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import scipy.optimize
+
+from scbf_mujoco import learning
+from scbf_mujoco.env import ScbfEnv
+from scbf_mujoco.evaluation import evaluate, evaluation_seeds, wilson_interval
+from scbf_mujoco.learning import (CentredExploration, LearningError, compatible_weights, learn, lstd_value,
+                                  policy_gradient)
+from scbf_mujoco.mpc import StochasticCbfMpc
+from scbf_mujoco.scenario import load
+
+
+def toy_scenario(**learning_changes):
+    """Path planning cut down: short episodes, two episodes per RL step."""
+    sc = load("path_planning")
+    lc = dataclasses.replace(sc.learning, episodes_per_step=2, **learning_changes)
+    return sc.replace(episode_steps=30, learning=lc)
+
+
+def test_policy_jacobian_matches_central_differences():
+    ctrl = StochasticCbfMpc("tracking", tol=1e-10, compiled=False)
+    env = ScbfEnv("tracking")
+    rng = np.random.default_rng(0)
+    pose, _ = env.reset(seed=4)
+    checked = 0
+    for k in range(36):
+        pose, *_ = env.step(ctrl.act(pose, k * 0.1))
+        if k % 5 != 4:
+            continue
+        theta = ctrl.layout.project(ctrl.theta0 + rng.normal(scale=0.02, size=ctrl.layout.size))
+        t = (k + 1) * 0.1
+        jac = ctrl.policy_jacobian(pose, t, theta)
+        if not ctrl.last_sensitivity.ok:
+            assert np.all(np.isnan(jac)), "an undefined derivative must not be returned as numbers"
+            continue
+        base_active = ctrl.last_sensitivity.active
+        fd = np.zeros_like(jac)
+        h = 1e-5
+        lo, hi = ctrl.layout.lower, ctrl.layout.upper
+        for i in range(theta.size):
+            up, dn = theta.copy(), theta.copy()
+            up[i] = min(theta[i] + h, hi[i])
+            dn[i] = max(theta[i] - h, lo[i])
+            fd[:, i] = (ctrl.solve(pose, t, up).inputs[0] - ctrl.solve(pose, t, dn).inputs[0]) / (up[i] - dn[i])
+        rel = np.linalg.norm(jac - fd) / max(np.linalg.norm(fd), 1e-9)
+        print(f"step {k}: relative error {rel:.2e}, {base_active} active inequalities")
+        assert rel <= 1e-3
+        checked += 1
+    assert checked >= 4
+
+
+def test_undefined_derivative_is_reported():
+    ctrl = StochasticCbfMpc("path_planning", compiled=False)
+    ctrl.fail_solvers = {"fatrop", "ipopt"}
+    jac = ctrl.policy_jacobian(np.zeros(3), 0.0)
+    assert not ctrl.last_sensitivity.ok and "not solved" in ctrl.last_sensitivity.reason
+    assert np.all(np.isnan(jac))
+
+
+def test_lstd_recovers_the_value_of_a_known_markov_chain():
+    # deterministic cycle 0 -> 1 -> 2 -> 0 with costs 1, 2, 3; tabular features
+    gamma = 0.9
+    P = np.roll(np.eye(3), 1, axis=1)
+    r = np.array([1.0, 2.0, 3.0])
+    v_true = np.linalg.solve(np.eye(3) - gamma * P, r)
+    states = np.arange(30) % 3
+    features = np.eye(3)[states]
+    next_features = np.eye(3)[(states + 1) % 3]
+    nu = lstd_value(features, next_features, r[states], gamma)
+    np.testing.assert_allclose(nu, v_true, rtol=1e-10)
+
+
+def test_compatible_weights_recover_a_known_advantage():
+    rng = np.random.default_rng(1)
+    psi = rng.normal(size=(500, 6))
+    w_true = np.array([0.5, -1.0, 0.0, 2.0, 0.3, -0.7])
+    td = psi @ w_true + rng.normal(scale=1e-3, size=500)
+    np.testing.assert_allclose(compatible_weights(psi, td), w_true, atol=1e-3)
+    # the gradient (29) with the compatible critic is sum J^T J w / n
+    jac = rng.normal(size=(7, 2, 6))
+    expected = sum(j.T @ j @ w_true for j in jac) / 7
+    np.testing.assert_allclose(policy_gradient(jac, w_true), expected)
+
+
+def test_projection_keeps_theta_in_bounds_and_is_the_nearest_point():
+    lay = StochasticCbfMpc("tracking", compiled=False).layout
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        y = lay.initial + rng.normal(scale=5.0, size=lay.size)
+        projected = lay.project(y)
+        assert np.all(projected >= lay.lower) and np.all(projected <= lay.upper)
+        nearest = scipy.optimize.lsq_linear(np.eye(lay.size), y, bounds=(lay.lower, lay.upper), method="bvls").x
+        np.testing.assert_allclose(projected, nearest, atol=1e-8)
+    kappa = lay.index("kappa")
+    assert np.all(lay.project(np.full(lay.size, -10.0))[kappa] > 0)
+
+
+def test_exploration_is_centred_and_inside_the_bounds():
+    low, high = np.array([0.0, -1.5]), np.array([1.0, 1.5])
+    explore = CentredExploration([0.2, 0.5], low, high, seed=3)
+    u = np.array([0.05, 1.3])                 # near a bound in both components
+    samples = np.array([explore(u) for _ in range(20000)])
+    assert np.all(samples >= low) and np.all(samples <= high)
+    # a clipped Gaussian would be biased by ~+0.06 and ~-0.1 here
+    standard_error = samples.std(axis=0) / np.sqrt(len(samples))
+    assert np.all(np.abs(samples.mean(axis=0) - u) <= 4 * standard_error)
+    assert explore(np.array([0.0, 0.0]))[0] == 0.0   # at a bound: no perturbation
+
+
+def test_wilson_interval_matches_scipy():
+    from scipy.stats import binomtest
+    for k, n in [(0, 50), (10, 20), (3, 60), (50, 50)]:
+        ci = binomtest(k, n).proportion_ci(method="wilson")
+        lo, hi = wilson_interval(k, n)
+        assert lo == pytest.approx(ci.low, abs=1e-12) and hi == pytest.approx(ci.high, abs=1e-12)
+
+
+def test_checkpoint_resume_gives_identical_theta(tmp_path):
+    sc = toy_scenario()
+    ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
+    straight = learn(sc, rl_steps=2, seed=3, out_dir=tmp_path / "a", controller=ctrl, progress=False)
+    learn(sc, rl_steps=1, seed=3, out_dir=tmp_path / "b", controller=ctrl, progress=False)
+    resumed = learn(sc, rl_steps=2, seed=3, out_dir=tmp_path / "b", controller=ctrl, progress=False, resume=True)
+    assert len(resumed.thetas) == 3
+    np.testing.assert_array_equal(resumed.theta, straight.theta)
+    assert resumed.J == straight.J
+    assert not np.array_equal(straight.thetas[0], straight.theta)
+    with pytest.raises(LearningError, match="seed"):
+        learn(sc, rl_steps=3, seed=4, out_dir=tmp_path / "b", controller=ctrl, progress=False, resume=True)
+
+
+def test_nan_stops_the_step_without_touching_theta(tmp_path, monkeypatch):
+    sc = toy_scenario()
+    ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
+    learn(sc, rl_steps=1, seed=0, out_dir=tmp_path, controller=ctrl, progress=False)
+    saved = (tmp_path / "checkpoint.json").read_text()
+    monkeypatch.setattr(learning, "lstd_value", lambda *a, **k: np.full(a[0].shape[1], np.nan))
+    with pytest.raises(LearningError, match="NaN"):
+        learn(sc, rl_steps=2, seed=0, out_dir=tmp_path, controller=ctrl, progress=False, resume=True)
+    assert (tmp_path / "checkpoint.json").read_text() == saved
+
+
+def test_failed_transitions_are_dropped():
+    sc = toy_scenario()
+    ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
+    env = ScbfEnv(sc)
+    from scbf_mujoco.rollout import run_episode
+    ep = run_episode(env, ctrl, seed=0, sensitivities=True, steps=12)
+    ep.stats[4] = dataclasses.replace(ep.stats[4], success=False)
+    ep.jacobian_ok[7] = False
+    batch = learning.batch_from_episodes(sc, [ep])
+    assert batch.dropped == 2 and len(batch.costs) == 10
+    np.testing.assert_allclose(batch.costs, np.delete(ep.costs, [4, 7]))
+
+
+def test_short_learning_run_moves_theta_and_lowers_cost(tmp_path):
+    """A toy whose input weight R_v starts far too high (the robot crawls): DPG must lower it,
+    and the learned theta must reach a lower closed-loop cost on held-out seeds."""
+    sc = toy_scenario(learn=("R",), learning_rate=0.1, tracking_weight=1.0)
+    sc = sc.replace(controller=dataclasses.replace(sc.controller, R=(20.0, 0.5)))
+    ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
+    result = learn(sc, rl_steps=4, seed=1, out_dir=tmp_path, controller=ctrl, progress=False)
+    lay = ctrl.layout
+    r_v = lay.names.index("R_v")
+    assert result.theta[r_v] < result.thetas[0][r_v]
+    others = np.ones(lay.size, bool)
+    others[lay.index("R")] = False
+    np.testing.assert_array_equal(result.theta[others], result.thetas[0][others])
+    env = ScbfEnv(sc)
+    seeds = evaluation_seeds(0, 3)
+    before, _ = evaluate(env, ctrl, result.thetas[0], seeds)
+    after, _ = evaluate(env, ctrl, result.theta, seeds)
+    print("closed-loop cost", before["closed_loop_cost"], "->", after["closed_loop_cost"])
+    assert after["closed_loop_cost"] < before["closed_loop_cost"]
