@@ -5,9 +5,12 @@ One RL step:
      recording the RL cost L (27), the policy pi_theta(x_k) and d pi / d theta (34);
   2. fit the compatible critic (30)-(31), (32) on the batch: the baseline
      ``V^nu(x) = Upsilon(x)^T nu`` by LSTD(0), then the advantage weights ``w`` by
-     least squares of ``Psi_k^T w`` on the TD errors
-     ``L_k + gamma V(x_{k+1}) - V(x_k)``, with ``Psi_k = d pi / d theta^T (u_k - pi(x_k))``
-     (both problems solved with ``lstsq``, never through normal equations);
+     least squares of ``Psi_k^T w`` on the lambda-returns of the TD errors
+     ``delta_k = L_k + gamma V(x_{k+1}) - V(x_k)``, with ``Psi_k = d pi / d theta^T (u_k - pi(x_k))``
+     (both problems solved with ``lstsq``, never through normal equations). With
+     lambda = 0 the target is the TD error itself; contact with a solid obstacle
+     lasts many steps, and lambda near 1 lets the advantage see the cost an
+     exploratory input saves later, which a linear V cannot carry;
   3. take the policy gradient (29) with the compatible critic,
      ``grad J = mean_k d pi_k/d theta^T d pi_k/d theta w``, normalise it with an Adam
      step scaled per parameter, and step ``theta <- Proj(theta - alpha step)`` (28),
@@ -104,17 +107,20 @@ class Batch:
     costs: np.ndarray          # L_k, (n,)
     psi: np.ndarray            # Psi_k = dpi/dtheta^T (u_k - pi_k), (n, n_theta)
     jacobians: np.ndarray      # dpi/dtheta, (n, 2, n_theta)
+    segment_end: np.ndarray    # True where the next transition does not continue this one
     dropped: int
 
 
 def batch_from_episodes(scenario: Scenario, episodes: list[Episode]) -> Batch:
     """Transitions with a defined derivative; a failed one is dropped and ends its segment."""
-    feats, nxt, costs, psi, jacs, dropped = [], [], [], [], [], 0
+    feats, nxt, costs, psi, jacs, ends, dropped = [], [], [], [], [], [], 0
     for ep in episodes:
         for k in range(len(ep.costs)):
             usable = ep.stats[k].success and bool(ep.jacobian_ok[k])
             if not usable:
                 dropped += 1
+                if ends:
+                    ends[-1] = True
                 continue
             t = k * scenario.Ts
             feats.append(value_features(scenario, ep.poses[k], t))
@@ -123,9 +129,27 @@ def batch_from_episodes(scenario: Scenario, episodes: list[Episode]) -> Batch:
             J = ep.jacobians[k]
             psi.append(J.T @ (ep.inputs[k] - ep.policy_inputs[k]))
             jacs.append(J)
+            ends.append(False)
+        if ends:
+            ends[-1] = True
     if not costs:
         raise LearningError("no usable transition in this RL step (every solve or derivative failed)")
-    return Batch(np.array(feats), np.array(nxt), np.array(costs), np.array(psi), np.array(jacs), dropped)
+    return Batch(np.array(feats), np.array(nxt), np.array(costs), np.array(psi), np.array(jacs),
+                 np.array(ends), dropped)
+
+
+def advantage_targets(td_errors: np.ndarray, segment_end: np.ndarray, gamma: float, lam: float) -> np.ndarray:
+    """lambda-returns of the TD errors, sum_j (gamma lambda)^j delta_{k+j} within a segment
+    (generalised advantage estimation): lambda = 0 is TD(0), lambda = 1 the Monte Carlo return
+    minus the baseline V. A segment never runs across a dropped transition or an episode end."""
+    out = np.empty_like(td_errors)
+    running = 0.0
+    for k in range(len(td_errors) - 1, -1, -1):
+        if segment_end[k]:
+            running = 0.0
+        running = td_errors[k] + gamma * lam * running
+        out[k] = running
+    return out
 
 
 def lstd_value(features: np.ndarray, next_features: np.ndarray, costs: np.ndarray, gamma: float,
@@ -261,7 +285,8 @@ def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, adam:
     gamma = lc.discount
     nu = lstd_value(batch.features, batch.next_features, batch.costs, gamma, lc.critic_ridge)
     td = batch.costs + gamma * batch.next_features @ nu - batch.features @ nu
-    w = compatible_weights(batch.psi[:, mask], td, lc.critic_ridge)
+    targets = advantage_targets(td, batch.segment_end, gamma, lc.critic_lambda)
+    w = compatible_weights(batch.psi[:, mask], targets, lc.critic_ridge)
     w_full = np.zeros(theta.size)
     w_full[mask] = w
     grad = policy_gradient(batch.jacobians, w_full)

@@ -118,6 +118,7 @@ class LearningConfig:
     collision_penalty: float = 50.0
     violation_penalty: float = 50.0
     critic_ridge: float = 1e-6
+    critic_lambda: float = 0.0
     learn: tuple[str, ...] = ("all",)
 
 
@@ -313,6 +314,7 @@ def _parse_learning(r: _Reader) -> LearningConfig:
         collision_penalty=r.number("collision_penalty", d.collision_penalty, ge=0.0),
         violation_penalty=r.number("violation_penalty", d.violation_penalty, ge=0.0),
         critic_ridge=r.number("critic_ridge", d.critic_ridge, ge=0.0),
+        critic_lambda=r.number("critic_lambda", d.critic_lambda, ge=0.0, le=1.0),
         learn=tuple(learn),
     )
     r.finish()

@@ -232,3 +232,17 @@ def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
     plain = StochasticCbfMpc("path_planning", horizon=5, compiled=False)
     assert list(tmp_path.glob("nlp_*.so"))
     np.testing.assert_allclose(compiled.solve(x, 0.0).inputs, plain.solve(x, 0.0).inputs, atol=1e-8)
+
+
+def test_structured_and_straightforward_formulations_agree():
+    """Sigma as stage states (FATROP) and Sigma eliminated (Opti/IPOPT, bench.py): the same scheme (21)."""
+    from scbf_mujoco.bench import StraightforwardMpc
+    ctrl = StochasticCbfMpc("tracking", horizon=10, compiled=False)
+    naive = StraightforwardMpc(StochasticCbfMpc("tracking", horizon=10, compiled=False))
+    theta = ctrl.layout.project(ctrl.theta0 + 0.01)
+    for x, t in [(np.array([1.6, 0.02, 0.1]), 2.7), (np.array([4.0, -0.1, -0.2]), 8.4)]:
+        ctrl.reset()
+        u_structured = ctrl.act(x, t, theta)
+        u_naive, _, ok = naive.act(x, t, theta)
+        assert ok and ctrl.last_solution.stats.success
+        np.testing.assert_allclose(u_structured, u_naive, atol=2e-4)

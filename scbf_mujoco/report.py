@@ -1,0 +1,174 @@
+"""What a run leaves behind: history table, metrics, figures (paper Fig. 1-4) and the comparison video."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .learning import LearningResult
+from .reference import path_points
+from .rollout import Episode
+from .scenario import Scenario
+
+NOMINAL_COLOUR, LEARNED_COLOUR = "tab:blue", "c"
+
+
+def write_atomic(path: Path, text: str) -> Path:
+    """Write a text file via a temporary name, so a killed run never leaves it half-written."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
+def write_json(path: Path, data: dict) -> Path:
+    return write_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+def history_csv(result: LearningResult) -> str:
+    """One row per RL step: J, collisions, mean solve time, fallbacks and every theta entry."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(["rl_step", "J", "collisions", "solve_ms_mean", "fallbacks", *result.theta_names])
+    for i, diag in enumerate(result.diagnostics):
+        writer.writerow([i + 1, f"{diag['J']:.6g}", diag["collisions"], f"{diag['solve_ms_mean']:.4g}",
+                         diag["fallbacks"], *[f"{v:.8g}" for v in result.thetas[i + 1]]])
+    return buffer.getvalue()
+
+
+def _axes_equal(ax, scenario: Scenario) -> None:
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+
+
+def _draw_world(ax, scenario: Scenario, footprint: float, believed: dict[str, tuple]) -> None:
+    import matplotlib.patches as patches
+
+    for i, o in enumerate(scenario.obstacles):
+        ax.add_patch(patches.Circle(o.center, o.radius, color="tab:red", alpha=0.35,
+                                    label="true obstacle" if i == 0 else None))
+        ax.add_patch(patches.Circle(o.center, o.radius + footprint, fill=False, color="tab:red", ls="-", lw=1,
+                                    label="true safe boundary" if i == 0 else None))
+    for label, (circles, style) in believed.items():
+        for i, (cx, cy, r) in enumerate(circles):
+            ax.add_patch(patches.Circle((cx, cy), r, fill=False, color="tab:green", ls=style, lw=1.5,
+                                        label=label if i == 0 else None))
+    if scenario.task.kind == "goal":
+        ax.plot(*scenario.task.goal, marker="*", ms=14, color="tab:green", ls="none", label="goal")
+    else:
+        ref = path_points(scenario)
+        ax.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
+
+
+def trajectories_figure(path: Path, scenario: Scenario, footprint: float, nominal: Sequence[Episode],
+                        learned: Sequence[Episode] | None, circles_initial, circles_learned,
+                        learning_paths: Sequence[Sequence[Sequence[float]]] = ()) -> Path:
+    """Paper Fig. 1-2 (and Fig. 3a for goal tasks: the paths over the RL steps)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    evolution = scenario.task.kind == "goal" and len(learning_paths) > 0
+    fig, axes = plt.subplots(1, 2 if evolution else 1, figsize=(13 if evolution else 8, 4.5), squeeze=False)
+    ax = axes[0, 0]
+    believed = {"believed (initial)": (circles_initial, "--")}
+    if learned is not None:
+        believed["believed (learned)"] = (circles_learned, "-")
+    _draw_world(ax, scenario, footprint, believed)
+    for i, ep in enumerate(nominal):
+        ax.plot(ep.poses[:, 0], ep.poses[:, 1], color=NOMINAL_COLOUR, lw=1, alpha=0.6,
+                label="without learning" if i == 0 else None)
+    for i, ep in enumerate(learned or []):
+        ax.plot(ep.poses[:, 0], ep.poses[:, 1], color=LEARNED_COLOUR, lw=1.2, alpha=0.8,
+                label="learned" if i == 0 else None)
+    ax.plot(*scenario.x0[:2], "ko", ms=4)
+    _axes_equal(ax, scenario)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(f"{scenario.name}: closed-loop paths ({len(nominal)} held-out seeds)")
+    if evolution:
+        ax2 = axes[0, 1]
+        _draw_world(ax2, scenario, footprint, {})
+        cmap = plt.get_cmap("viridis")
+        n = len(learning_paths)
+        for i, p in enumerate(learning_paths):
+            p = np.asarray(p)
+            ax2.plot(p[:, 0], p[:, 1], color=cmap(i / max(n - 1, 1)), lw=0.8)
+        ax2.plot(*np.asarray(learning_paths[-1]).T, color=LEARNED_COLOUR, lw=2, label=f"after {n} RL steps")
+        _axes_equal(ax2, scenario)
+        ax2.legend(fontsize=7)
+        ax2.set_title("paths over the RL steps (dark: early, yellow: late)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def performance_figure(path: Path, J: Sequence[float], collisions: Sequence[int], episodes_per_step: int) -> Path:
+    """Paper Fig. 3b: J(pi_theta) per RL step."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    steps = np.arange(1, len(J) + 1)
+    ax.plot(steps, J, "o-", ms=3, color="tab:purple", label="J (batch mean)")
+    if len(J) >= 5:
+        k = 5
+        smooth = np.convolve(J, np.ones(k) / k, mode="valid")
+        ax.plot(steps[k - 1:], smooth, color="k", lw=1.5, label=f"{k}-step mean")
+    ax.set_xlabel("RL step")
+    ax.set_ylabel(r"$J(\pi_\theta)$")
+    ax.grid(alpha=0.3)
+    ax2 = ax.twinx()
+    ax2.bar(steps, np.asarray(collisions) / episodes_per_step, alpha=0.15, color="tab:red", width=0.8)
+    ax2.set_ylabel("share of episodes with a collision", color="tab:red")
+    ax2.set_ylim(0, 1.05)
+    ax.legend(fontsize=8)
+    ax.set_title("closed-loop performance during learning")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def inputs_figure(path: Path, scenario: Scenario, nominal: Episode, learned: Episode | None) -> Path:
+    """Paper Fig. 4: v and omega over time, nominal vs learned, with the bounds."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(7, 4.8), sharex=True)
+    bounds = (scenario.inputs.v, scenario.inputs.omega)
+    for j, (ax, name, unit) in enumerate(zip(axes, ("v", r"$\omega$"), ("m/s", "rad/s"))):
+        t = scenario.Ts * np.arange(len(nominal.policy_inputs))
+        ax.step(t, nominal.policy_inputs[:, j], where="post", color=NOMINAL_COLOUR, label="without learning")
+        if learned is not None:
+            t2 = scenario.Ts * np.arange(len(learned.policy_inputs))
+            ax.step(t2, learned.policy_inputs[:, j], where="post", color=LEARNED_COLOUR, label="learned")
+        for b in bounds[j]:
+            ax.axhline(b, color="k", ls=":", lw=1)
+        ax.set_ylabel(f"{name} ({unit})")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    axes[-1].set_xlabel("t (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def side_by_side(left: Sequence[np.ndarray], right: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Two frame sequences as one, the shorter padded with its last frame."""
+    n = max(len(left), len(right))
+    pad = lambda seq: list(seq) + [seq[-1]] * (n - len(seq))
+    gap = np.full((left[0].shape[0], 6, 3), 255, dtype=np.uint8)
+    return [np.concatenate([a, gap, b], axis=1) for a, b in zip(pad(left), pad(right))]

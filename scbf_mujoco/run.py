@@ -1,0 +1,320 @@
+"""Command line: run one experiment of the paper on MuJoCo.
+
+    python -m scbf_mujoco.run SCENARIO [options]
+
+learns theta for the scenario's RL steps (unless ``--theta`` gives one), then
+evaluates the nominal and the learned controller on the same held-out noise seeds,
+and writes everything into an output folder whose path it prints at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import os
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Sequence
+
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class UsageError(Exception):
+    """Bad input: one line for the user, exit status 2."""
+
+
+@dataclass(frozen=True)
+class Options:
+    scenario: str
+    render: bool
+    rl_steps: int | None
+    theta: str | None
+    eval_episodes: int
+    seed: int
+    backoff: str | None
+    out: str | None
+    resume: str | None
+    json: str | None
+    quiet: bool
+    episode_steps: int | None
+
+
+def parse_args(argv: Sequence[str] | None) -> Options:
+    parser = argparse.ArgumentParser(
+        prog="python -m scbf_mujoco.run",
+        description="Learning-based stochastic CBF-MPC on MuJoCo: learn theta, then evaluate the nominal and "
+                    "the learned controller on the same held-out noise seeds.")
+    parser.add_argument("scenario", help="scenario name in scenarios/ (tracking, path_planning) or a .toml path")
+    parser.add_argument("--render", action="store_true", help="also write figures/ and the comparison video")
+    parser.add_argument("--rl-steps", type=int, metavar="N",
+                        help="RL steps to learn for (default: the scenario's; 0 evaluates the nominal controller only)")
+    parser.add_argument("--theta", metavar="FILE", help="use this saved theta.json and skip learning")
+    parser.add_argument("--eval-episodes", type=int, default=50, metavar="K",
+                        help="held-out evaluation episodes per controller (default 50)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of learning and evaluation (default 0)")
+    parser.add_argument("--backoff", choices=("cantelli", "gaussian"),
+                        help="back-off of the stochastic CBF (default: the scenario's)")
+    parser.add_argument("--out", metavar="DIR", help="output folder (default runs/<scenario>-<timestamp>/)")
+    parser.add_argument("--resume", metavar="DIR", help="continue an interrupted learning run from its checkpoint")
+    parser.add_argument("--json", metavar="FILE", help="also write the metrics to this file")
+    parser.add_argument("--episode-steps", type=int, metavar="T", help="override the scenario's episode length")
+    parser.add_argument("-q", "--quiet", action="store_true", help="print only the output folder and errors")
+    a = parser.parse_args(argv)
+    if a.rl_steps is not None and a.rl_steps < 0:
+        parser.error("--rl-steps must be >= 0")
+    if a.eval_episodes < 1:
+        parser.error("--eval-episodes must be >= 1")
+    if a.episode_steps is not None and a.episode_steps < 1:
+        parser.error("--episode-steps must be >= 1")
+    if a.theta and a.resume:
+        parser.error("--theta and --resume exclude each other")
+    return Options(scenario=a.scenario, render=a.render, rl_steps=a.rl_steps, theta=a.theta,
+                   eval_episodes=a.eval_episodes, seed=a.seed, backoff=a.backoff, out=a.out, resume=a.resume,
+                   json=a.json, quiet=a.quiet, episode_steps=a.episode_steps)
+
+
+# ----------------------------------------------------------------------------- setup
+
+
+def _writable_folder(path: Path, fresh: bool) -> Path:
+    """Create the output folder and prove it writable (a probe file, removed again)."""
+    path = path.expanduser()
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"output folder {path} is a file; give another --out")
+    if fresh and path.is_dir() and any(path.iterdir()):
+        raise UsageError(f"output folder {path} is not empty; give another --out, or --resume {path}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-probe"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        raise UsageError(f"cannot write to output folder {path} ({err.strerror or err}); give another --out") from None
+    return path
+
+
+def _load_setup(opts: Options):
+    """Scenario, run options and output folder, all validated before anything is written."""
+    from .params import ThetaError, layout, load_json
+    from .scenario import ScenarioError, load, parse, tomllib
+
+    run_table: dict = {}
+    try:
+        if opts.resume:
+            folder = Path(opts.resume)
+            config = folder / "config.toml"
+            if not (folder / "checkpoint.json").is_file() or not config.is_file():
+                raise UsageError(f"{folder} has no checkpoint.json and config.toml to resume from")
+            data = tomllib.loads(config.read_text())
+            run_table = data.pop("run", {})
+            scenario = parse(data, source=str(config))
+        else:
+            scenario = load(opts.scenario)
+    except ScenarioError as err:
+        raise UsageError(str(err)) from None
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise UsageError(f"cannot read the run to resume: {err}") from None
+    if opts.episode_steps:
+        scenario = scenario.replace(episode_steps=opts.episode_steps)
+    if opts.backoff or run_table.get("backoff"):
+        scenario = scenario.replace(controller=replace(scenario.controller,
+                                                       backoff=opts.backoff or run_table["backoff"]))
+    seed = int(run_table.get("seed", opts.seed)) if opts.resume else opts.seed
+    rl_steps = opts.rl_steps if opts.rl_steps is not None else int(run_table.get("rl_steps",
+                                                                                 scenario.learning.rl_steps))
+    theta_file = None
+    if opts.theta:
+        try:
+            theta_file = load_json(opts.theta, layout(scenario))
+        except ThetaError as err:
+            raise UsageError(f"{err}; write it with this scenario's run (theta.json)") from None
+        rl_steps = 0
+    if opts.resume:
+        out = Path(opts.resume)
+    elif opts.out:
+        out = Path(opts.out)
+    else:
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = Path("runs") / f"{scenario.name}-{stamp}"
+    if opts.json:
+        target = Path(opts.json).expanduser()
+        parent = target.parent if str(target.parent) else Path(".")
+        if not parent.is_dir() or not os.access(parent, os.W_OK):
+            raise UsageError(f"cannot write --json {target}: {parent} is not a writable folder")
+    out = _writable_folder(out, fresh=not opts.resume)     # last: nothing is created for bad input
+    return scenario, seed, rl_steps, theta_file, out
+
+
+class Log:
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, message: str) -> None:
+        if not self.quiet:
+            print(message, file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------- the experiment
+
+
+def run(opts: Options) -> Path:
+    scenario, seed, rl_steps, theta_file, out = _load_setup(opts)
+    log = Log(opts.quiet)
+
+    from . import report
+    from .evaluation import evaluate, evaluation_seeds
+    from .learning import LearningResult, learn, read_checkpoint
+    from .mpc import StochasticCbfMpc
+    from .env import ScbfEnv
+    from .params import save_json
+    from .scenario import dumps_toml, to_dict
+
+    out.mkdir(parents=True, exist_ok=True)
+    config = to_dict(scenario)
+    config["run"] = {"seed": seed, "rl_steps": rl_steps, "eval_episodes": opts.eval_episodes,
+                     "backoff": scenario.controller.backoff, "render": opts.render,
+                     "theta_file": str(opts.theta or ""), "episode_steps": scenario.episode_steps}
+    report.write_atomic(out / "config.toml", dumps_toml(config))
+    log(f"scbf_mujoco: {scenario.name} ({scenario.description}); output in {out}")
+
+    started = time.perf_counter()
+    controller = StochasticCbfMpc(scenario)
+    env = ScbfEnv(scenario)
+    theta0 = controller.theta0
+    result: LearningResult | None = None
+    if rl_steps > 0:
+        log(f"learning: {rl_steps} RL steps of {scenario.learning.episodes_per_step} episodes")
+
+        def on_step(step: int, res: LearningResult) -> None:
+            if not log.tty and not log.quiet:
+                d = res.diagnostics[-1]
+                log(f"  RL step {step + 1}/{rl_steps}: J = {d['J']:.2f}, collisions "
+                    f"{d['collisions']}/{scenario.learning.episodes_per_step}, {d['wall_s']:.1f} s")
+
+        try:
+            result = learn(scenario, rl_steps=rl_steps, seed=seed, out_dir=out, resume=bool(opts.resume),
+                           controller=controller, progress=log.tty and not log.quiet, on_step=on_step)
+        except KeyboardInterrupt:
+            done = 0
+            try:
+                done = int(read_checkpoint(out)["next_step"])
+            except Exception:
+                pass
+            print(f"\ninterrupted after {done} RL steps; the checkpoint in {out} is intact. Resume with:\n"
+                  f"  python -m scbf_mujoco.run {opts.scenario} --resume {out}", file=sys.stderr)
+            raise
+        report.write_atomic(out / "history.csv", report.history_csv(result))
+        learned_theta = result.theta
+    elif theta_file is not None:
+        learned_theta = theta_file
+    else:
+        learned_theta = None
+    if learned_theta is not None:
+        extra = {"scenario": scenario.name, "rl_steps": rl_steps, "seed": seed}
+        save_json(out / "theta.json", controller.layout, learned_theta, extra=extra)
+
+    seeds = evaluation_seeds(seed, opts.eval_episodes)
+    controllers = {"nominal": theta0} if learned_theta is None else {"nominal": theta0, "learned": learned_theta}
+    summaries, episodes = {}, {}
+    for name, theta in controllers.items():
+        bar = None
+        if log.tty and not log.quiet:
+            from tqdm.auto import tqdm
+            bar = tqdm(total=len(seeds), desc=f"evaluating {name}", unit="episode", dynamic_ncols=True)
+
+        def on_episode(i, ep, name=name, bar=bar):
+            if bar is not None:
+                bar.update(1)
+            elif (i + 1) % 10 == 0 or i + 1 == len(seeds):
+                log(f"  evaluated {name}: {i + 1}/{len(seeds)} episodes")
+
+        summaries[name], episodes[name] = evaluate(env, controller, theta, seeds, on_episode=on_episode)
+        if bar is not None:
+            bar.close()
+    metrics = {
+        "scenario": scenario.name, "seed": seed, "backoff": scenario.controller.backoff,
+        "epsilon": scenario.epsilon, "controllers": summaries,
+        "learning": {"rl_steps": rl_steps, "J": [] if result is None else result.J,
+                     "collisions": [] if result is None else result.collisions,
+                     "wall_s": 0.0 if result is None else result.wall_s},
+        "evaluation_seeds": [seeds[0], seeds[-1]],
+        "tracking_rmse_meaning": "final distance to the goal (m)" if scenario.task.kind == "goal"
+        else "RMS position error to the reference (m)",
+        "wall_s": time.perf_counter() - started,
+    }
+    report.write_json(out / "metrics.json", metrics)
+    if opts.json:
+        report.write_json(Path(opts.json), metrics)
+
+    if opts.render:
+        _render(out, scenario, controller, env, controllers, episodes, result, seeds, log)
+
+    if not opts.quiet:
+        _print_summary(summaries)
+    print(out)
+    return out
+
+
+def _render(out, scenario, controller, env, controllers, episodes, result, seeds, log) -> None:
+    from . import report
+    from .render import write_video
+    from .rollout import run_episode
+
+    log("rendering figures and video")
+    figures = out / "figures"
+    figures.mkdir(exist_ok=True)
+    footprint = controller.footprint
+    learned = episodes.get("learned")
+    shown = slice(0, min(10, len(seeds)))
+    report.trajectories_figure(figures / "trajectories.png", scenario, footprint, episodes["nominal"][shown],
+                               None if learned is None else learned[shown],
+                               controller.believed_circles(controllers["nominal"]),
+                               controller.believed_circles(controllers.get("learned", controllers["nominal"])),
+                               result.paths if result is not None else ())
+    if result is not None and result.J:
+        report.performance_figure(figures / "performance.png", result.J, result.collisions,
+                                  scenario.learning.episodes_per_step)
+    report.inputs_figure(figures / "inputs.png", scenario, episodes["nominal"][0], None if learned is None else learned[0])
+    render_env = type(env)(scenario, render_mode="rgb_array", width=400, height=300)
+    panels = []
+    for name, theta in controllers.items():
+        ep = run_episode(render_env, controller, theta, seed=seeds[0], render=True,
+                         title=f"{'learned' if name == 'learned' else 'nominal (no learning)'}")
+        panels.append(ep.frames)
+    render_env.close()
+    frames = report.side_by_side(panels[0], panels[1]) if len(panels) == 2 else panels[0]
+    write_video(out / ("compare.mp4" if len(panels) == 2 else "nominal.mp4"), frames, fps=1 / scenario.Ts)
+
+
+def _print_summary(summaries: dict) -> None:
+    keys = [("collision_rate", "collision rate", "{:.3f}"), ("collision_rate_ci95", "  95% CI", "[{:.3f}, {:.3f}]"),
+            ("unsafe_step_rate", "unsafe steps", "{:.4f}"), ("min_clearance", "min clearance (m)", "{:.3f}"),
+            ("tracking_rmse", "tracking RMSE / goal dist (m)", "{:.3f}"),
+            ("closed_loop_cost", "closed-loop cost", "{:.2f}"), ("solve_ms_median", "solve ms median", "{:.2f}"),
+            ("solve_ms_p95", "solve ms p95", "{:.2f}"), ("fallbacks", "fallbacks", "{}")]
+    names = list(summaries)
+    print(f"{'':32}" + "".join(f"{n:>18}" for n in names), file=sys.stderr)
+    for key, label, fmt in keys:
+        cells = [fmt.format(*summaries[n][key]) if isinstance(summaries[n][key], list) else fmt.format(summaries[n][key])
+                 for n in names]
+        print(f"{label:32}" + "".join(f"{c:>18}" for c in cells), file=sys.stderr)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    opts = parse_args(argv)
+    try:
+        run(opts)
+    except UsageError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""The command line, in-process and as a subprocess, on a short scenario."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scbf_mujoco import learning, run
+from scbf_mujoco.render import video_frame_count
+from scbf_mujoco.scenario import SCENARIO_DIR
+
+SHORT = ["--rl-steps", "1", "--episode-steps", "25", "--eval-episodes", "2"]
+METRIC_KEYS = {"episodes", "collision_rate", "collision_rate_ci95", "unsafe_step_rate", "min_clearance",
+               "tracking_rmse", "closed_loop_cost", "solve_ms_median", "solve_ms_p95", "fallbacks"}
+
+
+def short_scenario(tmp_path: Path) -> Path:
+    text = (SCENARIO_DIR / "path_planning.toml").read_text()
+    text = text.replace("episodes_per_step = 3", "episodes_per_step = 2")
+    path = tmp_path / "short.toml"
+    path.write_text(text.replace('name = "path_planning"', 'name = "short"'))
+    return path
+
+
+def test_full_run_in_process_writes_every_output(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = run.main([str(short_scenario(tmp_path)), *SHORT, "--render", "--out", str(out),
+                     "--json", str(tmp_path / "m.json")])
+    assert code == 0
+    assert capsys.readouterr().out.strip().endswith(str(out))
+    for name in ("config.toml", "theta.json", "history.csv", "metrics.json", "checkpoint.json",
+                 "figures/trajectories.png", "figures/performance.png", "figures/inputs.png", "compare.mp4"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert json.loads((tmp_path / "m.json").read_text()) == metrics
+    assert {"scenario", "seed", "backoff", "epsilon", "controllers", "learning"} <= set(metrics)
+    assert metrics["scenario"] == "short" and metrics["epsilon"] == 0.3 and metrics["backoff"] == "cantelli"
+    for name in ("nominal", "learned"):
+        m = metrics["controllers"][name]
+        assert METRIC_KEYS <= set(m) and m["episodes"] == 2
+        lo, hi = m["collision_rate_ci95"]
+        assert 0 <= lo <= m["collision_rate"] <= hi <= 1
+    assert metrics["learning"]["rl_steps"] == 1 and len(metrics["learning"]["J"]) == 1
+    assert metrics["learning"]["wall_s"] > 0
+    theta = json.loads((out / "theta.json").read_text())
+    assert set(theta["theta"]) == set(theta["initial"])
+    assert len((out / "history.csv").read_text().strip().splitlines()) == 2
+    # the video: both panels side by side, one frame per control step
+    import imageio_ffmpeg
+    reader = imageio_ffmpeg.read_frames(str(out / "compare.mp4"))
+    meta = next(reader)
+    reader.close()
+    assert meta["size"][0] == 2 * 400 + 6 and meta["size"][1] == 300
+    assert video_frame_count(out / "compare.mp4") == 25
+    # a saved theta is accepted back, and skips learning
+    code = run.main([str(short_scenario(tmp_path)), "--theta", str(out / "theta.json"), "--episode-steps", "10",
+                     "--eval-episodes", "1", "--out", str(tmp_path / "again"), "-q"])
+    assert code == 0
+    again = json.loads((tmp_path / "again" / "metrics.json").read_text())
+    assert again["learning"]["rl_steps"] == 0 and "learned" in again["controllers"]
+
+
+def test_subprocess_nominal_only(tmp_path):
+    out = tmp_path / "nominal"
+    proc = subprocess.run([sys.executable, "-m", "scbf_mujoco.run", "path_planning", "--rl-steps", "0",
+                           "--episode-steps", "15", "--eval-episodes", "2", "--out", str(out), "--json",
+                           str(tmp_path / "m.json")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == str(out)
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    assert set(metrics["controllers"]) == {"nominal"}
+    assert "Traceback" not in proc.stderr
+
+
+def bad_theta(tmp_path: Path, change) -> Path:
+    from scbf_mujoco.params import layout, save_json
+    from scbf_mujoco.scenario import load
+    lay = layout(load("path_planning"))
+    path = save_json(tmp_path / "theta.json", lay, lay.initial)
+    data = json.loads(path.read_text())
+    change(data["theta"])
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize("case", ["unknown", "invalid", "theta_missing", "theta_extra", "theta_bounds",
+                                  "unwritable", "not_empty"])
+def test_bad_input_exits_2_with_one_line_and_leaves_nothing(tmp_path, case):
+    out = tmp_path / "out"
+    scenario = "path_planning"
+    extra = []
+    expect = ""
+    if case == "unknown":
+        scenario, expect = "trackng", "unknown scenario 'trackng'"
+    elif case == "invalid":
+        bad = tmp_path / "bad.toml"
+        bad.write_text((SCENARIO_DIR / "tracking.toml").read_text().replace("epsilon = 0.1", "epsilon = 2"))
+        scenario, expect = str(bad), "epsilon: must be < 1"
+    elif case == "theta_missing":
+        extra, expect = ["--theta", str(bad_theta(tmp_path, lambda t: t.pop("radius_1")))], "missing entries radius_1"
+    elif case == "theta_extra":
+        extra, expect = ["--theta", str(bad_theta(tmp_path, lambda t: t.update(colour=1.0)))], "unknown entries colour"
+    elif case == "theta_bounds":
+        extra, expect = ["--theta", str(bad_theta(tmp_path, lambda t: t.update(kappa_0_1=1.5)))], "outside its bounds"
+    elif case == "unwritable":
+        blocker = tmp_path / "file"
+        blocker.write_text("x")
+        out, expect = blocker / "sub", "cannot write to output folder"
+    elif case == "not_empty":
+        out.mkdir()
+        (out / "metrics.json").write_text("{}")
+        expect = "is not empty"
+    proc = subprocess.run([sys.executable, "-m", "scbf_mujoco.run", scenario, "--out", str(out), *extra],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and expect in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    if case == "not_empty":
+        assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]
+    elif case != "unwritable":
+        assert not out.exists()
+
+
+def test_interrupted_learning_resumes(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    original = learning.rl_step
+    calls = {"n": 0}
+
+    def interrupt_second(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(learning, "rl_step", interrupt_second)
+    args = [str(short_scenario(tmp_path)), "--rl-steps", "2", "--episode-steps", "15", "--eval-episodes", "1"]
+    assert run.main([*args, "--out", str(out)]) == run.EXIT_INTERRUPTED
+    assert "--resume" in capsys.readouterr().err
+    checkpoint = json.loads((out / "checkpoint.json").read_text())
+    assert checkpoint["next_step"] == 1 and not (out / "metrics.json").exists()
+    monkeypatch.setattr(learning, "rl_step", original)
+    assert run.main([*args, "--resume", str(out), "-q"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert len(metrics["learning"]["J"]) == 2
