@@ -17,6 +17,15 @@ if "MUJOCO_GL" not in _os.environ:
 if _os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
     _os.environ.setdefault("PYOPENGL_PLATFORM", _os.environ["MUJOCO_GL"])
 
+try:  # MuJoCo starts its GL backend when imported; say plainly what to do when that fails
+    import mujoco as _mujoco  # noqa: E402,F401
+except Exception as _err:  # PyOpenGL raises AttributeError, OSError or ImportError here
+    raise ImportError(
+        f"MuJoCo could not start its GL backend MUJOCO_GL={_os.environ.get('MUJOCO_GL')!r} "
+        f"({type(_err).__name__}: {_err}). For off-screen rendering install EGL (Debian: libegl1) "
+        "or OSMesa (Debian: libosmesa6) and set MUJOCO_GL=egl or MUJOCO_GL=osmesa; "
+        "MUJOCO_GL=disable runs without rendering.") from _err
+
 import gymnasium as _gym  # noqa: E402
 
 __version__ = "0.1.0"

@@ -32,52 +32,37 @@ def cache_dir() -> Path:
     return Path(os.environ.get("SCBF_MUJOCO_CACHE", Path.home() / ".cache" / "scbf_mujoco"))
 
 
-def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:
-    """The shared library of ``solver``'s NLP callbacks, compiling it if it is not cached yet."""
+def _cached_build(prefix: str, write_source, quiet: bool) -> Path:
+    """Generate C code into a temporary folder (``write_source(name)`` writes ``name`` in the cwd),
+    then return the cached library of that exact source, compiling it the first time."""
     directory = cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        source = Path(tmp) / "nlp.c"
         cwd = os.getcwd()
-        os.chdir(tmp)                      # generate_dependencies writes next to the cwd
+        os.chdir(tmp)                      # CasADi writes generated files into the cwd
         try:
-            solver.generate_dependencies("nlp.c")
+            write_source(f"{prefix}.c")
         finally:
             os.chdir(cwd)
+        source = Path(tmp) / f"{prefix}.c"
         digest = hashlib.sha256(source.read_bytes()).hexdigest()[:20]
-        library = directory / f"nlp_{digest}.so"
-        if library.exists():
-            return library
-        if not quiet:
-            print(f"scbf_mujoco: compiling the MPC's NLP once ({source.stat().st_size // 1024} KiB of C, "
-                  "about 20 s); cached in " + str(directory), file=sys.stderr, flush=True)
-        partial = Path(tmp) / library.name
-        subprocess.run([os.environ.get("CC", "gcc"), "-O1", "-shared", "-fPIC", str(source), "-o", str(partial)],
-                       check=True, capture_output=True)
-        os.replace(partial, library)       # atomic: a half-written library is never loaded
+        library = directory / f"{prefix}_{digest}.so"
+        if not library.exists():
+            if not quiet:
+                print(f"scbf_mujoco: compiling {prefix} once ({source.stat().st_size // 1024} KiB of C); "
+                      f"cached in {directory}", file=sys.stderr, flush=True)
+            partial = Path(tmp) / library.name
+            subprocess.run([os.environ.get("CC", "gcc"), "-O1", "-shared", "-fPIC", str(source), "-o", str(partial)],
+                           check=True, capture_output=True)
+            os.replace(partial, library)   # atomic: a half-written library is never loaded
     return library
+
+
+def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:
+    """The shared library of ``solver``'s NLP callbacks (for ``nlpsol(name, plugin, library)``)."""
+    return _cached_build("nlp", solver.generate_dependencies, quiet)
 
 
 def compiled_function(function: ca.Function, quiet: bool = False) -> ca.Function:
     """``function`` compiled to C and loaded back (``casadi.external``), cached like the NLP."""
-    directory = cache_dir()
-    directory.mkdir(parents=True, exist_ok=True)
-    name = function.name()
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            function.generate(f"{name}.c")
-        finally:
-            os.chdir(cwd)
-        source = Path(tmp) / f"{name}.c"
-        digest = hashlib.sha256(source.read_bytes()).hexdigest()[:20]
-        library = directory / f"{name}_{digest}.so"
-        if not library.exists():
-            if not quiet:
-                print(f"scbf_mujoco: compiling {name} once; cached in {directory}", file=sys.stderr, flush=True)
-            partial = Path(tmp) / library.name
-            subprocess.run([os.environ.get("CC", "gcc"), "-O1", "-shared", "-fPIC", str(source), "-o", str(partial)],
-                           check=True, capture_output=True)
-            os.replace(partial, library)
-    return ca.external(name, str(library))
+    return ca.external(function.name(), str(_cached_build(function.name(), function.generate, quiet)))

@@ -56,11 +56,8 @@ class Solution:
     p: np.ndarray = field(repr=False)
 
 
-def _solver_options(name: str, jit: bool, tol: float, equality: list[bool]) -> dict:
+def _solver_options(name: str, tol: float, equality: list[bool]) -> dict:
     common = {"expand": True, "print_time": False, "error_on_fail": False}
-    if jit:
-        common.update({"jit": True, "compiler": "shell", "jit_temp_suffix": False,
-                       "jit_options": {"flags": ["-O1"], "verbose": False}})
     if name == "fatrop":
         return {**common, "structure_detection": "auto", "equality": equality,
                 "fatrop": {"print_level": 0, "tol": tol, "max_iter": 200, "mu_init": 1e-4,
@@ -78,7 +75,7 @@ class StochasticCbfMpc:
     """
 
     def __init__(self, scenario: str | Scenario, backoff: str | None = None, horizon: int | None = None,
-                 solver: str = "fatrop", jit: bool = False, tol: float = 1e-6, compiled: bool | None = None):
+                 solver: str = "fatrop", tol: float = 1e-6, compiled: bool | None = None):
         self.scenario = load(scenario)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -90,14 +87,14 @@ class StochasticCbfMpc:
         order = [solver] + [s for s in SOLVERS if s != solver]
         self.compiled = codegen.enabled() if compiled is None else bool(compiled)
         equality = self.ocp.equality.tolist()
-        self._solvers = {name: ca.nlpsol(f"scbf_{name}", name, nlp, _solver_options(name, jit, tol, equality))
+        self._solvers = {name: ca.nlpsol(f"scbf_{name}", name, nlp, _solver_options(name, tol, equality))
                          for name in order}
         if self.compiled:
             # The first-choice solver gets compiled callbacks (IPOPT asks for other signatures,
             # so as the fallback it keeps the interpreted ones).
             first = order[0]
             library = str(codegen.compiled_library(self._solvers[first]))
-            opts = _solver_options(first, False, tol, equality)
+            opts = _solver_options(first, tol, equality)
             opts.pop("expand")
             self._solvers[first] = ca.nlpsol(f"scbf_{first}", first, library, opts)
         self._order = order

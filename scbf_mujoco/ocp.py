@@ -117,11 +117,10 @@ class Ocp:
         return np.concatenate([x0, x_ref.reshape(-1), u_ref.reshape(-1), theta])
 
 
-def build(scenario: Scenario, horizon: int, backoff: str, footprint: float, symbolic: str = "MX") -> Ocp:
+def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> Ocp:
     """Formulate (21) for a scenario: N = horizon, back-off kind, robot footprint radius (m).
 
-    ``symbolic="MX"`` builds the NLP from calls of per-stage SX functions (compact generated
-    code); ``"SX"`` inlines everything (one flat expression graph)."""
+    The NLP is an MX graph of calls to per-stage SX functions; solvers expand it."""
     N = horizon
     Ts = scenario.Ts
     lay = layout(scenario)
@@ -180,7 +179,7 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float, symb
     terminal = ca.Function("terminal", [xs, xr, theta],
                            [(lambda e: e.T @ ca.diag(th.P) @ e)(reference_error(xs, xr))])
 
-    sym = ca.MX if symbolic == "MX" else ca.SX
+    sym = ca.MX
     x0 = sym.sym("x0", NX)
     x_ref = sym.sym("x_ref", NX, N + 1)
     u_ref = sym.sym("u_ref", NU, N)

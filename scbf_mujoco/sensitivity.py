@@ -102,11 +102,9 @@ class PolicySensitivity:
         except RuntimeError:                    # the QR found the KKT matrix singular (LICQ fails)
             jac = np.full((NU, self.n_theta), np.nan)
             reason = "singular KKT matrix: the active constraints are linearly dependent"
-        if reason:
-            pass
-        elif weak.any():
+        if not reason and weak.any():
             reason = f"{int(weak.sum())} weakly active constraint(s): the active set may change"
-        elif not np.all(np.isfinite(jac)):
+        if not reason and not np.all(np.isfinite(jac)):
             reason = "singular KKT matrix or non-finite derivative"
         stats = SensitivityStats(ok=not reason, reason=reason, active=int(active.sum()), weakly_active=int(weak.sum()),
                                  ms=1000 * (time.perf_counter() - start))

@@ -128,3 +128,22 @@ def test_record_video_wrapper(tmp_path):
         done = terminated or truncated
     env.close()
     assert list(tmp_path.glob("*.mp4"))
+
+
+def test_missing_gl_backend_gives_a_clear_message():
+    """With a GL backend that cannot start, rendering fails with one actionable message."""
+    import subprocess
+    import sys
+    code = ("import scbf_mujoco\nfrom scbf_mujoco.env import ScbfEnv\nfrom scbf_mujoco.render import RenderError\n"
+            "env = ScbfEnv('tracking', render_mode='rgb_array')\nenv.reset(seed=0)\n"
+            "try:\n    frame = env.render()\n    print('rendered', frame.shape)\n"
+            "except RenderError as err:\n    print('message:', err)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**__import__("os").environ, "MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"})
+    out = proc.stdout.strip()
+    if proc.returncode == 0 and out == "rendered (360, 480, 3)":
+        return                           # OSMesa is installed here: then it really renders
+    text = out + proc.stderr             # no OSMesa: the message (at import or at render) says what to do
+    assert "libosmesa6" in text and "MUJOCO_GL" in text, text
+    last = proc.stderr.strip().splitlines()[-1] if proc.returncode else out
+    assert "libosmesa6" in last, last
