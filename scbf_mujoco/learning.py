@@ -7,6 +7,7 @@ One RL step:
      ``V^nu(x) = Upsilon(x)^T nu`` by LSTD(0), then the advantage weights ``w`` by
      least squares of ``Psi_k^T w`` on the lambda-returns of the TD errors
      ``delta_k = L_k + gamma V(x_{k+1}) - V(x_k)``, with ``Psi_k = d pi / d theta^T (u_k - pi(x_k))``
+     in actions whitened by the exploration std (see :func:`batch_from_episodes`)
      (both problems solved with ``lstsq``, never through normal equations). With
      lambda = 0 the target is the TD error itself; contact with a solid obstacle
      lasts many steps, and lambda near 1 lets the advantage see the cost an
@@ -105,14 +106,23 @@ class Batch:
     features: np.ndarray       # Upsilon(x_k), (n, n_v)
     next_features: np.ndarray  # Upsilon(x_{k+1}), (n, n_v)
     costs: np.ndarray          # L_k, (n,)
-    psi: np.ndarray            # Psi_k = dpi/dtheta^T (u_k - pi_k), (n, n_theta)
-    jacobians: np.ndarray      # dpi/dtheta, (n, 2, n_theta)
+    psi: np.ndarray            # Psi_k = dpi~/dtheta^T (u~_k - pi~_k), whitened actions, (n, n_theta)
+    jacobians: np.ndarray      # dpi~/dtheta (whitened), (n, 2, n_theta)
     segment_end: np.ndarray    # True where the next transition does not continue this one
     dropped: int
 
 
-def batch_from_episodes(scenario: Scenario, episodes: list[Episode]) -> Batch:
-    """Transitions with a defined derivative; a failed one is dropped and ends its segment."""
+def batch_from_episodes(scenario: Scenario, episodes: list[Episode], exploration_std: np.ndarray) -> Batch:
+    """Transitions with a defined derivative; a failed one is dropped and ends its segment.
+
+    Actions are whitened by the exploration std (u~ = u / std per channel), so that the
+    exploration is isotropic: only then does the least-squares fit of the compatible critic
+    (32) give w with E[J~^T J~] w = E[J^T grad_u Q], the exact gradient (29). With
+    anisotropic exploration and unwhitened features the estimate is biased. A channel that
+    is not explored (std 0) carries no information about grad_u Q and is left out."""
+    std = np.asarray(exploration_std, dtype=float)
+    explored = std > 0
+    whiten = np.where(explored, 1.0 / np.where(explored, std, 1.0), 0.0)
     feats, nxt, costs, psi, jacs, ends, dropped = [], [], [], [], [], [], 0
     for ep in episodes:
         for k in range(len(ep.costs)):
@@ -126,8 +136,8 @@ def batch_from_episodes(scenario: Scenario, episodes: list[Episode]) -> Batch:
             feats.append(value_features(scenario, ep.poses[k], t))
             nxt.append(value_features(scenario, ep.poses[k + 1], t + scenario.Ts))
             costs.append(ep.costs[k])
-            J = ep.jacobians[k]
-            psi.append(J.T @ (ep.inputs[k] - ep.policy_inputs[k]))
+            J = whiten[:, None] * ep.jacobians[k]                              # d pi~ / d theta
+            psi.append(J.T @ (whiten * (ep.inputs[k] - ep.policy_inputs[k])))
             jacs.append(J)
             ends.append(False)
         if ends:
@@ -281,7 +291,7 @@ def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, adam:
         s = training_seed(seed, step, b)
         explore = CentredExploration(std, env.action_space.low, env.action_space.high, seed=s + 500)
         episodes.append(run_episode(env, controller, theta, seed=s, explore=explore, sensitivities=True))
-    batch = batch_from_episodes(scenario, episodes)
+    batch = batch_from_episodes(scenario, episodes, std)
     gamma = lc.discount
     nu = lstd_value(batch.features, batch.next_features, batch.costs, gamma, lc.critic_ridge)
     td = batch.costs + gamma * batch.next_features @ nu - batch.features @ nu

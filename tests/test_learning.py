@@ -154,7 +154,7 @@ def test_failed_transitions_are_dropped():
     ep = run_episode(env, ctrl, seed=0, sensitivities=True, steps=12)
     ep.stats[4] = dataclasses.replace(ep.stats[4], success=False)
     ep.jacobian_ok[7] = False
-    batch = learning.batch_from_episodes(sc, [ep])
+    batch = learning.batch_from_episodes(sc, [ep], np.array([0.05, 0.15]))
     assert batch.dropped == 2 and len(batch.costs) == 10
     np.testing.assert_allclose(batch.costs, np.delete(ep.costs, [4, 7]))
 
@@ -178,3 +178,24 @@ def test_short_learning_run_moves_theta_and_lowers_cost(tmp_path):
     after, _ = evaluate(env, ctrl, result.theta, seeds)
     print("closed-loop cost", before["closed_loop_cost"], "->", after["closed_loop_cost"])
     assert after["closed_loop_cost"] < before["closed_loop_cost"]
+
+
+def test_whitened_compatible_critic_recovers_the_true_gradient_with_anisotropic_exploration():
+    """E[J^T grad_u Q] from exploration data: exact with whitened actions, biased without."""
+    rng = np.random.default_rng(5)
+    n, n_theta = 20000, 4
+    std = np.array([0.05, 0.3])                          # the scenarios' anisotropic exploration
+    J = np.array([[1.0, -0.5, 0.2, 0.0], [0.3, 0.8, -1.0, 0.5]]) + 0.3 * rng.normal(size=(n, 2, n_theta))
+    g = rng.normal(size=(n, 2)) + np.array([3.0, -0.5])  # grad_u Q per state
+    du = rng.normal(size=(n, 2)) * std
+    advantage = np.einsum("ku,ku->k", du, g)             # first-order A(x, u)
+    true_gradient = np.einsum("kui,ku->i", J, g) / n
+    Jw = J / std[None, :, None]
+    psi = np.einsum("kui,ku->ki", Jw, du / std)
+    estimate = policy_gradient(Jw, compatible_weights(psi, advantage))
+    error = np.linalg.norm(estimate - true_gradient) / np.linalg.norm(true_gradient)
+    naive = policy_gradient(J, compatible_weights(np.einsum("kui,ku->ki", J, du), advantage))
+    naive_error = np.linalg.norm(naive - true_gradient) / np.linalg.norm(true_gradient)
+    print(f"relative error: whitened {error:.3f}, unwhitened {naive_error:.3f}")
+    assert error < 0.05
+    assert naive_error > 0.3
