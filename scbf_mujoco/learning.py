@@ -29,6 +29,7 @@ Seeds: RL step i, episode b of a run with seed s uses noise seed
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -324,12 +325,19 @@ def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, adam:
 def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, out_dir: str | Path | None = None,
           resume: bool = False, theta0: np.ndarray | None = None, controller: StochasticCbfMpc | None = None,
           backoff: str | None = None, progress: bool = True,
-          on_step: Callable[[int, LearningResult], None] | None = None) -> LearningResult:
+          on_step: Callable[[int, LearningResult], None] | None = None, **overrides) -> LearningResult:
     """Run DPG on a scenario for ``rl_steps`` (default: the scenario's) RL steps.
 
     ``out_dir`` receives ``checkpoint.json`` after every step; ``resume=True`` continues
-    from it. ``on_step(step, result)`` is called after each checkpoint."""
+    from it. ``on_step(step, result)`` is called after each checkpoint. Keyword overrides
+    replace fields of the scenario's ``[learning]`` table, e.g. ``learning_rate=0.05``,
+    ``episodes_per_step=8``, ``discount=0.99``."""
     scenario = load(scenario)
+    if overrides:
+        try:
+            scenario = scenario.replace(learning=dataclasses.replace(scenario.learning, **overrides))
+        except TypeError as err:
+            raise LearningError(f"unknown learning setting: {err}") from None
     steps = scenario.learning.rl_steps if rl_steps is None else int(rl_steps)
     controller = controller or StochasticCbfMpc(scenario, backoff=backoff)
     env = ScbfEnv(controller.scenario)

@@ -143,8 +143,7 @@ class StochasticCbfMpc:
         shifted = w.copy()
         shifted[si[:-1].ravel()] = w[si[1:].ravel()]
         shifted[ci[:-1].ravel()] = w[ci[1:].ravel()]
-        shifted[si[0][:NX]] = p[:NX]
-        shifted[si[0][NX:]] = 0.0
+        shifted[si[0]] = np.asarray(self.ocp.initial_guess(p)).ravel()[si[0]]   # x_0 and Sigma_hat
         return shifted
 
     def solve(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,

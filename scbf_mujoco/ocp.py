@@ -161,8 +161,8 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
         cbf_rows.append(value + delta[i] - cbf.stochastic_margin(C, Sigma, beta))      # eq. (21d) >= 0
     stage = ca.Function("stage", [xs, Ss, ubar, delta, xr, theta],
                         [x_next, vech(Sigma_next), u_applied, ca.vertcat(*cbf_rows)])
-    # Sigma_0 = Sigma_hat = 0 is known: the first stage takes the constant, which keeps its (zero)
-    # back-off away from the square root's floor, where the curvature would be ~1e15.
+    # With Sigma_hat = 0 (the paper's choice) the first stage takes the constant, which keeps its
+    # (zero) back-off away from the square root's floor, where the curvature would be ~1e15.
     stage_first = ca.Function("stage_first", [xs, ubar, delta, xr, theta],
                               stage(xs, ca.DM.zeros(6), ubar, delta, xr, theta))
     # Stage cost gamma^k (L_theta + phi_theta + p^T delta), eq. (21a), (25), (26).
@@ -204,14 +204,16 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
         lbg.extend(np.broadcast_to(lo, (expr.numel(),)))
         ubg.extend(np.broadcast_to(hi, (expr.numel(),)))
 
+    sigma_hat = np.diag(cc.sigma_hat)                                        # Sigma_hat (diagonal), eq. (21c)
+    sigma_hat_vech = np.array([sigma_hat[i, j] for i, j in TRIU])
     s, idx = new("s0", NS)
     state_index.append(idx)
-    constrain(s - ca.vertcat(x0, sym.zeros(6)), 0.0, 0.0)                 # x_0 = x, Sigma_0 = Sigma_hat = 0
+    constrain(s - ca.vertcat(x0, ca.DM(sigma_hat_vech)), 0.0, 0.0)          # x_0 = x, Sigma_0 = Sigma_hat
     for k in range(N):
         wk, idx = new(f"w{k}", NU + n_obs)
         control_index.append(idx)
         xk, Sk, ubk, dk = s[:NX], s[NX:], wk[:NU], wk[NU:]
-        if k == 0:
+        if k == 0 and not sigma_hat_vech.any():
             xn, Sn, uk, cbf_k = stage_first(xk, ubk, dk, x_ref[:, k], theta_p)
         else:
             xn, Sn, uk, cbf_k = stage(xk, Sk, ubk, dk, x_ref[:, k], theta_p)
@@ -244,7 +246,7 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
                           ["w", "p"], ["poses", "inputs", "sigmas", "slacks"])
 
     # Initial guess: the pre-stabilised nominal model driven by u_ref, slacks at what makes (21d) hold.
-    guess, s = [], ca.vertcat(x0, sym.zeros(6))
+    guess, s = [], ca.vertcat(x0, ca.DM(sigma_hat_vech))
     for k in range(N):
         xk, Sk = s[:NX], s[NX:]
         err_k = reference_error(xk, x_ref[:, k])

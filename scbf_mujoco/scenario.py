@@ -101,6 +101,7 @@ class ControllerConfig:
     lqr_Q: tuple[float, float, float] = (1.0, 1.0, 0.5)
     lqr_R: tuple[float, float] = (1.0, 1.0)
     lqr_speed: float = 0.5
+    sigma_hat: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -290,6 +291,7 @@ def _parse_controller(r: _Reader, n_obstacles: int) -> ControllerConfig:
         lqr_Q=r.vector("lqr_Q", 3, d.lqr_Q, gt=0.0),
         lqr_R=r.vector("lqr_R", 2, d.lqr_R, gt=0.0),
         lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
+        sigma_hat=r.vector("sigma_hat", 3, d.sigma_hat, ge=0.0),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")

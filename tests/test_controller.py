@@ -246,3 +246,17 @@ def test_structured_and_straightforward_formulations_agree():
         u_naive, _, ok = naive.act(x, t, theta)
         assert ok and ctrl.last_solution.stats.success
         np.testing.assert_allclose(u_structured, u_naive, atol=2e-4)
+
+
+def test_initial_covariance_sigma_hat_enters_the_first_stage():
+    """Sigma_0 = Sigma_hat (21c): a nonzero initial uncertainty propagates and raises the back-off."""
+    import dataclasses
+    sc = load("path_planning")
+    hat = (0.01, 0.02, 0.005)
+    uncertain = sc.replace(controller=dataclasses.replace(sc.controller, sigma_hat=hat))
+    a = StochasticCbfMpc(sc, horizon=8, compiled=False).solve(np.array([1.0, -0.3, 0.0]), 0.0)
+    b = StochasticCbfMpc(uncertain, horizon=8, compiled=False).solve(np.array([1.0, -0.3, 0.0]), 0.0)
+    assert a.stats.success and b.stats.success
+    np.testing.assert_allclose(np.diag(b.covariances[0]), hat, atol=1e-8)
+    # the initial uncertainty adds Phi Sigma_hat Phi^T (PSD) along the horizon: more total variance
+    assert np.all([np.trace(b.covariances[k]) > np.trace(a.covariances[k]) for k in range(1, 9)])
