@@ -80,9 +80,9 @@ def run_episode(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray | 
         if render:
             env.set_overlay(Overlay(believed=circles, predicted=solution.poses[:, :2], trail=np.asarray(poses)[:, :2]))
             collisions = sum(i["collision"] for i in infos)
-            frames.append(label(env.render(), [title, f"t = {t:5.1f} s", f"collisions: {collisions}"]))
+            frames.append(label(env.render(), [title, f"t = {t:5.1f} s", f"steps in collision: {collisions}"]))
         pose, _, terminated, truncated, info = env.step(u)
-        x_ref, u_ref = reference(scenario, np.array([t]))
+        _, u_ref = reference(scenario, np.array([t]))
         costs.append(stage_cost(scenario, pose, u, info["x_ref"], u_ref[0], info))
         poses.append(pose)
         inputs.append(np.clip(u, env.action_space.low, env.action_space.high))
