@@ -92,7 +92,7 @@ def trajectories_figure(path: Path, scenario: Scenario, footprint: float, nomina
                 label="learned" if i == 0 else None)
     ax.plot(*scenario.x0[:2], "ko", ms=4)
     _axes_equal(ax, scenario)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=4, frameon=False)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.24), ncol=4, frameon=False)
     ax.set_title(f"{scenario.name}: closed-loop paths ({len(nominal)} held-out seeds)")
     if evolution:
         ax2 = axes[0, 1]
@@ -104,7 +104,7 @@ def trajectories_figure(path: Path, scenario: Scenario, footprint: float, nomina
             ax2.plot(p[:, 0], p[:, 1], color=cmap(i / max(n - 1, 1)), lw=0.8)
         ax2.plot(*np.asarray(learning_paths[-1]).T, color=LEARNED_COLOUR, lw=2, label=f"after {n} RL steps")
         _axes_equal(ax2, scenario)
-        ax2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=3, frameon=False)
+        ax2.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.24), ncol=3, frameon=False)
         ax2.set_title("paths over the RL steps (dark: early, yellow: late)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
