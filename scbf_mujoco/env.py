@@ -44,22 +44,23 @@ def yaw_of(quat: np.ndarray) -> float:
     return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
-def true_safety(position: np.ndarray, scenario: Scenario, footprint: float) -> np.ndarray:
+def obstacle_arrays(scenario: Scenario, footprint: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (n, 2) and true safety radii r_i + r_robot (n,) of a scenario's obstacles."""
+    centers = np.array([o.center for o in scenario.obstacles], dtype=float).reshape(-1, 2)
+    radii = np.array([o.radius for o in scenario.obstacles], dtype=float) + footprint
+    return centers, radii
+
+
+def true_safety(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarray) -> np.ndarray:
     """h_true^i = ||p - c_i||^2 - (r_i + r_robot)^2 for every obstacle (the real CBFs)."""
-    if not scenario.obstacles:
-        return np.zeros(0)
-    centers = np.array([o.center for o in scenario.obstacles])
-    radii = np.array([o.radius for o in scenario.obstacles]) + footprint
-    return np.sum((position[None, :2] - centers) ** 2, axis=1) - radii ** 2
+    return np.sum((position[None, :2] - centers) ** 2, axis=1) - safe_radii ** 2
 
 
-def clearance(position: np.ndarray, scenario: Scenario, footprint: float) -> float:
+def clearance(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarray) -> float:
     """Smallest gap (m) between the robot's footprint and any obstacle; inf without obstacles."""
-    if not scenario.obstacles:
+    if not len(centers):
         return float("inf")
-    centers = np.array([o.center for o in scenario.obstacles])
-    radii = np.array([o.radius for o in scenario.obstacles]) + footprint
-    return float(np.min(np.linalg.norm(position[None, :2] - centers, axis=1) - radii))
+    return float(np.min(np.sqrt(np.sum((position[None, :2] - centers) ** 2, axis=1)) - safe_radii))
 
 
 class ScbfEnv(gym.Env):
@@ -94,6 +95,7 @@ class ScbfEnv(gym.Env):
         self.data = mujoco.MjData(self.model)
         self.substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
         self.footprint = self.world.geometry.footprint_radius
+        self._centers, self._safe_radii = obstacle_arrays(self.scenario, self.footprint)
         low, high = self.scenario.inputs.low, self.scenario.inputs.high
         self.action_space = gym.spaces.Box(np.array(low), np.array(high), dtype=np.float64)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
@@ -174,11 +176,11 @@ class ScbfEnv(gym.Env):
             self._drive(target)
             mujoco.mj_step(self.model, self.data)
             collision = collision or self._touching_obstacle()
-            min_gap = min(min_gap, clearance(self.data.qpos[self.world.root_qpos:], self.scenario, self.footprint))
+            min_gap = min(min_gap, clearance(self.data.qpos[self.world.root_qpos:], self._centers, self._safe_radii))
         self.step_count += 1
 
         pose = self.pose()
-        h_true = true_safety(pose, self.scenario, self.footprint)
+        h_true = true_safety(pose, self._centers, self._safe_radii)
         unsafe = collision or min_gap <= 0.0
         info = {
             "t": self.time,
