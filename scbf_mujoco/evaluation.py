@@ -62,7 +62,6 @@ def evaluate(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, seed
     episodes = []
     for i, seed in enumerate(seeds):
         ep = run_episode(env, controller, theta, seed=seed)
-        ep.frames = []
         episodes.append(ep)
         if on_episode is not None:
             on_episode(i, ep)

@@ -54,6 +54,7 @@ class Solution:
     w: np.ndarray = field(repr=False)
     lam_g: np.ndarray = field(repr=False)
     p: np.ndarray = field(repr=False)
+    g: np.ndarray = field(repr=False)          # constraint values at w
 
 
 def _solver_options(name: str, tol: float, equality: list[bool]) -> dict:
@@ -177,7 +178,8 @@ class StochasticCbfMpc:
                            fallback=used != self._order[0], success=True,
                            max_slack=float(slacks.max()) if slacks.size else 0.0)
         return Solution(poses=poses, inputs=inputs, covariances=ocp_mod.vech_to_matrix(sigmas), slacks=slacks,
-                        stats=stats, w=w, lam_g=np.asarray(result["lam_g"]).ravel(), p=p)
+                        stats=stats, w=w, lam_g=np.asarray(result["lam_g"]).ravel(), p=p,
+                        g=np.asarray(result["g"]).ravel())
 
     def _fallback(self, p: np.ndarray, solve_ms: float, iterations: int, status: str) -> Solution:
         """Both solvers failed: the previous plan shifted by one step, else the feedback law."""
@@ -196,7 +198,7 @@ class StochasticCbfMpc:
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver="previous_plan",
                            fallback=True, success=False, max_slack=float("nan"))
         return Solution(poses=poses, inputs=inputs, covariances=covariances, slacks=slacks, stats=stats,
-                        w=w, lam_g=np.zeros(self.ocp.g.numel()), p=p)
+                        w=w, lam_g=np.zeros(self.ocp.g.numel()), p=p, g=np.full(self.ocp.g.numel(), np.nan))
 
     def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
         """pi_theta(x): the first applied input of the plan at pose x, time t. Shape (2,)."""
@@ -213,7 +215,7 @@ class StochasticCbfMpc:
         if not solution.stats.success:
             self.last_sensitivity = SensitivityStats(False, "the NLP was not solved", 0, 0, 0.0)
             return np.zeros((NU, self.layout.size)), False
-        jac, stats = self._sensitivity.jacobian(solution.w, solution.lam_g, solution.p)
+        jac, stats = self._sensitivity.jacobian(solution.w, solution.lam_g, solution.p, solution.g)
         self.last_sensitivity = stats
         if not stats.ok:
             return np.zeros_like(jac), False

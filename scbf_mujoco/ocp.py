@@ -109,10 +109,6 @@ class Ocp:
     outputs: ca.Function        # (w, p) -> poses (N+1,3), applied inputs (N,2), vech Sigma (N+1,6), slacks
     initial_guess: ca.Function  # p -> w from a closed-loop rollout of the nominal model
 
-    @property
-    def n_w(self) -> int:
-        return self.w.numel()
-
     def pack_parameters(self, x0: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, theta: np.ndarray) -> np.ndarray:
         return np.concatenate([x0, x_ref.reshape(-1), u_ref.reshape(-1), theta])
 

@@ -277,7 +277,7 @@ def _parse_task(r: _Reader) -> Task:
     return Task(kind=kind, goal=(goal[0], goal[1]), goal_tolerance=tol)
 
 
-def _parse_controller(r: _Reader, n_obstacles: int) -> ControllerConfig:
+def _parse_controller(r: _Reader) -> ControllerConfig:
     d = ControllerConfig()
     c = ControllerConfig(
         horizon=r.integer("horizon", d.horizon, ge=2),
@@ -357,7 +357,7 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     ir = top.sub("inputs")
     inputs = InputBounds(v=ir.interval("v", [0.0, 1.0]), omega=ir.interval("omega", [-1.5, 1.5]))
     ir.finish()
-    controller = _parse_controller(top.sub("controller"), len(obstacles))
+    controller = _parse_controller(top.sub("controller"))
     learning = _parse_learning(top.sub("learning"))
     top.finish()
 

@@ -79,18 +79,17 @@ class PolicySensitivity:
         adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr")   # kkt is symmetric
         jac = -adjoint.T @ ca.vertcat(Lwp, D @ gp) + Up
         self._jacobian = ca.Function("policy_jacobian", [w, lam, p, mask], [jac])
-        self.ocp_g = ca.Function("constraints", [w, p], [g]).expand()
         if compiled:
             self._jacobian = codegen.compiled_function(self._jacobian)
-            self.ocp_g = codegen.compiled_function(self.ocp_g)
         self.n_theta = ocp.layout.size
 
-    def jacobian(self, w: np.ndarray, lam_g: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, SensitivityStats]:
-        """d u_0 / d theta (2, n_theta) at the solution (w, lam_g) for parameters p."""
+    def jacobian(self, w: np.ndarray, lam_g: np.ndarray, p: np.ndarray,
+                 g: np.ndarray) -> tuple[np.ndarray, SensitivityStats]:
+        """d u_0 / d theta (2, n_theta) at the solution (w, lam_g; constraint values g) for parameters p."""
         start = time.perf_counter()
         lbg, ubg, eq = self.ocp.lbg, self.ocp.ubg, self.ocp.equality
         lam = np.asarray(lam_g).ravel()
-        g = np.asarray(self.ocp_g(w, p)).ravel()
+        g = np.asarray(g).ravel()
         slack = np.minimum(np.where(np.isfinite(lbg), g - lbg, np.inf), np.where(np.isfinite(ubg), ubg - g, np.inf))
         inequality = ~eq
         active = inequality & (np.abs(lam) > slack)

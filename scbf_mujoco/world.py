@@ -32,7 +32,6 @@ class World:
     model: mujoco.MjModel
     geometry: RobotGeometry
     root_qpos: int
-    root_qvel: int
     chassis_body: int
     actuators: tuple[int, int]
     robot_geoms: np.ndarray
@@ -92,6 +91,6 @@ def build(scenario: Scenario, model_path: Path = MODEL_PATH) -> World:
     robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in robot_bodies])
     obstacle_geoms = np.array([model.geom(f"{OBSTACLE_PREFIX}{i}").id for i in range(len(scenario.obstacles))],
                               dtype=int)
-    return World(model=model, geometry=geometry, root_qpos=int(joint.qposadr[0]), root_qvel=int(joint.dofadr[0]),
+    return World(model=model, geometry=geometry, root_qpos=int(joint.qposadr[0]),
                  chassis_body=chassis_body, actuators=(model.actuator("left_wheel").id, model.actuator("right_wheel").id),
                  robot_geoms=robot_geoms, obstacle_geoms=obstacle_geoms)
