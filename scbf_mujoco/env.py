@@ -20,7 +20,6 @@ wheel/floor friction (slip) decide what the robot really does.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import gymnasium as gym
@@ -29,7 +28,7 @@ import numpy as np
 
 from . import render as render_mod
 from .reference import reference
-from .scenario import Scenario, load
+from .scenario import Scenario, load, parse, to_dict
 from .world import World, build
 
 
@@ -63,6 +62,22 @@ def clearance(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarray)
     return float(np.min(np.sqrt(np.sum((position[None, :2] - centers) ** 2, axis=1)) - safe_radii))
 
 
+def with_overrides(scenario: Scenario, noise: bool | None = None, friction: float | None = None,
+                   episode_steps: int | None = None) -> Scenario:
+    """The scenario with the env's keyword overrides, validated like a scenario file
+    (``friction=-1.0`` raises :class:`~scbf_mujoco.scenario.ScenarioError` naming the field)."""
+    if noise is None and friction is None and episode_steps is None:
+        return scenario
+    data = to_dict(scenario)
+    if noise is not None:
+        data["noise"]["enabled"] = noise
+    if friction is not None:
+        data["physics"]["friction"] = friction
+    if episode_steps is not None:
+        data["episode_steps"] = episode_steps
+    return parse(data, source=f"{scenario.source} (with env overrides)")
+
+
 class ScbfEnv(gym.Env):
     """Gymnasium env of a scenario; ``render_mode="rgb_array"`` gives a top-down view.
 
@@ -78,14 +93,7 @@ class ScbfEnv(gym.Env):
     def __init__(self, scenario: str | Scenario = "tracking", render_mode: str | None = None,
                  noise: bool | None = None, friction: float | None = None, episode_steps: int | None = None,
                  width: int = 480, height: int = 360):
-        self.scenario = load(scenario)
-        if noise is not None:
-            self.scenario = self.scenario.replace(noise=dataclasses.replace(self.scenario.noise, enabled=bool(noise)))
-        if friction is not None:
-            self.scenario = self.scenario.replace(physics=dataclasses.replace(self.scenario.physics,
-                                                                              friction=float(friction)))
-        if episode_steps is not None:
-            self.scenario = self.scenario.replace(episode_steps=int(episode_steps))
+        self.scenario = with_overrides(load(scenario), noise=noise, friction=friction, episode_steps=episode_steps)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
@@ -157,7 +165,18 @@ class ScbfEnv(gym.Env):
         self.data.ctrl[list(self.world.actuators)] = ctrl + delta
 
     def step(self, action):
-        u = np.clip(np.asarray(action, dtype=float).reshape(2), self.action_space.low, self.action_space.high)
+        """Apply ``action = [v, omega]`` for one control period Ts.
+
+        A finite action outside the action space is clipped to it (the motors' limits);
+        a non-finite one raises ValueError (MuJoCo would reset its state and go on), and so
+        does one of another shape than (2,)."""
+        u = np.asarray(action, dtype=float)
+        if u.shape not in ((2,), (2, 1), (1, 2)):
+            raise ValueError(f"action must have shape (2,) = [v, omega], got shape {u.shape}")
+        u = u.reshape(2)
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"action must be finite, got [v, omega] = {u.tolist()}")
+        u = np.clip(u, self.action_space.low, self.action_space.high)
         v, omega = u
         noise = self.scenario.noise
         if noise.enabled:

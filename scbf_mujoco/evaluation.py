@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from .env import ScbfEnv
-from .mpc import StochasticCbfMpc
+from .mpc import StochasticCbfMpc, solver_health
 from .rollout import Episode, run_episode
 
 EVAL_SEED_BASE = 10 ** 9
@@ -51,7 +51,10 @@ def summarise(episodes: list[Episode]) -> dict:
         "closed_loop_cost": float(np.mean([ep.metrics["closed_loop_cost"] for ep in episodes])),
         "solve_ms_median": float(np.median(solve_ms)),
         "solve_ms_p95": float(np.percentile(solve_ms, 95)),
+        "solve_ms_p99": float(np.percentile(solve_ms, 99)),
+        "solve_ms_max": float(np.max(solve_ms)),
         "fallbacks": int(sum(ep.metrics["fallbacks"] for ep in episodes)),
+        "solver_health": solver_health(s for ep in episodes for s in ep.stats),
         "collision_steps_per_episode": float(np.mean([ep.metrics["collision_steps"] for ep in episodes])),
     }
 

@@ -11,13 +11,16 @@ The controller sees only the measured pose ``x = [x, y, psi]`` and the time.
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
 from . import codegen
+from .bounded import Attempt, BoundedSolver
 from . import ocp as ocp_mod
 from .dynamics import NU, NX
 from .params import ThetaLayout
@@ -31,7 +34,12 @@ SOLVERS = ("fatrop", "ipopt")
 
 @dataclass(frozen=True)
 class SolveStats:
-    """What one call of :meth:`StochasticCbfMpc.act` did."""
+    """What one call of :meth:`StochasticCbfMpc.act` did.
+
+    ``attempts`` lists each solver tried and how it ended, e.g.
+    ``("fatrop:timeout", "ipopt:success")``; ``timeouts`` counts the ones cut off at
+    their time limit. ``solve_ms`` is the whole call, parameters to plan;
+    ``deadline_missed`` says whether it took longer than ``deadline_ms``."""
 
     solve_ms: float
     iterations: int
@@ -40,6 +48,30 @@ class SolveStats:
     fallback: bool           # True unless the first-choice solver succeeded
     success: bool            # an NLP solver converged
     max_slack: float
+    attempts: tuple[str, ...] = ()
+    timeouts: int = 0
+    deadline_ms: float = float("inf")
+    deadline_missed: bool = False
+
+
+HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "previous_plan",
+               "deadline_misses")
+
+
+def solver_health(stats: Iterable[SolveStats]) -> dict[str, int]:
+    """Counts over steps: solves; first-choice solver succeeded / failed (its timeouts included);
+    rescued by the second solver; attempts cut off at their time limit; steps that applied the
+    shifted previous plan (both failed); steps past their deadline."""
+    counts = dict.fromkeys(HEALTH_KEYS, 0)
+    for s in stats:
+        counts["solves"] += 1
+        counts["first_choice_ok"] += int(not s.fallback)
+        counts["first_choice_failed"] += int(s.fallback)
+        counts["rescued"] += int(s.fallback and s.success)
+        counts["timeouts"] += s.timeouts
+        counts["previous_plan"] += int(not s.success)
+        counts["deadline_misses"] += int(s.deadline_missed)
+    return counts
 
 
 @dataclass(frozen=True)
@@ -57,29 +89,54 @@ class Solution:
     g: np.ndarray = field(repr=False)          # constraint values at w
 
 
-def _solver_options(name: str, tol: float, equality: list[bool]) -> dict:
+def _solver_options(name: str, tol: float, equality: list[bool], wall_s: float) -> dict:
+    """Iteration limits for both; IPOPT also stops itself at ``wall_s``. FATROP has no wall-time
+    option and a restoration loop that no option bounds: :mod:`scbf_mujoco.bounded` cuts it off."""
     common = {"expand": True, "print_time": False, "error_on_fail": False}
     if name == "fatrop":
         return {**common, "structure_detection": "auto", "equality": equality,
                 "fatrop": {"print_level": 0, "tol": tol, "max_iter": 200, "mu_init": 1e-4,
                            "bound_push": 1e-4, "bound_frac": 1e-4}}
     return {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": 500,
-                                "warm_start_init_point": "no"}}
+                                "warm_start_init_point": "no", "max_wall_time": wall_s}}
+
+
+FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second gets what is left
+RESERVE_MS = 5.0             # kept back for the previous-plan fallback and scheduling jitter
+NAMES = ("x", "y", "psi")
 
 
 class StochasticCbfMpc:
     """Stochastic parameterized CBF-MPC (21) for the unicycle (35) of a scenario.
 
-    ``act(x, t, theta)`` returns the first applied input of the plan, ``u_0 = u_bar_0 + K_theta e_0``.
-    ``compiled`` (default: when a C compiler is there) solves with compiled NLP callbacks
-    (:mod:`scbf_mujoco.codegen`); ``tol`` is the solvers' convergence tolerance.
+    Every call of :meth:`act` returns within ``deadline_ms`` (default: the scenario's
+    ``controller.deadline_ms``, Ts less a margin for the physics): the first-choice
+    solver (FATROP) gets ``FIRST_CHOICE_SHARE`` of it, the other (IPOPT) what is left,
+    each in a child process killed at its limit (:mod:`scbf_mujoco.bounded`); when
+    both fail or run out of time, the shifted previous plan is applied.
+
+    Args:
+        scenario: a scenario name, path or :class:`~scbf_mujoco.scenario.Scenario`.
+        backoff: "cantelli" (13) or "gaussian" (19); default the scenario's.
+        horizon: N; default the scenario's.
+        solver: the first-choice solver, "fatrop" or "ipopt".
+        tol: the solvers' convergence tolerance.
+        compiled: compiled NLP callbacks (:mod:`scbf_mujoco.codegen`); default when a C
+            compiler is there.
+        deadline_ms: time per call of :meth:`act`, > RESERVE_MS.
+        isolate: run the solvers in child processes, so that they can be cut off
+            (default: where ``fork`` exists; otherwise the deadline cannot be enforced).
     """
 
     def __init__(self, scenario: str | Scenario, backoff: str | None = None, horizon: int | None = None,
-                 solver: str = "fatrop", tol: float = 1e-6, compiled: bool | None = None):
+                 solver: str = "fatrop", tol: float = 1e-6, compiled: bool | None = None,
+                 deadline_ms: float | None = None, isolate: bool | None = None):
         self.scenario = load(scenario)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+        self.deadline_ms = float(self.scenario.controller.deadline_ms if deadline_ms is None else deadline_ms)
+        if not math.isfinite(self.deadline_ms) or self.deadline_ms <= RESERVE_MS:
+            raise ValueError(f"deadline_ms must be a number > {RESERVE_MS:g}, got {deadline_ms!r}")
         self.backoff = backoff or self.scenario.controller.backoff
         self.horizon = int(horizon or self.scenario.controller.horizon)
         self.footprint = robot_geometry(self.scenario).footprint_radius
@@ -88,21 +145,32 @@ class StochasticCbfMpc:
         order = [solver] + [s for s in SOLVERS if s != solver]
         self.compiled = codegen.enabled() if compiled is None else bool(compiled)
         equality = self.ocp.equality.tolist()
-        self._solvers = {name: ca.nlpsol(f"scbf_{name}", name, nlp, _solver_options(name, tol, equality))
-                         for name in order}
+        wall_s = self.deadline_ms / 1000
+
+        def options(name: str) -> dict:
+            return _solver_options(name, tol, equality, wall_s)
+
+        nlpsols = {name: ca.nlpsol(f"scbf_{name}", name, nlp, options(name)) for name in order}
         if self.compiled:
             # The first-choice solver gets compiled callbacks (IPOPT asks for other signatures,
             # so as the fallback it keeps the interpreted ones).
             first = order[0]
-            library = str(codegen.compiled_library(self._solvers[first]))
-            opts = _solver_options(first, tol, equality)
+            library = str(codegen.compiled_library(nlpsols[first]))
+            opts = options(first)
             opts.pop("expand")
-            self._solvers[first] = ca.nlpsol(f"scbf_{first}", first, library, opts)
-        self._order = order
+            nlpsols[first] = ca.nlpsol(f"scbf_{first}", first, library, opts)
         self.layout: ThetaLayout = self.ocp.layout
+        p_start = self.parameters(np.array(self.scenario.x0), 0.0, self.theta0)
+        warm_up = (np.asarray(self.ocp.initial_guess(p_start)).ravel(), p_start)
+        self.ocp.outputs(*warm_up)                 # first calls are slow; not inside a deadline
+        self.solvers: dict[str, BoundedSolver] = {
+            name: BoundedSolver(name, nlpsols[name], self.ocp.lbg, self.ocp.ubg, isolate=isolate, warm_up=warm_up)
+            for name in order}
+        for s in self.solvers.values():
+            s.warm_up()
+        self._order = order
         self.last_solution: Solution | None = None
         self.history: list[SolveStats] = []
-        self.fail_solvers: set[str] = set()   # for tests: solvers made to fail on purpose
         self._sensitivity: PolicySensitivity | None = None
         self.last_sensitivity: SensitivityStats | None = None
 
@@ -119,10 +187,20 @@ class StochasticCbfMpc:
     def theta_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self.layout.lower.copy(), self.layout.upper.copy()
 
+    @property
+    def bounded(self) -> bool:
+        """Whether every solver can be cut off at its time limit (child processes)."""
+        return all(s.bounded for s in self.solvers.values())
+
     def reset(self) -> None:
         """Forget the previous plan (a new episode)."""
         self.last_solution = None
         self.history = []
+
+    def close(self) -> None:
+        """End the solvers' child processes (the next solve starts them again)."""
+        for s in self.solvers.values():
+            s.close()
 
     # ------------------------------------------------------------------ solving
     def parameters(self, x: np.ndarray, t: float, theta: np.ndarray) -> np.ndarray:
@@ -147,41 +225,74 @@ class StochasticCbfMpc:
         shifted[si[0]] = np.asarray(self.ocp.initial_guess(p)).ravel()[si[0]]   # x_0 and Sigma_hat
         return shifted
 
+    def _checked(self, x: np.ndarray, t: float, theta: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray]:
+        """The inputs of a solve, or ValueError naming the bad entry (before any solver runs)."""
+        pose = np.asarray(x, dtype=float)
+        if pose.shape not in ((NX,), (NX, 1), (1, NX)):
+            raise ValueError(f"pose must have shape ({NX},) = [x, y, psi], got shape {pose.shape}")
+        pose = pose.reshape(NX)
+        bad = [NAMES[i] for i in range(NX) if not math.isfinite(pose[i])]
+        if bad:
+            raise ValueError(f"pose entry {bad[0]} is {pose[NAMES.index(bad[0])]}: the pose must be finite")
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
+            raise ValueError(f"time t must be a finite number, got {t!r}")
+        theta = self.theta0 if theta is None else self.layout.check(theta)
+        return pose, float(t), theta
+
     def solve(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,
               warm_start: np.ndarray | None = None) -> Solution:
-        """Solve (21) at pose x, time t; never raises on solver failure (see ``stats``)."""
-        theta = self.theta0 if theta is None else self.layout.check(theta)
-        p = self.parameters(x, t, theta)
-        guess = self._warm_start(p) if warm_start is None else warm_start
+        """Solve (21) at pose x, time t within the deadline; never raises on solver failure.
+
+        Args:
+            x: measured pose [x, y, psi], shape (3,).
+            t: time (s) since the episode's start (selects the reference).
+            theta: the parameters (default theta0); checked against their bounds.
+            warm_start: initial guess of the decision variables (default: the shifted
+                previous solution, or a rollout of the nominal model).
+
+        Returns:
+            The :class:`Solution`; ``stats`` says which solver gave it, or that the
+            shifted previous plan was used.
+
+        Raises:
+            ValueError: a non-finite or misshaped pose, time or theta.
+        """
         start = time.perf_counter()
-        iterations, status, result, used = 0, "not solved", None, None
-        for name in self._order:
-            solver = self._solvers[name]
-            if name in self.fail_solvers:
-                status = f"{name}: made to fail"
+        x, t, theta = self._checked(x, t, theta)
+        p = self.parameters(x, t, theta)
+        guess = self._warm_start(p) if warm_start is None else np.asarray(warm_start, dtype=float).ravel()
+        budget_s = (self.deadline_ms - RESERVE_MS) / 1000
+        attempts: list[Attempt] = []
+        result = None
+        for n, name in enumerate(self._order):
+            left = budget_s - (time.perf_counter() - start)
+            limit = min(left, FIRST_CHOICE_SHARE * budget_s) if n < len(self._order) - 1 else left
+            if limit <= 0:
+                attempts.append(Attempt(name, "timeout", "no time left in this step's deadline", 0, 0.0))
                 continue
-            out = solver(x0=guess, p=p, lbg=self.ocp.lbg, ubg=self.ocp.ubg)
-            st = solver.stats()
-            iterations += int(st.get("iter_count", 0))
-            status = str(st.get("return_status", st.get("success")))
-            w = np.asarray(out["x"]).ravel()
-            if st.get("success", False) and np.all(np.isfinite(w)):
-                result, used = out, name
+            attempt = self.solvers[name].solve(guess, p, limit)
+            attempts.append(attempt)
+            if attempt.success:
+                result = attempt
                 break
-        solve_ms = 1000 * (time.perf_counter() - start)
+        iterations = sum(a.iterations for a in attempts)
+        summary = dict(attempts=tuple(f"{a.solver}:{a.outcome}" for a in attempts),
+                       timeouts=sum(a.outcome == "timeout" for a in attempts), deadline_ms=self.deadline_ms)
+        status = attempts[-1].status
         if result is None:
-            return self._fallback(p, solve_ms, iterations, status)
-        w = np.asarray(result["x"]).ravel()
+            return self._fallback(p, start, iterations, status, summary)
+        w = result.x
         poses, inputs, sigmas, slacks = (np.asarray(a) for a in self.ocp.outputs(w, p))
         slacks = slacks.reshape(self.horizon, self.ocp.n_obs)
-        stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver=used,
-                           fallback=used != self._order[0], success=True,
-                           max_slack=float(slacks.max()) if slacks.size else 0.0)
+        solve_ms = 1000 * (time.perf_counter() - start)
+        stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver=result.solver,
+                           fallback=result.solver != self._order[0], success=True,
+                           max_slack=float(slacks.max()) if slacks.size else 0.0,
+                           deadline_missed=solve_ms > self.deadline_ms, **summary)
         return Solution(poses=poses, inputs=inputs, covariances=ocp_mod.vech_to_matrix(sigmas), slacks=slacks,
-                        stats=stats, w=w, lam_g=np.asarray(result["lam_g"]).ravel(), p=p,
-                        g=np.asarray(result["g"]).ravel())
+                        stats=stats, w=w, lam_g=result.lam_g, p=p, g=result.g)
 
-    def _fallback(self, p: np.ndarray, solve_ms: float, iterations: int, status: str) -> Solution:
+    def _fallback(self, p: np.ndarray, start: float, iterations: int, status: str, summary: dict) -> Solution:
         """Both solvers failed: the previous plan shifted by one step, else the feedback law."""
         prev = self.last_solution
         low, high = np.array(self.scenario.inputs.low), np.array(self.scenario.inputs.high)
@@ -194,14 +305,29 @@ class StochasticCbfMpc:
             poses, inputs, sigmas, slacks = (np.asarray(a) for a in self.ocp.outputs(w, p))
             covariances = ocp_mod.vech_to_matrix(sigmas)
             slacks = slacks.reshape(self.horizon, self.ocp.n_obs)
-        inputs = np.clip(inputs, low, high)
+        inputs = np.clip(np.nan_to_num(inputs, nan=0.0), low, high)
+        solve_ms = 1000 * (time.perf_counter() - start)
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver="previous_plan",
-                           fallback=True, success=False, max_slack=float("nan"))
+                           fallback=True, success=False, max_slack=float("nan"),
+                           deadline_missed=solve_ms > self.deadline_ms, **summary)
         return Solution(poses=poses, inputs=inputs, covariances=covariances, slacks=slacks, stats=stats,
                         w=w, lam_g=np.zeros(self.ocp.g.numel()), p=p, g=np.full(self.ocp.g.numel(), np.nan))
 
     def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
-        """pi_theta(x): the first applied input of the plan at pose x, time t. Shape (2,)."""
+        """pi_theta(x): the first applied input of the plan at pose x, time t, within the deadline.
+
+        Args:
+            x: measured pose [x, y, psi], shape (3,).
+            t: time (s) since the episode's start.
+            theta: the parameters (default theta0).
+
+        Returns:
+            u_0 = u_bar_0 + K_theta e_0 (eq. 21b), shape (2,), inside the input bounds.
+            ``last_solution.stats`` says how it was obtained.
+
+        Raises:
+            ValueError: a non-finite or misshaped pose, time or theta.
+        """
         solution = self.solve(x, t, theta)
         self.last_solution = solution
         self.history.append(solution.stats)

@@ -239,7 +239,7 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
         inputs.append(w[idx[:NU].tolist()] + K_theta_p @ reference_error(xk, x_ref[:, k]))
         slacks.append(w[idx[NU:].tolist()])
     outputs = ca.Function("outputs", [w, p], [poses, ca.horzcat(*inputs).T, sigmas, ca.horzcat(*slacks).T],
-                          ["w", "p"], ["poses", "inputs", "sigmas", "slacks"])
+                          ["w", "p"], ["poses", "inputs", "sigmas", "slacks"]).expand()
 
     # Initial guess: the pre-stabilised nominal model driven by u_ref, slacks at what makes (21d) hold.
     guess, s = [], ca.vertcat(x0, ca.DM(sigma_hat_vech))
@@ -252,7 +252,7 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
         guess += [s, ubar_k, delta_k]
         s = ca.vertcat(xn, Sn)
     guess.append(s)
-    initial_guess = ca.Function("initial_guess", [p], [ca.vertcat(*guess)], ["p"], ["w"])
+    initial_guess = ca.Function("initial_guess", [p], [ca.vertcat(*guess)], ["p"], ["w"]).expand()
 
     return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, layout=lay, K=K, w=w, p=p, f=cost,
                g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, n_obs=n_obs, state_index=state_index,

@@ -68,8 +68,9 @@ class ThetaLayout:
         theta = np.asarray(theta, dtype=float).reshape(-1)
         if theta.size != self.size:
             raise ThetaError(f"theta has {theta.size} entries, the controller needs {self.size}")
-        if not np.all(np.isfinite(theta)):
-            raise ThetaError("theta has non-finite entries")
+        bad = np.flatnonzero(~np.isfinite(theta))
+        if bad.size:
+            raise ThetaError(f"theta entry {self.names[bad[0]]} is {theta[bad[0]]}: theta must be finite")
         outside = np.flatnonzero((theta < self.lower) | (theta > self.upper))
         if outside.size:
             i = outside[0]

@@ -9,7 +9,7 @@ import numpy as np
 
 from .cost import stage_cost
 from .env import ScbfEnv
-from .mpc import SolveStats, StochasticCbfMpc
+from .mpc import SolveStats, StochasticCbfMpc, solver_health
 from .reference import reference
 from .render import Overlay, label
 
@@ -51,8 +51,10 @@ def episode_metrics(env: ScbfEnv, poses: np.ndarray, costs: np.ndarray, infos: l
         "closed_loop_cost": float(np.sum(discount ** np.arange(len(costs)) * costs)),
         "solve_ms_median": float(np.median(solve_ms)),
         "solve_ms_p95": float(np.percentile(solve_ms, 95)),
+        "solve_ms_max": float(np.max(solve_ms)),
         "fallbacks": int(sum(s.fallback for s in stats)),
         "failures": int(sum(not s.success for s in stats)),
+        "solver_health": solver_health(stats),
     }
 
 

@@ -25,6 +25,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 BACKOFF_KINDS = ("cantelli", "gaussian")
 TASK_KINDS = ("tracking", "goal")
+PHYSICS_MARGIN_MS = 10.0   # of each control period, kept for the physics step and the rest of the loop
 
 
 class ScenarioError(ValueError):
@@ -102,6 +103,7 @@ class ControllerConfig:
     lqr_R: tuple[float, float] = (1.0, 1.0)
     lqr_speed: float = 0.5
     sigma_hat: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    deadline_ms: float = 90.0     # per control step; default 1000 Ts - PHYSICS_MARGIN_MS
 
 
 @dataclass(frozen=True)
@@ -277,7 +279,12 @@ def _parse_task(r: _Reader) -> Task:
     return Task(kind=kind, goal=(goal[0], goal[1]), goal_tolerance=tol)
 
 
-def _parse_controller(r: _Reader) -> ControllerConfig:
+def default_deadline_ms(Ts: float) -> float:
+    """The controller's time per step when the scenario names none: Ts less the physics' margin."""
+    return max(1000.0 * Ts - PHYSICS_MARGIN_MS, 0.5 * 1000.0 * Ts)
+
+
+def _parse_controller(r: _Reader, Ts: float) -> ControllerConfig:
     d = ControllerConfig()
     c = ControllerConfig(
         horizon=r.integer("horizon", d.horizon, ge=2),
@@ -292,6 +299,7 @@ def _parse_controller(r: _Reader) -> ControllerConfig:
         lqr_R=r.vector("lqr_R", 2, d.lqr_R, gt=0.0),
         lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
         sigma_hat=r.vector("sigma_hat", 3, d.sigma_hat, ge=0.0),
+        deadline_ms=r.number("deadline_ms", default_deadline_ms(Ts), gt=0.0, le=1000.0 * Ts),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")
@@ -357,7 +365,7 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     ir = top.sub("inputs")
     inputs = InputBounds(v=ir.interval("v", [0.0, 1.0]), omega=ir.interval("omega", [-1.5, 1.5]))
     ir.finish()
-    controller = _parse_controller(top.sub("controller"))
+    controller = _parse_controller(top.sub("controller"), Ts)
     learning = _parse_learning(top.sub("learning"))
     top.finish()
 

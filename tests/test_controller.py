@@ -16,6 +16,8 @@ from scbf_mujoco.params import ThetaError, layout, load_json, save_json
 from scbf_mujoco.rollout import run_episode
 from scbf_mujoco.scenario import load
 
+from helpers import failing
+
 
 @pytest.fixture(scope="module")
 def planner():
@@ -135,7 +137,7 @@ def test_covariance_propagation_matches_monte_carlo_of_linearised_model(planner)
 
 def test_fatrop_and_ipopt_agree(planner):
     x = np.array([0.8, 0.3, -0.1])
-    ipopt = StochasticCbfMpc("path_planning", solver="ipopt", compiled=False)
+    ipopt = StochasticCbfMpc("path_planning", solver="ipopt", compiled=False, deadline_ms=2000.0)   # cold IPOPT: ~60 ms
     a = planner.solve(x, 1.0)
     b = ipopt.solve(x, 1.0)
     assert a.stats.solver == "fatrop" and b.stats.solver == "ipopt"
@@ -149,30 +151,24 @@ def test_fallbacks_when_solvers_are_made_to_fail(planner):
     u = ctrl.act(x, 0.0)
     assert ctrl.last_solution.stats.solver == "fatrop" and not ctrl.last_solution.stats.fallback
     plan = ctrl.last_solution.inputs.copy()
-    ctrl.fail_solvers = {"fatrop"}
-    try:
+    with failing(ctrl, "fatrop"):
         u_ipopt = ctrl.act(x, 0.0)
         st = ctrl.last_solution.stats
         assert st.solver == "ipopt" and st.fallback and st.success
+        assert st.attempts == ("fatrop:failed", "ipopt:success")
         np.testing.assert_allclose(u_ipopt, u, atol=1e-4)
-        ctrl.fail_solvers = {"fatrop", "ipopt"}
+    with failing(ctrl, "fatrop", "ipopt"):
         ctrl.act(x, 0.0)                                   # ipopt's plan becomes the previous plan
-        ctrl.fail_solvers = {"fatrop", "ipopt"}
         u_last = ctrl.act(x, 0.1)
         st = ctrl.last_solution.stats
         assert st.solver == "previous_plan" and st.fallback and not st.success
         assert np.all(np.isfinite(u_last))
-    finally:
-        ctrl.fail_solvers = set()
     ctrl.reset()
-    ctrl.fail_solvers = {"fatrop", "ipopt"}
-    try:
+    with failing(ctrl, "fatrop", "ipopt"):
         u_first = ctrl.act(x, 0.0)                         # no plan yet: the pre-stabilising feedback
         assert ctrl.last_solution.stats.solver == "previous_plan"
         low, high = ctrl.scenario.inputs.low, ctrl.scenario.inputs.high
         assert np.all(u_first >= low) and np.all(u_first <= high)
-    finally:
-        ctrl.fail_solvers = set()
     assert plan.shape == (ctrl.horizon, 2)
 
 

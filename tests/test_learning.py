@@ -15,6 +15,8 @@ from scbf_mujoco.learning import (CentredExploration, LearningError, compatible_
 from scbf_mujoco.mpc import StochasticCbfMpc
 from scbf_mujoco.scenario import load
 
+from helpers import failing
+
 
 def toy_scenario(**learning_changes):
     """Path planning cut down: short episodes, two episodes per RL step."""
@@ -24,7 +26,7 @@ def toy_scenario(**learning_changes):
 
 
 def test_policy_jacobian_matches_central_differences():
-    ctrl = StochasticCbfMpc("tracking", tol=1e-10, compiled=False)
+    ctrl = StochasticCbfMpc("tracking", tol=1e-10, compiled=False, deadline_ms=5000.0)   # derivatives, not timing
     env = ScbfEnv("tracking")
     rng = np.random.default_rng(0)
     pose, _ = env.reset(seed=4)
@@ -57,8 +59,8 @@ def test_policy_jacobian_matches_central_differences():
 
 def test_undefined_derivative_is_reported():
     ctrl = StochasticCbfMpc("path_planning", compiled=False)
-    ctrl.fail_solvers = {"fatrop", "ipopt"}
-    jac = ctrl.policy_jacobian(np.zeros(3), 0.0)
+    with failing(ctrl, "fatrop", "ipopt"):
+        jac = ctrl.policy_jacobian(np.zeros(3), 0.0)
     assert not ctrl.last_sensitivity.ok and "not solved" in ctrl.last_sensitivity.reason
     assert np.all(np.isnan(jac))
 

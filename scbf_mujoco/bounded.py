@@ -1,0 +1,257 @@
+"""Solves that always end: an NLP solver run in a child process that is killed at its time limit.
+
+Why a process: FATROP's inertia correction (``IpSearchDirImpl::compute_search_dir``,
+casadi 3.8's FATROP 1.1.8) loops ``while (!solved)`` without a bound: when the
+linear solver keeps reporting a rank-deficient constraint Jacobian, the dual
+regularisation it retries with never grows, so the loop never ends. ``max_iter``
+counts outer iterations and never gets a say, CasADi's ``iteration_callback`` is
+not reached from inside the loop, and no option bounds it. Neither can a thread
+be stopped from outside. A process can: the solver lives in a forked child that
+serves solve requests through shared memory; the parent waits at most the time
+limit and, past it, kills the child (SIGKILL) and forks a fresh one from its own
+untouched copy of the solver. A crash of the solver (a segfault) is caught the
+same way.
+
+Overhead per solve: two pipe messages and copies of a few thousand doubles, about
+0.05 ms. Where ``fork`` does not exist (Windows) the solver runs in-process and
+cannot be bounded; :attr:`BoundedSolver.bounded` says which.
+"""
+
+from __future__ import annotations
+
+import mmap
+import multiprocessing as mp
+import os
+import signal
+import sys
+import threading
+import time
+import weakref
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+CAN_FORK = "fork" in mp.get_all_start_methods()
+WARM_UP_LIMIT_S = 30.0
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """What one solver did with one solve request."""
+
+    solver: str
+    outcome: str         # "success", "failed", "timeout" or "crashed"
+    status: str          # the solver's return status (or why it has none)
+    iterations: int
+    ms: float
+    x: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+    g: np.ndarray | None = None
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+
+def _die_with_parent() -> None:
+    """Linux: the child gets SIGKILL when its parent dies, even while it hangs in C.
+
+    The kernel sends it when the *thread* that forked the child ends, so it is asked for
+    only by children forked from the main thread; the others end when the pipe closes."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            ctypes.CDLL(None).prctl(1, signal.SIGKILL)          # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+
+class _Buffers:
+    """Anonymous shared memory (inherited by a forked child): inputs x0, p; outputs x, lam_g, g."""
+
+    def __init__(self, n_w: int, n_p: int, n_g: int):
+        sizes = {"x0": n_w, "p": n_p, "x": n_w, "lam_g": n_g, "g": n_g}
+        self._map = mmap.mmap(-1, 8 * max(sum(sizes.values()), 1))
+        view = np.frombuffer(self._map, dtype=float)
+        self.arrays: dict[str, np.ndarray] = {}
+        offset = 0
+        for name, n in sizes.items():
+            self.arrays[name] = view[offset:offset + n]
+            offset += n
+
+
+def _serve(conn, solver: ca.Function, buffers: _Buffers, lbg: np.ndarray, ubg: np.ndarray,
+           warm_up: tuple[np.ndarray, np.ndarray] | None, from_main_thread: bool) -> None:
+    """The child's loop: one message in, one solve, one message out, until the pipe closes.
+
+    With ``warm_up = (x0, p)`` it first solves that request, then says it is ready.
+    """
+    if from_main_thread:
+        _die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
+    a = buffers.arrays
+    if warm_up is not None:
+        solver(x0=warm_up[0], p=warm_up[1], lbg=lbg, ubg=ubg)
+        conn.send_bytes(b"ready")
+    while True:
+        try:
+            conn.recv_bytes()
+        except (EOFError, OSError):
+            os._exit(0)
+        out = solver(x0=a["x0"], p=a["p"], lbg=lbg, ubg=ubg)
+        st = solver.stats()
+        a["x"][:] = np.asarray(out["x"]).ravel()
+        a["lam_g"][:] = np.asarray(out["lam_g"]).ravel()
+        a["g"][:] = np.asarray(out["g"]).ravel()
+        conn.send((bool(st.get("success", False)), str(st.get("return_status", "")), int(st.get("iter_count", 0))))
+
+
+class BoundedSolver:
+    """One CasADi nlpsol whose every call ends within a time limit.
+
+    Args:
+        name: the solver's name in attempts and stats ("fatrop", "ipopt").
+        solver: the nlpsol Function (its options bound the iterations).
+        lbg, ubg: the constraint bounds (fixed for this NLP).
+        isolate: run it in a child process (default: where ``fork`` exists).
+        warm_up: a typical request (x0, p) that the first child solves before serving
+            (:meth:`warm_up`): a forked child's first solve costs 5-10 ms more than later
+            ones (its workspace is set up and its memory copied on first write).
+    """
+
+    def __init__(self, name: str, solver: ca.Function, lbg: np.ndarray, ubg: np.ndarray,
+                 isolate: bool | None = None, warm_up: tuple[np.ndarray, np.ndarray] | None = None):
+        self.name = name
+        self.solver = solver
+        self.lbg, self.ubg = np.asarray(lbg, float), np.asarray(ubg, float)
+        self.bounded = CAN_FORK if isolate is None else bool(isolate and CAN_FORK)
+        self.restarts = 0
+        self._n_w = solver.size1_in("x0")
+        self._n_p = solver.size1_in("p")
+        self._n_g = self.lbg.size
+        self._buffers: _Buffers | None = None
+        self._process = None
+        self._conn = None
+        self._finalizer = None
+        self._ready = False
+        self._warm_up = warm_up
+        self._dead: list = []            # killed children, reaped when the next one starts
+
+    # ------------------------------------------------------------------ the child
+    def _start(self, warm: bool = False) -> None:
+        """Fork a child; with ``warm`` it first solves the warm-up request (not on restarts:
+        there it would compete for the cores with the solver that takes over)."""
+        if self._buffers is None:
+            self._buffers = _Buffers(self._n_w, self._n_p, self._n_g)
+        for process in self._dead:
+            process.join(timeout=0.0)                     # reap the ones already gone; never wait
+        self._dead = [p for p in self._dead if p.exitcode is None]
+        parent, child = mp.get_context("fork").Pipe()
+        process = mp.get_context("fork").Process(
+            target=_serve, args=(child, self.solver, self._buffers, self.lbg, self.ubg, self._warm_up if warm else None,
+                  threading.current_thread() is threading.main_thread()),
+            name=f"scbf-{self.name}-solver", daemon=True)
+        process.start()
+        child.close()
+        self._process, self._conn, self._ready = process, parent, not (warm and self._warm_up is not None)
+        self._finalizer = weakref.finalize(self, _kill, process, parent)
+
+    def _kill(self, wait: bool = True) -> None:
+        if self._finalizer is not None:
+            self._finalizer.detach()
+            _kill(self._process, self._conn, wait)
+            if not wait:
+                self._dead.append(self._process)
+        self._process = self._conn = self._finalizer = None
+        self._ready = False
+
+    def _wait_ready(self, limit_s: float) -> bool:
+        """Wait (at most ``limit_s``) for a new child to finish its warm-up solve."""
+        if not self._ready:
+            try:
+                self._ready = self._conn.poll(max(limit_s, 0.0)) and self._conn.recv_bytes() == b"ready"
+            except (EOFError, OSError):
+                self._ready = False
+        return self._ready
+
+    def close(self) -> None:
+        """End the child process (a later solve starts a new one)."""
+        self._kill()
+
+    def warm_up(self, limit_s: float = WARM_UP_LIMIT_S) -> bool:
+        """Start the child now and wait for its warm-up solve; returns whether it is ready."""
+        if not self.bounded:
+            return True
+        if self._process is None:
+            self._start(warm=True)
+        return self._wait_ready(limit_s)
+
+    # ------------------------------------------------------------------ solving
+    def solve(self, x0: np.ndarray, p: np.ndarray, time_limit_s: float) -> Attempt:
+        """One solve from guess ``x0`` with parameters ``p``, cut off after ``time_limit_s``.
+
+        A child cut off (or dead) is killed at once and replaced at the next request
+        (a fork costs ~3 ms, and both processes then pay for copying memory on write)."""
+        start = time.perf_counter()
+        if not self.bounded:
+            return self._solve_here(x0, p, start)
+        if self._process is None:
+            self._start()
+        elif not self._process.is_alive():          # died between requests
+            self.restarts += 1
+            self._kill(wait=False)
+            self._start()
+        reply, ready = None, self._wait_ready(time_limit_s - (time.perf_counter() - start))
+        if ready:
+            a = self._buffers.arrays
+            a["x0"][:] = x0
+            a["p"][:] = p
+            try:
+                self._conn.send_bytes(b"s")
+                remaining = time_limit_s - (time.perf_counter() - start)
+                ready = remaining > 0 and self._conn.poll(remaining)
+                reply = self._conn.recv() if ready else None
+            except (EOFError, OSError):
+                reply, ready = None, True                 # the child died under the solve
+        elif self._process.is_alive():
+            ready = False                                 # still warming up: out of time
+        ms = 1000 * (time.perf_counter() - start)
+        if reply is None:
+            outcome = "crashed" if ready or not self._process.is_alive() else "timeout"
+            self.restarts += 1
+            self._kill(wait=False)     # replaced at the next request: forking now would slow this step
+            status = ("the solver process died" if outcome == "crashed" else
+                      f"no answer within {1000 * time_limit_s:.1f} ms; solver process killed")
+            return Attempt(self.name, outcome, status, 0, ms)
+        success, status, iterations = reply
+        a = self._buffers.arrays
+        x = a["x"].copy()
+        finite = bool(np.all(np.isfinite(x)))
+        return Attempt(self.name, "success" if success and finite else "failed", status, iterations, ms,
+                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy())
+
+    def _solve_here(self, x0: np.ndarray, p: np.ndarray, start: float) -> Attempt:
+        out = self.solver(x0=x0, p=p, lbg=self.lbg, ubg=self.ubg)
+        st = self.solver.stats()
+        x = np.asarray(out["x"]).ravel()
+        success = bool(st.get("success", False)) and bool(np.all(np.isfinite(x)))
+        return Attempt(self.name, "success" if success else "failed", str(st.get("return_status", "")),
+                       int(st.get("iter_count", 0)), 1000 * (time.perf_counter() - start),
+                       x=x, lam_g=np.asarray(out["lam_g"]).ravel(), g=np.asarray(out["g"]).ravel())
+
+
+def _kill(process, conn, wait: bool = True) -> None:
+    """Close the pipe and SIGKILL the child (it may be stuck in C, where nothing else reaches it);
+    ``wait`` for it to be gone (a few ms for a large process) or leave it to be reaped later."""
+    try:
+        conn.close()
+    except OSError:
+        pass
+    if process.is_alive():
+        try:
+            os.kill(process.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    if wait:
+        process.join(timeout=5.0)

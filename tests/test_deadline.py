@@ -1,0 +1,194 @@
+"""A controller that always answers in time, and bad input that fails fast (issue: bounded solves).
+
+Every call that could hang runs under :func:`within`, so that a hang fails the test
+instead of stalling the suite."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scbf_mujoco.env import ScbfEnv
+from scbf_mujoco.mpc import StochasticCbfMpc, solver_health
+from scbf_mujoco.rollout import run_episode
+from scbf_mujoco.scenario import ScenarioError
+
+HANG = Path(__file__).resolve().parents[2] / "shared" / "repro" / "fatrop-hang" / "solve_inputs.npz"
+
+
+def within(seconds: float, fn, *args, **kwargs):
+    """fn(*args, **kwargs), or a test failure if it has not returned after ``seconds``."""
+    box: dict = {}
+
+    def target():
+        try:
+            box["value"] = fn(*args, **kwargs)
+        except BaseException as err:      # re-raised in the test's thread
+            box["error"] = err
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(seconds)
+    if thread.is_alive():
+        pytest.fail(f"{getattr(fn, '__name__', fn)} gave no answer in {seconds} s")
+    if "error" in box:
+        raise box["error"]
+    return box["value"]
+
+
+@pytest.fixture(scope="module")
+def planner():
+    ctrl = StochasticCbfMpc("path_planning", compiled=False)
+    yield ctrl
+    ctrl.close()
+
+
+@pytest.fixture(scope="module")
+def hang_inputs():
+    if not HANG.is_file():
+        pytest.skip(f"{HANG} is not here (it lives in the steering repo's shared/)")
+    return np.load(HANG)
+
+
+def test_a_solve_that_never_returns_is_cut_off(planner, hang_inputs):
+    d = hang_inputs
+    fatrop = planner.solvers["fatrop"]
+    assert fatrop.bounded
+    attempt = within(10, fatrop.solve, d["guess"], d["p"], 0.2)
+    assert attempt.outcome == "timeout" and 200 <= attempt.ms < 260
+    # the child was replaced: the same solver answers an ordinary request afterwards
+    p = planner.parameters(np.zeros(3), 0.0, planner.theta0)
+    again = within(10, fatrop.solve, np.asarray(planner.ocp.initial_guess(p)).ravel(), p, 5.0)
+    assert again.success and fatrop.restarts >= 1
+
+
+def test_act_answers_the_captured_hang_within_its_deadline(planner, hang_inputs):
+    d = hang_inputs
+    x, t, theta = d["x"], float(d["t"]), d["theta"]
+    planner.reset()
+    started = time.perf_counter()
+    solution = within(10, planner.solve, x, t, theta, warm_start=d["guess"])
+    wall_ms = 1000 * (time.perf_counter() - started)
+    st = solution.stats
+    print(f"captured hang: {st.attempts}, {st.solve_ms:.1f} ms of a {st.deadline_ms:.0f} ms deadline, "
+          f"status {st.status!r}")
+    np.testing.assert_allclose(solution.p, d["p"])           # it is the captured solve
+    assert st.attempts[0] == "fatrop:timeout" and st.timeouts >= 1
+    assert st.solver in ("ipopt", "previous_plan")
+    assert wall_ms <= planner.deadline_ms and not st.deadline_missed
+    assert np.all(np.isfinite(solution.inputs[0]))
+    low, high = planner.scenario.inputs.low, planner.scenario.inputs.high
+    assert np.all(solution.inputs[0] >= low) and np.all(solution.inputs[0] <= high)
+    health = solver_health([st])
+    assert health["timeouts"] == st.timeouts and health["first_choice_failed"] == 1
+
+
+def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
+    d = hang_inputs
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_ms=600.0)
+    try:
+        solution = within(10, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
+        st = solution.stats
+        assert st.attempts == ("fatrop:timeout", "ipopt:success") and st.success and st.solver == "ipopt"
+        assert st.solve_ms <= 600.0
+    finally:
+        ctrl.close()
+
+
+def test_a_crashed_solver_process_is_a_failed_solve_and_is_replaced(planner):
+    import os
+    import signal
+    fatrop = planner.solvers["fatrop"]
+    fatrop.warm_up()
+    os.kill(fatrop._process.pid, signal.SIGKILL)
+    planner.reset()
+    solution = within(10, planner.solve, np.array([0.0, 0.0, 0.0]), 0.0)
+    assert solution.stats.success                    # the dead child was replaced before the request
+    assert np.all(np.isfinite(solution.inputs))
+
+
+@pytest.mark.parametrize("pose, entry", [([np.nan, 0.0, 0.0], "x"), ([0.0, np.inf, 0.0], "y"),
+                                         ([0.0, 0.0, -np.inf], "psi")])
+def test_non_finite_pose_is_rejected_before_any_solve(planner, pose, entry):
+    with pytest.raises(ValueError, match=f"pose entry {entry} "):
+        within(5, planner.act, np.array(pose), 0.0)
+
+
+@pytest.mark.parametrize("t", [np.nan, np.inf, "1.0", None])
+def test_non_finite_time_is_rejected(planner, t):
+    with pytest.raises(ValueError, match="time t"):
+        within(5, planner.act, np.zeros(3), t)
+
+
+def test_non_finite_theta_names_the_entry(planner):
+    theta = planner.theta0
+    i = planner.theta_names.index("radius_1")
+    theta[i] = np.nan
+    with pytest.raises(ValueError, match="radius_1"):
+        within(5, planner.act, np.zeros(3), 0.0, theta)
+
+
+def test_wrong_pose_shape_names_the_expected_shape(planner):
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        within(5, planner.act, np.zeros(4), 0.0)
+
+
+def test_bad_deadline_is_rejected():
+    with pytest.raises(ValueError, match="deadline_ms"):
+        StochasticCbfMpc("path_planning", compiled=False, deadline_ms=float("nan"))
+
+
+def test_env_rejects_non_finite_and_misshaped_actions():
+    env = ScbfEnv("tracking", episode_steps=5)
+    env.reset(seed=0)
+    for bad in ([np.nan, 0.0], [0.2, np.inf]):
+        with pytest.raises(ValueError, match="finite"):
+            within(5, env.step, np.array(bad))
+    with pytest.raises(ValueError, match=r"shape \(2,\)"):
+        within(5, env.step, np.zeros(3))
+    pose, *_ = env.step(np.array([0.2, 0.0]))          # the state was not corrupted
+    assert np.all(np.isfinite(pose))
+
+
+def test_env_clips_a_finite_action_outside_the_box():
+    env = ScbfEnv("tracking", episode_steps=5, noise=False)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([5.0, -9.0]))
+    np.testing.assert_allclose(info["applied_input"], [env.action_space.high[0], env.action_space.low[1]])
+
+
+@pytest.mark.parametrize("kwargs, field", [({"friction": -1.0}, "physics.friction"),
+                                           ({"episode_steps": 0}, "episode_steps"),
+                                           ({"friction": "grippy"}, "physics.friction")])
+def test_env_overrides_are_validated_like_scenario_files(kwargs, field):
+    with pytest.raises(ScenarioError, match=field):
+        ScbfEnv("tracking", **kwargs)
+
+
+def test_episode_counts_solver_health(planner):
+    env = ScbfEnv("path_planning", episode_steps=15)
+    ep = within(120, run_episode, env, planner, seed=3)
+    h = ep.metrics["solver_health"]
+    assert h["solves"] == 15
+    assert h["first_choice_ok"] + h["first_choice_failed"] == 15
+    assert h["deadline_misses"] == 0
+    assert all(s.solve_ms <= planner.deadline_ms for s in ep.stats)
+
+
+def test_unbounded_mode_still_solves():
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, isolate=False)
+    assert not ctrl.bounded
+    assert ctrl.solve(np.zeros(3), 0.0).stats.success
+
+
+def test_bounded_solver_reports_a_failed_solve_of_nan_parameters(planner):
+    fatrop = planner.solvers["fatrop"]
+    p = planner.parameters(np.zeros(3), 0.0, planner.theta0)
+    guess = np.asarray(planner.ocp.initial_guess(p)).ravel()
+    p[0] = np.nan                                   # below the controller's checks: straight to the solver
+    attempt = within(10, fatrop.solve, guess, p, 1.0)
+    assert not attempt.success and attempt.outcome in ("failed", "timeout")
