@@ -107,34 +107,54 @@ class StraightforwardMpc:
         return U[:, 0] + K @ err, ms, ok
 
 
-def run_benchmark(scenario: str = "tracking", seed: int = 0, steps: int | None = None) -> dict:
+def _row(times: list[float], stats: list) -> dict:
+    t = np.asarray(times)
+    return {"median_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)),
+            "p99_ms": float(np.percentile(t, 99)), "max_ms": float(np.max(t)), "solves": len(t),
+            "failures": int(sum(not s.success or s.fallback for s in stats)) if stats else 0,
+            "timeouts": int(sum(s.timeouts for s in stats)) if stats else 0,
+            "deadline_misses": int(sum(s.deadline_missed for s in stats)) if stats else 0}
+
+
+BOUNDED = "structured, bounded (FATROP in a child process, deadline)"
+IN_PROCESS = "structured, in-process (no time limit)"
+STRAIGHTFORWARD = "straightforward (IPOPT, Opti/MX, Sigma eliminated)"
+
+
+def run_benchmark(scenario: str = "tracking", seed: int = 0, steps: int | None = None,
+                  straightforward: bool = True) -> dict:
+    """Time the controllers on one closed-loop episode; returns a row of figures per formulation.
+
+    The bounded and the in-process controller act on the same pose at every step (the
+    bounded one drives the robot), so their difference is the cost of the bound."""
     sc = load(scenario)
     n = steps or sc.episode_steps
-    fast = StochasticCbfMpc(sc)
-    slow = StraightforwardMpc(StochasticCbfMpc(sc, compiled=False))
-    theta = fast.theta0
-    results = {}
-    for name, controller in (("structured (FATROP, Sigma in the stage state)", fast),
-                             ("straightforward (IPOPT, Opti/MX, Sigma eliminated)", slow)):
+    bounded = StochasticCbfMpc(sc)
+    in_process = StochasticCbfMpc(sc, isolate=False)
+    theta = bounded.theta0
+    env = ScbfEnv(sc)
+    pose, _ = env.reset(seed=seed)
+    times = {BOUNDED: [], IN_PROCESS: []}
+    for k in range(n):
+        t = k * sc.Ts
+        u = bounded.act(pose, t, theta)
+        in_process.act(pose, t, theta)
+        times[BOUNDED].append(bounded.last_solution.stats.solve_ms)
+        times[IN_PROCESS].append(in_process.last_solution.stats.solve_ms)
+        pose, *_ = env.step(u)
+    results = {BOUNDED: _row(times[BOUNDED], bounded.history), IN_PROCESS: _row(times[IN_PROCESS], in_process.history)}
+    bounded.close()
+    if straightforward:
+        slow = StraightforwardMpc(StochasticCbfMpc(sc, compiled=False, isolate=False))
         env = ScbfEnv(sc)
         pose, _ = env.reset(seed=seed)
-        times, failures = [], 0
-        if isinstance(controller, StochasticCbfMpc):
-            controller.reset()
+        slow_times, failures = [], 0
         for k in range(n):
-            t = k * sc.Ts
-            if isinstance(controller, StochasticCbfMpc):
-                u = controller.act(pose, t, theta)
-                st = controller.last_solution.stats
-                times.append(st.solve_ms)
-                failures += int(not st.success or st.fallback)
-            else:
-                u, ms, ok = controller.act(pose, t, theta)
-                times.append(ms)
-                failures += int(not ok)
+            u, ms, ok = slow.act(pose, k * sc.Ts, theta)
+            slow_times.append(ms)
+            failures += int(not ok)
             pose, *_ = env.step(u)
-        results[name] = {"median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95)),
-                         "solves": len(times), "failures": failures}
+        results[STRAIGHTFORWARD] = {**_row(slow_times, []), "failures": failures}
     return results
 
 
@@ -143,13 +163,21 @@ def main(argv=None) -> int:
     parser.add_argument("--scenario", default="tracking")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, help="closed-loop steps (default: the scenario's episode)")
+    parser.add_argument("--no-straightforward", action="store_true",
+                        help="skip the straightforward formulation (about a minute)")
     args = parser.parse_args(argv)
-    results = run_benchmark(args.scenario, args.seed, args.steps)
-    print(f"{'formulation':55} {'median ms':>10} {'p95 ms':>10} {'solves':>7} {'failures':>9}")
+    results = run_benchmark(args.scenario, args.seed, args.steps, straightforward=not args.no_straightforward)
+    cols = ("median_ms", "p95_ms", "p99_ms", "max_ms")
+    print(f"{'formulation':58}" + "".join(f"{c.replace('_ms', ' ms'):>10}" for c in cols)
+          + f"{'solves':>8}{'failures':>9}{'timeouts':>9}{'missed':>7}")
     for name, r in results.items():
-        print(f"{name:55} {r['median_ms']:10.2f} {r['p95_ms']:10.2f} {r['solves']:7d} {r['failures']:9d}")
-    (fast, slow) = results.values()
-    print(f"speed-up (median): {slow['median_ms'] / fast['median_ms']:.1f}x")
+        print(f"{name:58}" + "".join(f"{r[c]:10.2f}" for c in cols)
+              + f"{r['solves']:8d}{r['failures']:9d}{r['timeouts']:9d}{r['deadline_misses']:7d}")
+    fast = results[BOUNDED]
+    print(f"cost of the bound (median): {fast['median_ms'] - results[IN_PROCESS]['median_ms']:+.2f} ms per solve")
+    if STRAIGHTFORWARD in results:
+        print(f"speed-up over the straightforward formulation (median): "
+              f"{results[STRAIGHTFORWARD]['median_ms'] / fast['median_ms']:.1f}x")
     return 0
 
 

@@ -34,6 +34,7 @@ import numpy as np
 
 CAN_FORK = "fork" in mp.get_all_start_methods()
 WARM_UP_LIMIT_S = 30.0
+CHILD_NICENESS = 5
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,22 @@ class Attempt:
     @property
     def success(self) -> bool:
         return self.outcome == "success"
+
+
+def _cpu_getter():
+    """sched_getcpu() where the C library has it (Linux), else a function returning -1."""
+    try:
+        import ctypes
+        getcpu = ctypes.CDLL(None).sched_getcpu
+        getcpu.restype = ctypes.c_int
+        if hasattr(os, "sched_setaffinity") and getcpu() >= 0:
+            return getcpu
+    except (OSError, AttributeError):
+        pass
+    return lambda: -1
+
+
+_current_cpu = _cpu_getter()
 
 
 def _die_with_parent() -> None:
@@ -90,21 +107,37 @@ def _serve(conn, solver: ca.Function, buffers: _Buffers, lbg: np.ndarray, ubg: n
     if from_main_thread:
         _die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
+    try:
+        os.nice(CHILD_NICENESS)      # a hung solver must not delay its parent's wake-up at the limit
+    except OSError:
+        pass
     a = buffers.arrays
+    on_cpu = -1
     if warm_up is not None:
         solver(x0=warm_up[0], p=warm_up[1], lbg=lbg, ubg=ubg)
         conn.send_bytes(b"ready")
     while True:
         try:
-            conn.recv_bytes()
+            cpu = int.from_bytes(conn.recv_bytes(), "little", signed=True)
         except (EOFError, OSError):
             os._exit(0)
+        if cpu >= 0 and cpu != on_cpu:
+            # run where the (now waiting) parent just ran: its caches are warm there, and
+            # the scheduler would otherwise wake the child on any core (~1 ms per solve here)
+            try:
+                os.sched_setaffinity(0, {cpu})
+                on_cpu = cpu
+            except OSError:
+                pass
+        started = time.perf_counter()
         out = solver(x0=a["x0"], p=a["p"], lbg=lbg, ubg=ubg)
+        solver_ms = 1000 * (time.perf_counter() - started)
         st = solver.stats()
         a["x"][:] = np.asarray(out["x"]).ravel()
         a["lam_g"][:] = np.asarray(out["lam_g"]).ravel()
         a["g"][:] = np.asarray(out["g"]).ravel()
-        conn.send((bool(st.get("success", False)), str(st.get("return_status", "")), int(st.get("iter_count", 0))))
+        conn.send((bool(st.get("success", False)), str(st.get("return_status", "")), int(st.get("iter_count", 0)),
+                   solver_ms))
 
 
 class BoundedSolver:
@@ -127,6 +160,7 @@ class BoundedSolver:
         self.lbg, self.ubg = np.asarray(lbg, float), np.asarray(ubg, float)
         self.bounded = CAN_FORK if isolate is None else bool(isolate and CAN_FORK)
         self.restarts = 0
+        self.last_solver_ms = float("nan")   # the solve alone, timed inside the child
         self._n_w = solver.size1_in("x0")
         self._n_p = solver.size1_in("p")
         self._n_g = self.lbg.size
@@ -208,7 +242,7 @@ class BoundedSolver:
             a["x0"][:] = x0
             a["p"][:] = p
             try:
-                self._conn.send_bytes(b"s")
+                self._conn.send_bytes(_current_cpu().to_bytes(4, "little", signed=True))
                 remaining = time_limit_s - (time.perf_counter() - start)
                 ready = remaining > 0 and self._conn.poll(remaining)
                 reply = self._conn.recv() if ready else None
@@ -224,7 +258,7 @@ class BoundedSolver:
             status = ("the solver process died" if outcome == "crashed" else
                       f"no answer within {1000 * time_limit_s:.1f} ms; solver process killed")
             return Attempt(self.name, outcome, status, 0, ms)
-        success, status, iterations = reply
+        success, status, iterations, self.last_solver_ms = reply
         a = self._buffers.arrays
         x = a["x"].copy()
         finite = bool(np.all(np.isfinite(x)))

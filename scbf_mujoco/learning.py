@@ -40,7 +40,7 @@ from typing import Callable
 import numpy as np
 
 from .env import ScbfEnv, wrap_angle
-from .mpc import StochasticCbfMpc
+from .mpc import StochasticCbfMpc, solver_health
 from .reference import reference
 from .rollout import Episode, run_episode
 from .scenario import Scenario, load
@@ -317,6 +317,7 @@ def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, adam:
         "td_rmse": float(np.sqrt(np.mean(td ** 2))),
         "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),
         "fallbacks": int(sum(ep.metrics["fallbacks"] for ep in episodes)),
+        "solver_health": solver_health(s for ep in episodes for s in ep.stats),
         "exploration_std": std.tolist(), "wall_s": time.perf_counter() - start,
     }
     return new_theta, diagnostics, episodes

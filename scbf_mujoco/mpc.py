@@ -11,6 +11,7 @@ The controller sees only the measured pose ``x = [x, y, psi]`` and the time.
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from collections.abc import Iterable
@@ -102,7 +103,7 @@ def _solver_options(name: str, tol: float, equality: list[bool], wall_s: float) 
 
 
 FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second gets what is left
-RESERVE_MS = 5.0             # kept back for the previous-plan fallback and scheduling jitter
+RESERVE_MS = 10.0            # kept back for the previous-plan fallback and scheduling jitter
 NAMES = ("x", "y", "psi")
 
 
@@ -258,6 +259,16 @@ class StochasticCbfMpc:
             ValueError: a non-finite or misshaped pose, time or theta.
         """
         start = time.perf_counter()
+        collecting = gc.isenabled()
+        gc.disable()               # a full collection can take ~50 ms: not inside the deadline
+        try:
+            return self._solve(start, x, t, theta, warm_start)
+        finally:
+            if collecting:
+                gc.enable()
+
+    def _solve(self, start: float, x: np.ndarray, t: float, theta: np.ndarray | None,
+               warm_start: np.ndarray | None) -> Solution:
         x, t, theta = self._checked(x, t, theta)
         p = self.parameters(x, t, theta)
         guess = self._warm_start(p) if warm_start is None else np.asarray(warm_start, dtype=float).ravel()

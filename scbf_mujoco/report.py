@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from .learning import LearningResult
+from .mpc import HEALTH_KEYS
 from .reference import path_points
 from .rollout import Episode
 from .scenario import Scenario
@@ -33,13 +34,16 @@ def write_json(path: Path, data: dict) -> Path:
 
 
 def history_csv(result: LearningResult) -> str:
-    """One row per RL step: J, collisions, mean solve time, fallbacks and every theta entry."""
+    """One row per RL step: J, collisions, mean solve time, fallbacks, the solver-health counts
+    (:func:`~scbf_mujoco.mpc.solver_health`) and every theta entry."""
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["rl_step", "J", "collisions", "solve_ms_mean", "fallbacks", *result.theta_names])
+    writer.writerow(["rl_step", "J", "collisions", "solve_ms_mean", "fallbacks", *HEALTH_KEYS, *result.theta_names])
     for i, diag in enumerate(result.diagnostics):
+        health = diag.get("solver_health", {})
         writer.writerow([i + 1, f"{diag['J']:.6g}", diag["collisions"], f"{diag['solve_ms_mean']:.4g}",
-                         diag["fallbacks"], *[f"{v:.8g}" for v in result.thetas[i + 1]]])
+                         diag["fallbacks"], *[health.get(k, "") for k in HEALTH_KEYS],
+                         *[f"{v:.8g}" for v in result.thetas[i + 1]]])
     return buffer.getvalue()
 
 

@@ -295,12 +295,21 @@ def _print_summary(summaries: dict) -> None:
             ("unsafe_step_rate", "unsafe steps", "{:.4f}"), ("min_clearance", "min clearance (m)", "{:.3f}"),
             ("tracking_rmse", "tracking RMSE / goal dist (m)", "{:.3f}"),
             ("closed_loop_cost", "closed-loop cost", "{:.2f}"), ("solve_ms_median", "solve ms median", "{:.2f}"),
-            ("solve_ms_p95", "solve ms p95", "{:.2f}"), ("fallbacks", "fallbacks", "{}")]
+            ("solve_ms_p95", "solve ms p95", "{:.2f}"), ("solve_ms_p99", "solve ms p99", "{:.2f}"),
+            ("solve_ms_max", "solve ms max", "{:.2f}"), ("fallbacks", "fallbacks", "{}"),
+            ("solver_health.timeouts", "solver timeouts", "{}"),
+            ("solver_health.deadline_misses", "deadline misses", "{}")]
+
+    def value(summary: dict, key: str):
+        for part in key.split("."):
+            summary = summary[part]
+        return summary
+
     names = list(summaries)
     print(f"{'':32}" + "".join(f"{n:>18}" for n in names), file=sys.stderr)
     for key, label, fmt in keys:
-        cells = [fmt.format(*summaries[n][key]) if isinstance(summaries[n][key], list) else fmt.format(summaries[n][key])
-                 for n in names]
+        cells = [fmt.format(*value(summaries[n], key)) if isinstance(value(summaries[n], key), list)
+                 else fmt.format(value(summaries[n], key)) for n in names]
         print(f"{label:32}" + "".join(f"{c:>18}" for c in cells), file=sys.stderr)
 
 

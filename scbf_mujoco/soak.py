@@ -1,0 +1,159 @@
+"""Soak test of the controller: ``python -m scbf_mujoco.soak``.
+
+Runs many closed-loop episodes that learning could produce and a robot could meet:
+both paper scenarios, the disturbances of eq. (37) at 1x, 2x and 3x their standard
+deviations, random noise seeds, and theta drawn uniformly inside its bounds (the
+projected DPG step may put it anywhere there). Expected: no exception, no NaN, no
+step past its deadline. Every episode's outcome is appended to ``episodes.jsonl``
+as it ends (an interrupted soak keeps what it did); ``soak.json`` holds the counts
+of each solver outcome, the solve-time median, p99 and max, and the wall time.
+
+Episode i uses scenario ``SCENARIOS[i % 2]``, noise scale ``NOISE_SCALES[(i // 2) % 3]``
+and seed ``--seed * 1_000_000 + i`` for the noise and for theta.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import sys
+import time
+import traceback
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .mpc import HEALTH_KEYS
+
+SCENARIOS = ("tracking", "path_planning")
+NOISE_SCALES = (1.0, 2.0, 3.0)
+
+
+@dataclass(frozen=True)
+class SoakCase:
+    index: int
+    scenario: str
+    noise_scale: float
+    seed: int
+
+
+def cases(episodes: int, seed: int) -> list[SoakCase]:
+    return [SoakCase(i, SCENARIOS[i % len(SCENARIOS)], NOISE_SCALES[(i // len(SCENARIOS)) % len(NOISE_SCALES)],
+                     seed * 1_000_000 + i) for i in range(episodes)]
+
+
+_CONTROLLERS: dict = {}
+
+
+def _controller(name: str):
+    """One controller per scenario and worker process (building one takes seconds)."""
+    from .mpc import StochasticCbfMpc
+    if name not in _CONTROLLERS:
+        _CONTROLLERS[name] = StochasticCbfMpc(name)
+    return _CONTROLLERS[name]
+
+
+def run_case(case: SoakCase, episode_steps: int | None = None) -> dict:
+    """One soak episode; never raises: an exception is part of the record."""
+    from .env import ScbfEnv
+    from .rollout import run_episode
+
+    started = time.perf_counter()
+    record = {"index": case.index, "scenario": case.scenario, "noise_scale": case.noise_scale, "seed": case.seed}
+    try:
+        ctrl = _controller(case.scenario)
+        sc = ctrl.scenario
+        noisy = sc.replace(noise=replace(sc.noise, sigma1=sc.noise.sigma1 * case.noise_scale,
+                                         sigma2=sc.noise.sigma2 * case.noise_scale))
+        if episode_steps:
+            noisy = noisy.replace(episode_steps=episode_steps)
+        rng = np.random.default_rng(case.seed)
+        theta = rng.uniform(ctrl.layout.lower, ctrl.layout.upper)
+        ep = run_episode(ScbfEnv(noisy), ctrl, theta, seed=case.seed)
+        solve_ms = [s.solve_ms for s in ep.stats]
+        finite = bool(np.all(np.isfinite(ep.poses)) and np.all(np.isfinite(ep.inputs)))
+        record.update(ok=True, steps=len(ep.stats), nan=not finite, collided=ep.metrics["collided"],
+                      health=ep.metrics["solver_health"], solve_ms=solve_ms)
+    except Exception as err:           # a soak records what breaks instead of stopping
+        record.update(ok=False, error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc())
+    record["wall_s"] = time.perf_counter() - started
+    return record
+
+
+def summarise(records: list[dict], wall_s: float) -> dict:
+    ok = [r for r in records if r.get("ok")]
+    solve_ms = np.array([t for r in ok for t in r["solve_ms"]]) if ok else np.zeros(0)
+    health = {k: int(sum(r["health"][k] for r in ok)) for k in HEALTH_KEYS}
+    by_case: dict[str, int] = {}
+    for r in records:
+        key = f"{r['scenario']} x{r['noise_scale']:g}"
+        by_case[key] = by_case.get(key, 0) + 1
+    return {
+        "episodes": len(records), "exceptions": len(records) - len(ok),
+        "episodes_with_nan": int(sum(r["nan"] for r in ok)), "steps": int(sum(r["steps"] for r in ok)),
+        "collided_episodes": int(sum(r["collided"] for r in ok)),
+        "solver_health": health,
+        "solve_ms_median": float(np.median(solve_ms)) if solve_ms.size else float("nan"),
+        "solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms.size else float("nan"),
+        "solve_ms_max": float(np.max(solve_ms)) if solve_ms.size else float("nan"),
+        "episodes_per_case": by_case, "wall_s": wall_s,
+        "errors": sorted({r["error"] for r in records if not r.get("ok")})[:20],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.soak", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=1000, help="episodes in all (default 1000)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episode-steps", type=int, help="shorten the episodes (default: the scenarios')")
+    parser.add_argument("--out", default="runs/soak", help="output folder (default runs/soak)")
+    a = parser.parse_args(argv)
+    if a.episodes < 1 or a.workers < 1:
+        parser.error("--episodes and --workers must be >= 1")
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "episodes.jsonl"
+    done = {}
+    if log.is_file():                               # resume: skip the episodes already recorded
+        for line in log.read_text().splitlines():
+            if line.strip():
+                r = json.loads(line)
+                done[r["index"]] = r
+    todo = [c for c in cases(a.episodes, a.seed) if c.index not in done]
+    from tqdm.auto import tqdm
+    started = time.perf_counter()
+    records = list(done.values())
+    with log.open("a") as sink, tqdm(total=a.episodes, initial=len(done), desc="soak", unit="episode") as bar:
+        def keep(record: dict) -> None:
+            records.append(record)
+            sink.write(json.dumps(record) + "\n")
+            sink.flush()
+            bar.update(1)
+            if not record.get("ok"):
+                tqdm.write(f"episode {record['index']}: {record['error']}", file=sys.stderr)
+
+        if a.workers == 1:
+            for case in todo:
+                keep(run_case(case, a.episode_steps))
+        else:
+            import multiprocessing as mp
+            with cf.ProcessPoolExecutor(a.workers, mp_context=mp.get_context("spawn")) as pool:
+                futures = [pool.submit(run_case, c, a.episode_steps) for c in todo]
+                for future in cf.as_completed(futures):
+                    keep(future.result())
+    summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
+    summary.update(seed=a.seed, workers=a.workers, episode_steps=a.episode_steps)
+    from .report import write_json
+    write_json(out / "soak.json", summary)
+    print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))
+    for e in summary["errors"]:
+        print("error:", e, file=sys.stderr)
+    bad = summary["exceptions"] or summary["episodes_with_nan"] or summary["solver_health"]["deadline_misses"]
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
