@@ -33,6 +33,8 @@ import casadi as ca
 import numpy as np
 
 CAN_FORK = "fork" in mp.get_all_start_methods()
+CLOCKS = ("cpu", "wall")
+WALL_BACKSTOP = (10.0, 1.0)   # a CPU-time limit also ends after max(10 x limit, 1 s) of wall time
 WARM_UP_LIMIT_S = 30.0
 CHILD_NICENESS = 5
 
@@ -45,10 +47,11 @@ class Attempt:
     outcome: str         # "success", "failed", "timeout" or "crashed"
     status: str          # the solver's return status (or why it has none)
     iterations: int
-    ms: float
+    ms: float                        # wall time of the attempt, as the caller saw it
     x: np.ndarray | None = None
     lam_g: np.ndarray | None = None
     g: np.ndarray | None = None
+    cpu_ms: float = float("nan")     # CPU time the solver used (its process's clock)
 
     @property
     def success(self) -> bool:
@@ -69,6 +72,19 @@ def _cpu_getter():
 
 
 _current_cpu = _cpu_getter()
+
+
+def _cpu_clock_of(pid: int) -> int | None:
+    """The id of another process's CPU-time clock, for ``time.clock_gettime`` (POSIX), or None."""
+    try:
+        import ctypes
+        clock = ctypes.c_int()
+        if ctypes.CDLL(None).clock_getcpuclockid(pid, ctypes.byref(clock)) == 0:
+            time.clock_gettime(clock.value)
+            return clock.value
+    except (OSError, AttributeError):
+        pass
+    return None
 
 
 def _die_with_parent() -> None:
@@ -169,6 +185,7 @@ class BoundedSolver:
         self._conn = None
         self._finalizer = None
         self._ready = False
+        self._cpu_clock = None
         self._warm_up = warm_up
         self._dead: list = []            # killed children, reaped when the next one starts
 
@@ -189,6 +206,7 @@ class BoundedSolver:
         process.start()
         child.close()
         self._process, self._conn, self._ready = process, parent, not (warm and self._warm_up is not None)
+        self._cpu_clock = _cpu_clock_of(process.pid)
         self._finalizer = weakref.finalize(self, _kill, process, parent)
 
     def _kill(self, wait: bool = True) -> None:
@@ -222,11 +240,39 @@ class BoundedSolver:
         return self._wait_ready(limit_s)
 
     # ------------------------------------------------------------------ solving
-    def solve(self, x0: np.ndarray, p: np.ndarray, time_limit_s: float) -> Attempt:
-        """One solve from guess ``x0`` with parameters ``p``, cut off after ``time_limit_s``.
+    def _child_cpu_s(self) -> float:
+        """CPU time (s) the child has used so far; NaN where the platform cannot tell."""
+        try:
+            return time.clock_gettime(self._cpu_clock)
+        except (OSError, TypeError):
+            return float("nan")
+
+    def _wait_reply(self, time_limit_s: float, start: float, clock: str, cpu0: float) -> bool:
+        """Wait for the child's answer until the limit on the chosen clock; True if it answered.
+
+        On the CPU clock the limit is on the solver's own CPU time, so a machine busy with
+        other work does not cut off a solve that would finish (and results do not depend
+        on the load); a child starved of CPU is still cut off after WALL_BACKSTOP."""
+        if clock == "wall" or not np.isfinite(cpu0):
+            remaining = time_limit_s - (time.perf_counter() - start)
+            return remaining > 0 and self._conn.poll(remaining)
+        backstop = start + max(WALL_BACKSTOP[0] * time_limit_s, WALL_BACKSTOP[1])
+        while True:
+            cpu_left = time_limit_s - (self._child_cpu_s() - cpu0)
+            wall_left = backstop - time.perf_counter()
+            if not cpu_left > 0 or wall_left <= 0:     # NaN: the child is gone
+                return self._conn.poll(0)
+            if self._conn.poll(min(cpu_left, wall_left)):   # its CPU time cannot outrun the wall clock
+                return True
+
+    def solve(self, x0: np.ndarray, p: np.ndarray, time_limit_s: float, clock: str = "wall") -> Attempt:
+        """One solve from guess ``x0`` with parameters ``p``, cut off after ``time_limit_s`` on
+        ``clock``: "wall" (real time) or "cpu" (the solver's CPU time, see :meth:`_wait_reply`).
 
         A child cut off (or dead) is killed at once and replaced at the next request
         (a fork costs ~3 ms, and both processes then pay for copying memory on write)."""
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
         start = time.perf_counter()
         if not self.bounded:
             return self._solve_here(x0, p, start)
@@ -237,42 +283,46 @@ class BoundedSolver:
             self._kill(wait=False)
             self._start()
         reply, ready = None, self._wait_ready(time_limit_s - (time.perf_counter() - start))
+        cpu0 = cpu1 = float("nan")
         if ready:
             a = self._buffers.arrays
             a["x0"][:] = x0
             a["p"][:] = p
             try:
+                cpu0 = self._child_cpu_s()
                 self._conn.send_bytes(_current_cpu().to_bytes(4, "little", signed=True))
-                remaining = time_limit_s - (time.perf_counter() - start)
-                ready = remaining > 0 and self._conn.poll(remaining)
+                ready = self._wait_reply(time_limit_s, start, clock, cpu0)
+                cpu1 = self._child_cpu_s()
                 reply = self._conn.recv() if ready else None
             except (EOFError, OSError):
                 reply, ready = None, True                 # the child died under the solve
         elif self._process.is_alive():
             ready = False                                 # still warming up: out of time
         ms = 1000 * (time.perf_counter() - start)
+        cpu_ms = 1000 * (cpu1 - cpu0)
         if reply is None:
             outcome = "crashed" if ready or not self._process.is_alive() else "timeout"
             self.restarts += 1
             self._kill(wait=False)     # replaced at the next request: forking now would slow this step
             status = ("the solver process died" if outcome == "crashed" else
-                      f"no answer within {1000 * time_limit_s:.1f} ms; solver process killed")
-            return Attempt(self.name, outcome, status, 0, ms)
+                      f"no answer within {1000 * time_limit_s:.1f} ms ({clock} time); solver process killed")
+            return Attempt(self.name, outcome, status, 0, ms, cpu_ms=cpu_ms)
         success, status, iterations, self.last_solver_ms = reply
         a = self._buffers.arrays
         x = a["x"].copy()
         finite = bool(np.all(np.isfinite(x)))
         return Attempt(self.name, "success" if success and finite else "failed", status, iterations, ms,
-                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy())
+                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=cpu_ms)
 
     def _solve_here(self, x0: np.ndarray, p: np.ndarray, start: float) -> Attempt:
         out = self.solver(x0=x0, p=p, lbg=self.lbg, ubg=self.ubg)
         st = self.solver.stats()
         x = np.asarray(out["x"]).ravel()
         success = bool(st.get("success", False)) and bool(np.all(np.isfinite(x)))
+        ms = 1000 * (time.perf_counter() - start)
         return Attempt(self.name, "success" if success else "failed", str(st.get("return_status", "")),
-                       int(st.get("iter_count", 0)), 1000 * (time.perf_counter() - start),
-                       x=x, lam_g=np.asarray(out["lam_g"]).ravel(), g=np.asarray(out["g"]).ravel())
+                       int(st.get("iter_count", 0)), ms,
+                       x=x, lam_g=np.asarray(out["lam_g"]).ravel(), g=np.asarray(out["g"]).ravel(), cpu_ms=ms)
 
 
 def _kill(process, conn, wait: bool = True) -> None:

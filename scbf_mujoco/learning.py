@@ -13,9 +13,16 @@ One RL step:
      lasts many steps, and lambda near 1 lets the advantage see the cost an
      exploratory input saves later, which a linear V cannot carry;
   3. take the policy gradient (29) with the compatible critic,
-     ``grad J = mean_k d pi_k/d theta^T d pi_k/d theta w``, normalise it with an Adam
-     step scaled per parameter, and step ``theta <- Proj(theta - alpha step)`` (28),
-     the projection keeping theta inside its bounds.
+     ``grad J = mean_k d pi_k/d theta^T d pi_k/d theta w``, and step (28) along its
+     steepest descent in coordinates scaled per parameter, projected onto theta's
+     bounds, by the length of a trust region (:class:`TrustRegion`);
+  4. keep the step only if J, re-measured at the new theta on the same noise and
+     exploration seeds (common random numbers), falls: a line search along the
+     estimate's axis (:class:`TrustRegion`), rejecting the step when no point on it
+     lowers J. Why: measured with ``python -m scbf_mujoco.gradcheck``, the estimate
+     from one RL step's batch has a cosine of about +-0.3 with the finite-difference
+     gradient and a sign that flips from batch to batch; Adam, which normalised every
+     entry to the same step, turned that noise into a steady drift of all of them.
 
 A transition whose solve failed, or whose derivative is undefined, is dropped and
 ends its TD segment. A NaN stops the RL step with :class:`LearningError` before
@@ -193,34 +200,53 @@ def policy_gradient(jacobians: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class Adam:
-    """Adam-normalised steps: the size of a step is ~alpha * scale whatever the gradient's size."""
+class TrustRegion:
+    """The step length of the update, in coordinates scaled per parameter, kept by a test on J.
 
-    scale: np.ndarray
-    beta1: float = 0.9
-    beta2: float = 0.999
-    m: np.ndarray | None = None
-    v: np.ndarray | None = None
-    t: int = 0
+    A step goes a distance t along the steepest descent of the scaled gradient
+    (``theta = theta0 + scale * eta``, so ``dJ/d eta = scale * grad``):
+    ``theta' = Proj(theta - t * scale * g_eta / ||g_eta||)``, eq. (28), and is taken only if
+    J, re-measured on the same noise and exploration seeds (common random numbers), falls.
+    The line search tries t = radius, then -radius, radius / 2 and -radius / 2, and keeps
+    the first that lowers J; when none does, the step is rejected. Why both signs: on the
+    tracking task the sign of the estimate is a coin flip from one batch to the next
+    while its axis carries the information (see ``python -m scbf_mujoco.gradcheck``), and
+    the measurement on common random numbers tells the sign reliably. The radius grows
+    after the first try succeeds and halves after a rejection, between ``min_radius`` and
+    ``max_radius``."""
 
-    def step(self, grad: np.ndarray, lr: float) -> np.ndarray:
-        if self.m is None:
-            self.m, self.v = np.zeros_like(grad), np.zeros_like(grad)
-        self.t += 1
-        self.m = self.beta1 * self.m + (1 - self.beta1) * grad
-        self.v = self.beta2 * self.v + (1 - self.beta2) * grad * grad
-        m_hat = self.m / (1 - self.beta1 ** self.t)
-        v_hat = self.v / (1 - self.beta2 ** self.t)
-        return lr * self.scale * m_hat / (np.sqrt(v_hat) + 1e-15)
+    radius: float
+    min_radius: float
+    max_radius: float
+    grow: float = 1.5
+
+    def line(self) -> tuple[float, ...]:
+        """The step lengths the line search tries, in order."""
+        return (self.radius, -self.radius, self.radius / 2, -self.radius / 2)
+
+    def direction(self, grad: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """The unit step of the scaled gradient, mapped back to theta's coordinates."""
+        g_eta = scale * grad
+        norm = np.linalg.norm(g_eta)
+        return scale * g_eta / norm if norm > 0 else np.zeros_like(grad)
+
+    def accepted(self, first_try: bool) -> None:
+        if first_try:
+            self.radius = min(self.radius * self.grow, self.max_radius)
+
+    def rejected(self) -> None:
+        self.radius = max(self.radius / 2, self.min_radius)
 
     def state(self) -> dict:
-        return {"m": None if self.m is None else self.m.tolist(), "v": None if self.v is None else self.v.tolist(),
-                "t": self.t}
+        return {"radius": self.radius}
 
     def load(self, state: dict) -> None:
-        self.m = None if state["m"] is None else np.array(state["m"])
-        self.v = None if state["v"] is None else np.array(state["v"])
-        self.t = int(state["t"])
+        self.radius = float(state["radius"])
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario) -> "TrustRegion":
+        lr = scenario.learning.learning_rate
+        return cls(radius=lr, min_radius=lr / 16, max_radius=8 * lr)
 
 
 def parameter_scale(theta0: np.ndarray) -> np.ndarray:
@@ -263,8 +289,9 @@ def training_seed(seed: int, step: int, episode: int) -> int:
     return seed * 1_000_003 + 1000 * step + episode
 
 
-def _write_checkpoint(out_dir: Path, result: LearningResult, adam: Adam, seed: int, step: int) -> None:
-    payload = {"version": 1, "seed": seed, "next_step": step, "adam": adam.state(), "result": result.to_json()}
+def _write_checkpoint(out_dir: Path, result: LearningResult, region: TrustRegion, seed: int, step: int) -> None:
+    payload = {"version": 2, "seed": seed, "next_step": step, "trust_region": region.state(),
+               "result": result.to_json()}
     tmp = out_dir / (CHECKPOINT + ".tmp")
     tmp.write_text(json.dumps(payload))
     os.replace(tmp, out_dir / CHECKPOINT)
@@ -280,47 +307,97 @@ def read_checkpoint(out_dir: str | Path) -> dict:
         raise LearningError(f"{path}: checkpoint is not valid JSON ({err})") from None
 
 
-def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, adam: Adam, mask: np.ndarray,
-            step: int, seed: int) -> tuple[np.ndarray, dict, list[Episode]]:
-    """One RL step: rollouts, critic, gradient, projected update. Returns the new theta."""
-    scenario = env.scenario
+def exploration_std(scenario: Scenario, step: int) -> np.ndarray:
+    """The exploration std of RL step ``step`` (decaying geometrically)."""
     lc = scenario.learning
-    std = np.asarray(lc.exploration_std) * lc.exploration_decay ** step
+    return np.asarray(lc.exploration_std) * lc.exploration_decay ** step
+
+
+def exploring_episodes(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, step: int,
+                       seed: int, sensitivities: bool = True) -> list[Episode]:
+    """The episodes of RL step ``step``, with exploration (seeds: module doc). The same call with
+    another theta replays the same noise and exploration draws (common random numbers)."""
+    lc = env.scenario.learning
+    std = exploration_std(env.scenario, step)
     episodes = []
-    start = time.perf_counter()
     for b in range(lc.episodes_per_step):
         s = training_seed(seed, step, b)
         explore = CentredExploration(std, env.action_space.low, env.action_space.high, seed=s + 500)
-        episodes.append(run_episode(env, controller, theta, seed=s, explore=explore, sensitivities=True))
+        episodes.append(run_episode(env, controller, theta, seed=s, explore=explore, sensitivities=sensitivities))
+    return episodes
+
+
+def dpg_gradient(scenario: Scenario, episodes: list[Episode], std: np.ndarray,
+                 mask: np.ndarray) -> tuple[np.ndarray, dict]:
+    """The policy gradient (29) with the compatible critic (30)-(32) fitted on the episodes.
+
+    Returns the gradient (zero outside ``mask``) and the critic's diagnostics."""
+    lc = scenario.learning
     batch = batch_from_episodes(scenario, episodes, std)
     gamma = lc.discount
     nu = lstd_value(batch.features, batch.next_features, batch.costs, gamma, lc.critic_ridge)
     td = batch.costs + gamma * batch.next_features @ nu - batch.features @ nu
     targets = advantage_targets(td, batch.segment_end, gamma, lc.critic_lambda)
     w = compatible_weights(batch.psi[:, mask], targets, lc.critic_ridge)
-    w_full = np.zeros(theta.size)
+    w_full = np.zeros(mask.size)
     w_full[mask] = w
     grad = policy_gradient(batch.jacobians, w_full)
     grad[~mask] = 0.0
     for name, value in (("critic", nu), ("advantage weights", w), ("gradient", grad)):
         if not np.all(np.isfinite(value)):
-            raise LearningError(f"RL step {step}: NaN or inf in the {name}; theta left unchanged")
-    delta = adam.step(grad, lc.learning_rate)
-    delta[~mask] = 0.0
-    new_theta = controller.layout.project(theta - delta)                       # eq. (28), projected
-    costs = [ep.costs for ep in episodes]
-    J = float(np.mean([np.sum(gamma ** np.arange(len(c)) * c) for c in costs]))
+            raise LearningError(f"NaN or inf in the {name}; theta left unchanged")
+    return grad, {"transitions": int(len(batch.costs)), "dropped": int(batch.dropped),
+                  "td_rmse": float(np.sqrt(np.mean(td ** 2)))}
+
+
+def discounted_cost(costs: np.ndarray, gamma: float) -> float:
+    """sum_k gamma^k L_k of one episode: its sample of J (27)."""
+    return float(np.sum(gamma ** np.arange(len(costs)) * np.asarray(costs)))
+
+
+def batch_J(episodes: list[Episode], gamma: float) -> float:
+    """The mean discounted RL cost of a batch of episodes."""
+    return float(np.mean([discounted_cost(ep.costs, gamma) for ep in episodes]))
+
+
+def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion, mask: np.ndarray,
+            step: int, seed: int) -> tuple[np.ndarray, dict, list[Episode]]:
+    """One RL step: rollouts, critic, gradient (29), and the update (28) kept only where J,
+    re-measured with common random numbers, does not rise (:class:`TrustRegion`)."""
+    scenario = env.scenario
+    gamma = scenario.learning.discount
+    std = exploration_std(scenario, step)
+    start = time.perf_counter()
+    episodes = exploring_episodes(env, controller, theta, step, seed)
+    try:
+        grad, critic = dpg_gradient(scenario, episodes, std, mask)
+    except LearningError as err:
+        raise LearningError(f"RL step {step}: {err}") from None
+    J = batch_J(episodes, gamma)
+    direction = region.direction(grad, parameter_scale(controller.theta0))
+    direction[~mask] = 0.0
+    new_theta, J_new, tries, length = theta, J, 0, 0.0
+    for tries, t in enumerate(region.line(), start=1):
+        candidate = controller.layout.project(theta - t * direction)
+        J_candidate = batch_J(exploring_episodes(env, controller, candidate, step, seed, sensitivities=False), gamma)
+        if J_candidate < J:
+            new_theta, J_new, length = candidate, J_candidate, t
+            region.accepted(first_try=tries == 1)
+            break
+    else:
+        region.rejected()
     diagnostics = {
-        "step": step, "J": J, "collisions": int(sum(ep.metrics["collided"] for ep in episodes)),
-        "transitions": int(len(batch.costs)), "dropped": int(batch.dropped),
+        "step": step, "J": J, "J_after": J_new, "accepted": bool(new_theta is not theta), "tries": tries,
+        "step_length": float(length), "trust_radius": region.radius,
+        "collisions": int(sum(ep.metrics["collided"] for ep in episodes)),
+        **critic,
         "grad_norm": float(np.linalg.norm(grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
-        "td_rmse": float(np.sqrt(np.mean(td ** 2))),
         "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),
         "fallbacks": int(sum(ep.metrics["fallbacks"] for ep in episodes)),
         "solver_health": solver_health(s for ep in episodes for s in ep.stats),
         "exploration_std": std.tolist(), "wall_s": time.perf_counter() - start,
     }
-    return new_theta, diagnostics, episodes
+    return new_theta.copy(), diagnostics, episodes
 
 
 def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, out_dir: str | Path | None = None,
@@ -345,7 +422,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
     lay = controller.layout
     mask = lay.mask(scenario.learning.learn)
     theta = lay.check(controller.theta0 if theta0 is None else theta0)
-    adam = Adam(scale=parameter_scale(theta))
+    region = TrustRegion.for_scenario(scenario)
     result = LearningResult(theta_names=list(lay.names), thetas=[theta.copy()])
     first = 0
     out = Path(out_dir) if out_dir is not None else None
@@ -360,8 +437,9 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
         result = LearningResult.from_json(state["result"])
         if result.theta_names != list(lay.names):
             raise LearningError(f"{out}: the checkpoint's theta does not fit this scenario's controller")
-        adam = Adam(scale=parameter_scale(result.thetas[0]))
-        adam.load(state["adam"])
+        if "trust_region" not in state:
+            raise LearningError(f"{out}: the checkpoint was written by an older version; start a new run")
+        region.load(state["trust_region"])
         theta = result.theta.copy()
         first = int(state["next_step"])
     bar = None
@@ -371,7 +449,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
     started = time.perf_counter() - result.wall_s
     try:
         for step in range(first, steps):
-            theta, diag, episodes = rl_step(env, controller, theta, adam, mask, step, seed)
+            theta, diag, episodes = rl_step(env, controller, theta, region, mask, step, seed)
             result.thetas.append(theta.copy())
             result.J.append(diag["J"])
             result.collisions.append(diag["collisions"])
@@ -379,7 +457,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
             result.paths.append(np.round(episodes[0].poses[:, :2], 4).tolist())
             result.wall_s = time.perf_counter() - started
             if out is not None:
-                _write_checkpoint(out, result, adam, seed, step + 1)
+                _write_checkpoint(out, result, region, seed, step + 1)
             if bar is not None:
                 bar.set_postfix(J=f"{diag['J']:.2f}", collisions=f"{diag['collisions']}/{len(episodes)}")
                 bar.update(1)

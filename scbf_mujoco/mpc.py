@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from . import codegen
-from .bounded import Attempt, BoundedSolver
+from .bounded import CLOCKS, Attempt, BoundedSolver
 from . import ocp as ocp_mod
 from .dynamics import NU, NX
 from .params import ThetaLayout
@@ -125,19 +125,26 @@ class StochasticCbfMpc:
         compiled: compiled NLP callbacks (:mod:`scbf_mujoco.codegen`); default when a C
             compiler is there.
         deadline_ms: time per call of :meth:`act`, > RESERVE_MS.
+        deadline_clock: "cpu" (default: the scenario's) limits the solvers' CPU time, so
+            that results do not depend on how busy the machine is (simulation, learning,
+            benchmarks); "wall" limits real time, as a robot needs. Either way no solve
+            runs unbounded, and ``deadline_missed`` compares the call's wall time.
         isolate: run the solvers in child processes, so that they can be cut off
             (default: where ``fork`` exists; otherwise the deadline cannot be enforced).
     """
 
     def __init__(self, scenario: str | Scenario, backoff: str | None = None, horizon: int | None = None,
                  solver: str = "fatrop", tol: float = 1e-6, compiled: bool | None = None,
-                 deadline_ms: float | None = None, isolate: bool | None = None):
+                 deadline_ms: float | None = None, isolate: bool | None = None, deadline_clock: str | None = None):
         self.scenario = load(scenario)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         self.deadline_ms = float(self.scenario.controller.deadline_ms if deadline_ms is None else deadline_ms)
         if not math.isfinite(self.deadline_ms) or self.deadline_ms <= RESERVE_MS:
             raise ValueError(f"deadline_ms must be a number > {RESERVE_MS:g}, got {deadline_ms!r}")
+        self.deadline_clock = deadline_clock or self.scenario.controller.deadline_clock
+        if self.deadline_clock not in CLOCKS:
+            raise ValueError(f"deadline_clock must be one of {', '.join(CLOCKS)}, got {deadline_clock!r}")
         self.backoff = backoff or self.scenario.controller.backoff
         self.horizon = int(horizon or self.scenario.controller.horizon)
         self.footprint = robot_geometry(self.scenario).footprint_radius
@@ -276,12 +283,15 @@ class StochasticCbfMpc:
         attempts: list[Attempt] = []
         result = None
         for n, name in enumerate(self._order):
-            left = budget_s - (time.perf_counter() - start)
+            if self.deadline_clock == "wall":
+                left = budget_s - (time.perf_counter() - start)
+            else:
+                left = budget_s - sum(np.nan_to_num(a.cpu_ms, nan=a.ms) for a in attempts) / 1000
             limit = min(left, FIRST_CHOICE_SHARE * budget_s) if n < len(self._order) - 1 else left
             if limit <= 0:
                 attempts.append(Attempt(name, "timeout", "no time left in this step's deadline", 0, 0.0))
                 continue
-            attempt = self.solvers[name].solve(guess, p, limit)
+            attempt = self.solvers[name].solve(guess, p, limit, clock=self.deadline_clock)
             attempts.append(attempt)
             if attempt.success:
                 result = attempt

@@ -176,3 +176,46 @@ def side_by_side(left: Sequence[np.ndarray], right: Sequence[np.ndarray]) -> lis
     pad = lambda seq: list(seq) + [seq[-1]] * (n - len(seq))
     gap = np.full((left[0].shape[0], 6, 3), 255, dtype=np.uint8)
     return [np.concatenate([a, gap, b], axis=1) for a, b in zip(pad(left), pad(right))]
+
+
+def seeds_figure(path: Path, metrics: dict) -> Path:
+    """J(pi_theta) per RL step for every learning seed of a protocol run (log scale)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    for record in metrics["per_seed"]:
+        ax.plot(np.arange(1, len(record["J"]) + 1), record["J"], lw=1.2, label=f"seed {record['seed']}")
+    ax.set_yscale("log")
+    ax.set_xlabel("RL step")
+    ax.set_ylabel(r"$J(\pi_\theta)$ (batch mean)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{metrics['scenario']}: learning from {len(metrics['per_seed'])} seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def seeds_table(metrics: dict) -> str:
+    """The per-seed table of a protocol run, as Markdown (the README's format)."""
+    nominal = metrics["nominal"]
+    lines = ["| | J step 1 | J last | collision rate (95% CI) | tracking RMSE (m) | closed-loop cost |",
+             "| --- | --- | --- | --- | --- | --- |",
+             f"| nominal | | | {nominal['collision_rate']:.0%} ({nominal['collision_rate_ci95'][0]:.0%}-"
+             f"{nominal['collision_rate_ci95'][1]:.0%}) | {nominal['tracking_rmse']:.3f} | "
+             f"{nominal['closed_loop_cost']:.2f} |"]
+    for r in metrics["per_seed"]:
+        m = r["learned"]
+        lines.append(f"| seed {r['seed']} | {r['J'][0]:.2f} | {r['J'][-1]:.2f} | {m['collision_rate']:.0%} "
+                     f"({m['collision_rate_ci95'][0]:.0%}-{m['collision_rate_ci95'][1]:.0%}) | "
+                     f"{m['tracking_rmse']:.3f} | {m['closed_loop_cost']:.2f} |")
+    agg = metrics["aggregate"]
+    lines.append(f"| mean ± std | | | {agg['collision_rate']['mean']:.1%} ± {agg['collision_rate']['std']:.1%} "
+                 f"(pooled {agg['pooled_collision_rate']:.1%}, {agg['pooled_collision_rate_ci95'][0]:.1%}-"
+                 f"{agg['pooled_collision_rate_ci95'][1]:.1%}) | {agg['tracking_rmse']['mean']:.3f} ± "
+                 f"{agg['tracking_rmse']['std']:.3f} | {agg['closed_loop_cost']['mean']:.2f} ± "
+                 f"{agg['closed_loop_cost']['std']:.2f} |")
+    return "\n".join(lines)

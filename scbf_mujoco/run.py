@@ -40,6 +40,8 @@ class Options:
     json: str | None
     quiet: bool
     episode_steps: int | None
+    seeds: tuple[int, ...] = ()
+    workers: int = 2
 
 
 def parse_args(argv: Sequence[str] | None) -> Options:
@@ -61,8 +63,27 @@ def parse_args(argv: Sequence[str] | None) -> Options:
     parser.add_argument("--resume", metavar="DIR", help="continue an interrupted learning run from its checkpoint")
     parser.add_argument("--json", metavar="FILE", help="also write the metrics to this file")
     parser.add_argument("--episode-steps", type=int, metavar="T", help="override the scenario's episode length")
+    parser.add_argument("--seeds", metavar="SPEC",
+                        help="learn from each of these seeds (e.g. 1-5 or 1,4,9) and evaluate every learned theta "
+                             "on the same held-out episodes (those of --seed); writes per-seed and aggregate metrics")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="N",
+                        help="worker processes for --seeds (default: the cores)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print only the output folder and errors")
     a = parser.parse_args(argv)
+    seeds: tuple[int, ...] = ()
+    if a.seeds is not None:
+        from .protocol import parse_seeds
+        try:
+            seeds = tuple(parse_seeds(a.seeds))
+        except ValueError as err:
+            parser.error(f"--seeds: {err}")
+        if a.theta or a.resume:
+            parser.error("--seeds learns from each seed: it excludes --theta and --resume (rerun with the same "
+                         "--out to resume)")
+        if a.rl_steps == 0:
+            parser.error("--seeds needs --rl-steps >= 1")
+    if a.workers < 1:
+        parser.error("--workers must be >= 1")
     if a.rl_steps is not None and a.rl_steps < 0:
         parser.error("--rl-steps must be >= 0")
     if a.eval_episodes < 1:
@@ -73,7 +94,7 @@ def parse_args(argv: Sequence[str] | None) -> Options:
         parser.error("--theta and --resume exclude each other")
     return Options(scenario=a.scenario, render=a.render, rl_steps=a.rl_steps, theta=a.theta,
                    eval_episodes=a.eval_episodes, seed=a.seed, backoff=a.backoff, out=a.out, resume=a.resume,
-                   json=a.json, quiet=a.quiet, episode_steps=a.episode_steps)
+                   json=a.json, quiet=a.quiet, episode_steps=a.episode_steps, seeds=seeds, workers=a.workers)
 
 
 # ----------------------------------------------------------------------------- setup
@@ -144,7 +165,8 @@ def _load_setup(opts: Options):
         parent = target.parent if str(target.parent) else Path(".")
         if not parent.is_dir() or not os.access(parent, os.W_OK):
             raise UsageError(f"cannot write --json {target}: {parent} is not a writable folder")
-    out = _writable_folder(out, fresh=not opts.resume)     # last: nothing is created for bad input
+    # last: nothing is created for bad input; a --seeds protocol may continue in its own folder
+    out = _writable_folder(out, fresh=not (opts.resume or (opts.seeds and (out / "config.toml").is_file())))
     return scenario, seed, rl_steps, theta_file, out
 
 
@@ -164,6 +186,8 @@ class Log:
 def run(opts: Options) -> Path:
     scenario, seed, rl_steps, theta_file, out = _load_setup(opts)
     log = Log(opts.quiet)
+    if opts.seeds:
+        return run_seeds(opts, scenario, rl_steps, out, log)
 
     from . import report
     from .evaluation import evaluate, evaluation_seeds
@@ -192,8 +216,10 @@ def run(opts: Options) -> Path:
         def on_step(step: int, res: LearningResult) -> None:
             if not log.tty and not log.quiet:
                 d = res.diagnostics[-1]
+                kept = (f"step kept (J -> {d['J_after']:.2f} on the same seeds)" if d["accepted"]
+                        else "step rejected (J rose on the same seeds)")
                 log(f"  RL step {step + 1}/{rl_steps}: J = {d['J']:.2f}, collisions "
-                    f"{d['collisions']}/{scenario.learning.episodes_per_step}, {d['wall_s']:.1f} s")
+                    f"{d['collisions']}/{scenario.learning.episodes_per_step}, {kept}, {d['wall_s']:.1f} s")
 
         try:
             result = learn(scenario, rl_steps=rl_steps, seed=seed, out_dir=out, resume=bool(opts.resume),
@@ -255,6 +281,36 @@ def run(opts: Options) -> Path:
 
     if not opts.quiet:
         _print_summary(summaries)
+    print(out)
+    return out
+
+
+def run_seeds(opts: Options, scenario, rl_steps: int, out: Path, log: "Log") -> Path:
+    """The multi-seed protocol (:mod:`scbf_mujoco.protocol`)."""
+    from . import report
+    from .evaluation import evaluation_seeds
+    from .protocol import run_protocol
+    from .scenario import dumps_toml, to_dict
+
+    config = to_dict(scenario)
+    config["run"] = {"seeds": list(opts.seeds), "rl_steps": rl_steps, "eval_episodes": opts.eval_episodes,
+                     "evaluation_seed": opts.seed, "backoff": scenario.controller.backoff,
+                     "episode_steps": scenario.episode_steps}
+    report.write_atomic(out / "config.toml", dumps_toml(config))
+    log(f"scbf_mujoco: {scenario.name}, learning seeds {', '.join(map(str, opts.seeds))}, {rl_steps} RL steps each, "
+        f"{opts.workers} workers; output in {out}")
+    started = time.perf_counter()
+    metrics = run_protocol(scenario, list(opts.seeds), rl_steps, evaluation_seeds(opts.seed, opts.eval_episodes),
+                           out, opts.workers, log)
+    metrics["wall_s"] = time.perf_counter() - started
+    report.write_json(out / "metrics.json", metrics)
+    if opts.json:
+        report.write_json(Path(opts.json), metrics)
+    if opts.render:
+        (out / "figures").mkdir(exist_ok=True)
+        report.seeds_figure(out / "figures" / "J_seeds.png", metrics)
+    if not opts.quiet:
+        print(report.seeds_table(metrics), file=sys.stderr)
     print(out)
     return out
 

@@ -104,6 +104,7 @@ class ControllerConfig:
     lqr_speed: float = 0.5
     sigma_hat: tuple[float, float, float] = (0.0, 0.0, 0.0)
     deadline_ms: float = 90.0     # per control step; default 1000 Ts - PHYSICS_MARGIN_MS
+    deadline_clock: str = "cpu"   # "cpu": the solvers' CPU time (load-independent); "wall": real time
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,8 @@ class LearningConfig:
     input_weight: float = 0.01
     collision_penalty: float = 50.0
     violation_penalty: float = 50.0
+    proximity_margin: float = 0.0      # m of clearance below which the gap costs (see cost.py)
+    proximity_penalty: float = 0.0     # per m of that margin lost
     critic_ridge: float = 1e-6
     critic_lambda: float = 0.0
     learn: tuple[str, ...] = ("all",)
@@ -300,6 +303,7 @@ def _parse_controller(r: _Reader, Ts: float) -> ControllerConfig:
         lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
         sigma_hat=r.vector("sigma_hat", 3, d.sigma_hat, ge=0.0),
         deadline_ms=r.number("deadline_ms", default_deadline_ms(Ts), gt=0.0, le=1000.0 * Ts),
+        deadline_clock=r.string("deadline_clock", d.deadline_clock, choices=("cpu", "wall")),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")
@@ -323,6 +327,8 @@ def _parse_learning(r: _Reader) -> LearningConfig:
         input_weight=r.number("input_weight", d.input_weight, ge=0.0),
         collision_penalty=r.number("collision_penalty", d.collision_penalty, ge=0.0),
         violation_penalty=r.number("violation_penalty", d.violation_penalty, ge=0.0),
+        proximity_margin=r.number("proximity_margin", d.proximity_margin, ge=0.0),
+        proximity_penalty=r.number("proximity_penalty", d.proximity_penalty, ge=0.0),
         critic_ridge=r.number("critic_ridge", d.critic_ridge, ge=0.0),
         critic_lambda=r.number("critic_lambda", d.critic_lambda, ge=0.0, le=1.0),
         learn=tuple(learn),

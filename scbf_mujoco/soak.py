@@ -47,15 +47,15 @@ def cases(episodes: int, seed: int) -> list[SoakCase]:
 _CONTROLLERS: dict = {}
 
 
-def _controller(name: str):
+def _controller(name: str, clock: str):
     """One controller per scenario and worker process (building one takes seconds)."""
     from .mpc import StochasticCbfMpc
-    if name not in _CONTROLLERS:
-        _CONTROLLERS[name] = StochasticCbfMpc(name)
-    return _CONTROLLERS[name]
+    if (name, clock) not in _CONTROLLERS:
+        _CONTROLLERS[name, clock] = StochasticCbfMpc(name, deadline_clock=clock)
+    return _CONTROLLERS[name, clock]
 
 
-def run_case(case: SoakCase, episode_steps: int | None = None) -> dict:
+def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wall") -> dict:
     """One soak episode; never raises: an exception is part of the record."""
     from .env import ScbfEnv
     from .rollout import run_episode
@@ -63,7 +63,7 @@ def run_case(case: SoakCase, episode_steps: int | None = None) -> dict:
     started = time.perf_counter()
     record = {"index": case.index, "scenario": case.scenario, "noise_scale": case.noise_scale, "seed": case.seed}
     try:
-        ctrl = _controller(case.scenario)
+        ctrl = _controller(case.scenario, clock)
         sc = ctrl.scenario
         noisy = sc.replace(noise=replace(sc.noise, sigma1=sc.noise.sigma1 * case.noise_scale,
                                          sigma2=sc.noise.sigma2 * case.noise_scale))
@@ -110,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episode-steps", type=int, help="shorten the episodes (default: the scenarios')")
     parser.add_argument("--out", default="runs/soak", help="output folder (default runs/soak)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="what the deadline limits (default wall: the real-time guarantee)")
     a = parser.parse_args(argv)
     if a.episodes < 1 or a.workers < 1:
         parser.error("--episodes and --workers must be >= 1")
@@ -137,15 +139,15 @@ def main(argv: list[str] | None = None) -> int:
 
         if a.workers == 1:
             for case in todo:
-                keep(run_case(case, a.episode_steps))
+                keep(run_case(case, a.episode_steps, a.clock))
         else:
             import multiprocessing as mp
             with cf.ProcessPoolExecutor(a.workers, mp_context=mp.get_context("spawn")) as pool:
-                futures = [pool.submit(run_case, c, a.episode_steps) for c in todo]
+                futures = [pool.submit(run_case, c, a.episode_steps, a.clock) for c in todo]
                 for future in cf.as_completed(futures):
                     keep(future.result())
     summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
-    summary.update(seed=a.seed, workers=a.workers, episode_steps=a.episode_steps)
+    summary.update(seed=a.seed, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
     from .report import write_json
     write_json(out / "soak.json", summary)
     print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))

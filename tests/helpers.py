@@ -16,7 +16,7 @@ class FailingSolver:
     def __init__(self, name: str):
         self.name = name
 
-    def solve(self, x0, p, time_limit_s):
+    def solve(self, x0, p, time_limit_s, clock="wall"):
         return Attempt(self.name, "failed", f"{self.name}: made to fail", 0, 0.0)
 
     def close(self):

@@ -42,7 +42,7 @@ def within(seconds: float, fn, *args, **kwargs):
 
 @pytest.fixture(scope="module")
 def planner():
-    ctrl = StochasticCbfMpc("path_planning", compiled=False)
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_clock="wall")   # the real-time guarantee
     yield ctrl
     ctrl.close()
 
@@ -87,9 +87,21 @@ def test_act_answers_the_captured_hang_within_its_deadline(planner, hang_inputs)
     assert health["timeouts"] == st.timeouts and health["first_choice_failed"] == 1
 
 
+def test_cpu_clock_cuts_off_the_captured_hang_too(hang_inputs):
+    d = hang_inputs
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_clock="cpu")
+    try:
+        started = time.perf_counter()
+        attempt = within(10, ctrl.solvers["fatrop"].solve, d["guess"], d["p"], 0.1, clock="cpu")
+        assert attempt.outcome == "timeout" and 100 <= attempt.cpu_ms < 130
+        assert time.perf_counter() - started < 1.0
+    finally:
+        ctrl.close()
+
+
 def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
     d = hang_inputs
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_ms=600.0)
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_ms=600.0, deadline_clock="wall")
     try:
         solution = within(10, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
         st = solution.stats
@@ -105,6 +117,7 @@ def test_a_crashed_solver_process_is_a_failed_solve_and_is_replaced(planner):
     fatrop = planner.solvers["fatrop"]
     fatrop.warm_up()
     os.kill(fatrop._process.pid, signal.SIGKILL)
+    fatrop._process.join(timeout=5)                  # dead between two requests
     planner.reset()
     solution = within(10, planner.solve, np.array([0.0, 0.0, 0.0]), 0.0)
     assert solution.stats.success                    # the dead child was replaced before the request

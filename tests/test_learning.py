@@ -201,3 +201,34 @@ def test_whitened_compatible_critic_recovers_the_true_gradient_with_anisotropic_
     print(f"relative error: whitened {error:.3f}, unwhitened {naive_error:.3f}")
     assert error < 0.05
     assert naive_error > 0.3
+
+
+def crawling_toy(**learning_changes):
+    """The toy with the input weight R_v far too high: the robot crawls towards its goal."""
+    sc = toy_scenario(learn=("R",), tracking_weight=1.0, **learning_changes)
+    return sc.replace(controller=dataclasses.replace(sc.controller, R=(20.0, 0.5), horizon=10))
+
+
+def test_dpg_gradient_points_like_common_random_number_differences():
+    """The learner's DPG estimate against central differences of J with common random numbers."""
+    from scbf_mujoco import gradcheck
+    sc = crawling_toy()
+    result = gradcheck.check(sc, fd_episodes=2, batches=2, rel_h=0.1, workers=1, progress=False)
+    print("cosines per batch", result["cosine_per_batch"], "FD", result["fd_gradient"])
+    assert result["fd_gradient"]["R_v"] > 0                 # crawling costs: lowering R_v lowers J
+    assert result["cosine_of_mean"] > 0 and all(c > 0 for c in result["cosine_per_batch"])
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_short_learning_run_lowers_J_from_several_seeds(tmp_path, seed):
+    sc = crawling_toy(learning_rate=0.1)
+    ctrl = StochasticCbfMpc(sc, compiled=False)
+    result = learn(sc, rl_steps=3, seed=seed, out_dir=tmp_path, controller=ctrl, progress=False)
+    kept = [d for d in result.diagnostics if d["accepted"]]
+    assert kept and all(d["J_after"] <= d["J"] for d in kept)
+    env = ScbfEnv(sc)
+    seeds = evaluation_seeds(seed, 3)
+    before, _ = evaluate(env, ctrl, result.thetas[0], seeds)
+    after, _ = evaluate(env, ctrl, result.theta, seeds)
+    print(f"seed {seed}: held-out closed-loop cost {before['closed_loop_cost']:.3f} -> {after['closed_loop_cost']:.3f}")
+    assert after["closed_loop_cost"] < before["closed_loop_cost"]

@@ -1,0 +1,148 @@
+"""Check the DPG estimate against an independent gradient: ``python -m scbf_mujoco.gradcheck``.
+
+The independent gradient is a central finite difference of J(theta) (27) with common
+random numbers: the same noise seeds for theta + h e_j and theta - h e_j, no
+exploration, J the mean discounted RL cost of the episodes. The DPG estimate is the
+learner's own (:func:`scbf_mujoco.learning.dpg_gradient`) from batches of the size
+used in learning, at the same theta. Both are compared in the coordinates the update
+steps in (each entry times its step scale, :func:`~scbf_mujoco.learning.parameter_scale`):
+the cosine per batch, its mean, and the cosine of the batches' mean.
+
+Episodes run in parallel worker processes (``--workers``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .scenario import Scenario, load
+
+FD_SEED_BASE = 555_000          # disjoint from training (learning.training_seed) and evaluation seeds
+
+_CACHE: dict = {}
+
+
+def _setup(scenario: Scenario):
+    from .env import ScbfEnv
+    from .mpc import StochasticCbfMpc
+    if scenario not in _CACHE:
+        _CACHE[scenario] = (ScbfEnv(scenario), StochasticCbfMpc(scenario))
+    return _CACHE[scenario]
+
+
+def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
+    """Discounted RL cost of one episode without exploration (a sample of J)."""
+    from .learning import discounted_cost
+    from .rollout import run_episode
+    env, ctrl = _setup(scenario)
+    ep = run_episode(env, ctrl, theta, seed=seed)
+    return discounted_cost(ep.costs, scenario.learning.discount)
+
+
+def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) -> np.ndarray:
+    """The learner's DPG estimate from one RL step's batch of exploring episodes."""
+    from .learning import dpg_gradient, exploration_std, exploring_episodes
+    env, ctrl = _setup(scenario)
+    mask = ctrl.layout.mask(scenario.learning.learn)
+    episodes = exploring_episodes(env, ctrl, theta, step, seed)
+    return dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> float:
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    return float(a @ b / (na * nb)) if na > 0 and nb > 0 else float("nan")
+
+
+def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int = 6, batches: int = 8,
+          rel_h: float = 0.05, workers: int = 2, seed: int = 0, progress: bool = True) -> dict:
+    """Finite-difference and DPG gradients at theta (default theta0); see the module doc."""
+    from .learning import parameter_scale
+    from .params import layout
+    lay = layout(scenario)
+    theta = lay.initial.copy() if theta is None else lay.check(theta)
+    mask = lay.mask(scenario.learning.learn)
+    scale = parameter_scale(lay.initial)
+    entries = np.flatnonzero(mask)
+    fd_seeds = [FD_SEED_BASE + seed * 1000 + i for i in range(fd_episodes)]
+    jobs = []
+    for i in entries:
+        h = rel_h * scale[i]
+        up, dn = theta.copy(), theta.copy()
+        up[i], dn[i] = min(theta[i] + h, lay.upper[i]), max(theta[i] - h, lay.lower[i])
+        for s in fd_seeds:
+            jobs.append(("fd", i, +1, up[i] - dn[i], episode_J, (scenario, up, s)))
+            jobs.append(("fd", i, -1, up[i] - dn[i], episode_J, (scenario, dn, s)))
+    for b in range(batches):
+        jobs.append(("dpg", b, 0, 0.0, batch_gradient, (scenario, theta, 7_000 + seed * 100 + b, 0)))
+    started = time.perf_counter()
+    results = {}
+    from tqdm.auto import tqdm
+    if workers == 1:
+        for *key, fn, args in tqdm(jobs, desc="gradient check", disable=not progress):
+            results[tuple(key)] = fn(*args)
+    else:
+        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(fn, *args): key for (*key, fn, args) in jobs}
+            for future in tqdm(cf.as_completed(futures), total=len(futures), desc="gradient check",
+                               disable=not progress):
+                results[tuple(futures[future])] = future.result()
+    fd = np.zeros(lay.size)
+    fd_per_seed = {}
+    for (kind, i, sign, width), value in results.items():
+        if kind == "fd":
+            fd[i] += sign * value / width / fd_episodes
+            fd_per_seed.setdefault(int(i), []).append(sign * value / width)
+    dpg = np.array([results[("dpg", b, 0, 0.0)] for b in range(batches)])
+    scaled_fd = (fd * scale)[mask]
+    scaled_dpg = (dpg * scale)[:, mask]
+    per_batch = [cosine(g, scaled_fd) for g in scaled_dpg]
+    names = [lay.names[i] for i in entries]
+    top = np.argsort(-np.abs(scaled_fd))[:8]
+    return {
+        "scenario": scenario.name, "fd_episodes": fd_episodes, "batches": batches,
+        "episodes_per_batch": scenario.learning.episodes_per_step, "rel_h": rel_h,
+        "cosine_per_batch": per_batch, "cosine_mean": float(np.nanmean(per_batch)),
+        "cosine_of_mean": cosine(scaled_dpg.mean(axis=0), scaled_fd),
+        "sign_agreement_top8": {names[j]: {"fd": float(fd[entries[j]]), "dpg_mean": float(dpg[:, entries[j]].mean()),
+                                           "dpg_positive_share": float(np.mean(dpg[:, entries[j]] > 0))}
+                                for j in top},
+        "fd_gradient": {n: float(fd[i]) for n, i in zip(names, entries)},
+        "dpg_gradients": [{n: float(g[i]) for n, i in zip(names, entries)} for g in dpg],
+        "wall_s": time.perf_counter() - started,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.gradcheck", description=__doc__.split("\n\n")[0])
+    parser.add_argument("scenario", nargs="?", default="tracking")
+    parser.add_argument("--fd-episodes", type=int, default=6, help="noise seeds per finite difference (default 6)")
+    parser.add_argument("--batches", type=int, default=8, help="independent DPG batches (default 8)")
+    parser.add_argument("--rel-h", type=float, default=0.05, help="step h as a share of each entry's scale")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--theta", help="theta.json to check at (default theta0)")
+    parser.add_argument("--json", help="write the full result here")
+    a = parser.parse_args(argv)
+    scenario = load(a.scenario)
+    theta = None
+    if a.theta:
+        from .params import layout, load_json
+        theta = load_json(a.theta, layout(scenario))
+    result = check(scenario, theta, a.fd_episodes, a.batches, a.rel_h, a.workers, a.seed)
+    if a.json:
+        Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: result[k] for k in ("scenario", "episodes_per_batch", "cosine_per_batch", "cosine_mean",
+                                            "cosine_of_mean", "sign_agreement_top8", "wall_s")}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

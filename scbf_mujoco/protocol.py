@@ -1,0 +1,127 @@
+"""The multi-seed protocol: learn from each of several seeds, evaluate every learned theta
+on the same held-out episodes, and report each seed and the spread across them.
+
+    python -m scbf_mujoco.run tracking --seeds 1-5
+
+A learned result holds only across learning seeds: ``metrics.json`` holds every seed's
+figures (never only the best), their mean, standard deviation, minimum and maximum,
+and the collision rate of all seeds' episodes pooled with its Wilson 95% interval.
+Each seed learns in its own folder ``seed-<s>/`` with its own checkpoint, so an
+interrupted protocol resumes where it stopped (same command, same ``--out``).
+Seeds run in parallel worker processes (``--workers``).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import re
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .scenario import Scenario
+
+AGGREGATED = ("collision_rate", "unsafe_step_rate", "tracking_rmse", "closed_loop_cost", "min_clearance",
+              "solve_ms_median", "fallbacks")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1-5"`` -> [1, 2, 3, 4, 5]; ``"1,4,9"`` -> [1, 4, 9]; ranges and lists mix."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)\s*-\s*(\d+)", part)
+        if m:
+            lo, hi = int(m.group(1)), int(m.group(2))
+            if hi < lo:
+                raise ValueError(f"seed range {part!r} runs backwards")
+            seeds.extend(range(lo, hi + 1))
+        elif re.fullmatch(r"\d+", part):
+            seeds.append(int(part))
+        else:
+            raise ValueError(f"cannot read seeds {text!r}: use a range like 1-5 or a list like 1,4,9")
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds {text!r} repeat a seed")
+    return seeds
+
+
+def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds: list[int], out_dir: str) -> dict:
+    """One seed of the protocol (runs in a worker): learn (resuming a checkpoint), then evaluate."""
+    from . import report
+    from .env import ScbfEnv
+    from .evaluation import evaluate
+    from .learning import CHECKPOINT, learn
+    from .mpc import StochasticCbfMpc
+    from .params import save_json
+
+    out = Path(out_dir)
+    controller = StochasticCbfMpc(scenario)
+    result = learn(scenario, rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file(),
+                   controller=controller, progress=False)
+    save_json(out / "theta.json", controller.layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
+                                                                           "rl_steps": rl_steps})
+    report.write_atomic(out / "history.csv", report.history_csv(result))
+    summary, _ = evaluate(ScbfEnv(scenario), controller, result.theta, eval_seeds)
+    record = {"seed": seed, "learned": summary, "J": result.J, "accepted_steps": int(sum(d.get("accepted", True)
+                                                                                       for d in result.diagnostics)),
+              "learning_wall_s": result.wall_s}
+    report.write_json(out / "metrics.json", record)
+    controller.close()
+    return record
+
+
+def evaluate_nominal(scenario: Scenario, eval_seeds: list[int]) -> dict:
+    """The nominal controller (theta0) on the held-out episodes (runs in a worker)."""
+    from .env import ScbfEnv
+    from .evaluation import evaluate
+    from .mpc import StochasticCbfMpc
+    controller = StochasticCbfMpc(scenario)
+    summary, _ = evaluate(ScbfEnv(scenario), controller, controller.theta0, eval_seeds)
+    controller.close()
+    return summary
+
+
+def aggregate(per_seed: list[dict], nominal: dict) -> dict:
+    """Mean, spread and pooled interval across seeds, beside the nominal controller's figures."""
+    from .evaluation import wilson_interval
+    out: dict = {}
+    for key in AGGREGATED:
+        values = np.array([r["learned"][key] for r in per_seed], dtype=float)
+        out[key] = {"mean": float(values.mean()), "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+                    "min": float(values.min()), "max": float(values.max()), "per_seed": values.tolist()}
+    episodes = sum(r["learned"]["episodes"] for r in per_seed)
+    collided = sum(round(r["learned"]["collision_rate"] * r["learned"]["episodes"]) for r in per_seed)
+    out["pooled_collision_rate"] = collided / episodes
+    out["pooled_collision_rate_ci95"] = list(wilson_interval(collided, episodes))
+    out["J_first_last"] = [[r["J"][0], r["J"][-1]] if r["J"] else [] for r in per_seed]
+    out["seeds_at_most_5pct_collisions"] = int(sum(r["learned"]["collision_rate"] <= 0.05 for r in per_seed))
+    out["rmse_ratio_to_nominal"] = [r["learned"]["tracking_rmse"] / nominal["tracking_rmse"] for r in per_seed]
+    return out
+
+
+def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds: list[int], out: Path,
+                 workers: int, log: Callable[[str], None]) -> dict:
+    """Learn from every seed and evaluate; returns the metrics written to ``out/metrics.json``."""
+    jobs = {("nominal", -1): (evaluate_nominal, (scenario, eval_seeds))}
+    for s in seeds:
+        jobs[("seed", s)] = (learn_and_evaluate, (scenario, s, rl_steps, eval_seeds, str(out / f"seed-{s}")))
+    results: dict = {}
+    with cf.ProcessPoolExecutor(max(1, workers), mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(fn, *args): key for key, (fn, args) in jobs.items()}
+        for future in cf.as_completed(futures):
+            key = futures[future]
+            results[key] = future.result()
+            if key[0] == "seed":
+                r = results[key]
+                first_last = f"J {r['J'][0]:.2f} -> {r['J'][-1]:.2f}, " if r["J"] else ""
+                log(f"  seed {key[1]}: {first_last}collision rate {r['learned']['collision_rate']:.3f}, "
+                    f"tracking {r['learned']['tracking_rmse']:.3f}")
+            else:
+                log(f"  nominal: collision rate {results[key]['collision_rate']:.3f}")
+    per_seed = [results[("seed", s)] for s in seeds]
+    nominal = results[("nominal", -1)]
+    return {"scenario": scenario.name, "learning_seeds": seeds, "rl_steps": rl_steps,
+            "evaluation_seeds": [eval_seeds[0], eval_seeds[-1]], "episodes_per_seed": len(eval_seeds),
+            "nominal": nominal, "per_seed": per_seed, "aggregate": aggregate(per_seed, nominal)}
