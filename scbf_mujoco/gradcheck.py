@@ -6,7 +6,10 @@ exploration, J the mean discounted RL cost of the episodes. The DPG estimate is 
 learner's own (:func:`scbf_mujoco.learning.dpg_gradient`) from batches of the size
 used in learning, at the same theta. Both are compared in the coordinates the update
 steps in (each entry times its step scale, :func:`~scbf_mujoco.learning.parameter_scale`):
-the cosine per batch, its mean, and the cosine of the batches' mean.
+the cosine per batch, its mean, and the cosine of the batches' mean; and, for the
+step the learner actually takes from each batch (its line search on J with common
+random numbers decides the sign and length, or rejects), the cosine of that step with
+the descent direction -grad.
 
 Episodes run in parallel worker processes (``--workers``).
 """
@@ -47,13 +50,16 @@ def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
     return discounted_cost(ep.costs, scenario.learning.discount)
 
 
-def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) -> np.ndarray:
-    """The learner's DPG estimate from one RL step's batch of exploring episodes."""
-    from .learning import dpg_gradient, exploration_std, exploring_episodes
+def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """The learner's DPG estimate from one RL step's batch of exploring episodes, and the step
+    the learner takes with it (its line search on J included; zero when it rejects)."""
+    from .learning import TrustRegion, dpg_gradient, exploration_std, exploring_episodes, rl_step
     env, ctrl = _setup(scenario)
     mask = ctrl.layout.mask(scenario.learning.learn)
     episodes = exploring_episodes(env, ctrl, theta, step, seed)
-    return dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
+    grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
+    new_theta, _, _ = rl_step(env, ctrl, theta, TrustRegion.for_scenario(scenario), mask, step, seed)
+    return grad, new_theta - theta
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> float:
@@ -62,8 +68,12 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int = 6, batches: int = 8,
-          rel_h: float = 0.05, workers: int = 2, seed: int = 0, progress: bool = True) -> dict:
-    """Finite-difference and DPG gradients at theta (default theta0); see the module doc."""
+          rel_h: float = 0.05, workers: int = 2, seed: int = 0, progress: bool = True,
+          fd_gradient: dict | None = None) -> dict:
+    """Finite-difference and DPG gradients at theta (default theta0); see the module doc.
+
+    ``fd_gradient`` (name -> value, from an earlier check at the same theta) skips the
+    finite differences."""
     from .learning import parameter_scale
     from .params import layout
     lay = layout(scenario)
@@ -73,7 +83,7 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
     entries = np.flatnonzero(mask)
     fd_seeds = [FD_SEED_BASE + seed * 1000 + i for i in range(fd_episodes)]
     jobs = []
-    for i in entries:
+    for i in entries if fd_gradient is None else ():
         h = rel_h * scale[i]
         up, dn = theta.copy(), theta.copy()
         up[i], dn[i] = min(theta[i] + h, lay.upper[i]), max(theta[i] - h, lay.lower[i])
@@ -95,15 +105,18 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
                                disable=not progress):
                 results[tuple(futures[future])] = future.result()
     fd = np.zeros(lay.size)
-    fd_per_seed = {}
+    if fd_gradient is not None:
+        fd[entries] = [fd_gradient[lay.names[i]] for i in entries]
     for (kind, i, sign, width), value in results.items():
         if kind == "fd":
             fd[i] += sign * value / width / fd_episodes
-            fd_per_seed.setdefault(int(i), []).append(sign * value / width)
-    dpg = np.array([results[("dpg", b, 0, 0.0)] for b in range(batches)])
+    dpg = np.array([results[("dpg", b, 0, 0.0)][0] for b in range(batches)])
+    steps = np.array([results[("dpg", b, 0, 0.0)][1] for b in range(batches)])
     scaled_fd = (fd * scale)[mask]
     scaled_dpg = (dpg * scale)[:, mask]
     per_batch = [cosine(g, scaled_fd) for g in scaled_dpg]
+    # the step taken, in the scaled coordinates: a descent step has a positive cosine with -grad
+    taken = [cosine(-d, scaled_fd) for d in (steps / scale)[:, mask] if np.any(d != 0)]
     names = [lay.names[i] for i in entries]
     top = np.argsort(-np.abs(scaled_fd))[:8]
     return {
@@ -111,6 +124,8 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
         "episodes_per_batch": scenario.learning.episodes_per_step, "rel_h": rel_h,
         "cosine_per_batch": per_batch, "cosine_mean": float(np.nanmean(per_batch)),
         "cosine_of_mean": cosine(scaled_dpg.mean(axis=0), scaled_fd),
+        "step_cosine_per_batch": taken, "steps_rejected": int(batches - len(taken)),
+        "step_cosine_mean": float(np.mean(taken)) if taken else float("nan"),
         "sign_agreement_top8": {names[j]: {"fd": float(fd[entries[j]]), "dpg_mean": float(dpg[:, entries[j]].mean()),
                                            "dpg_positive_share": float(np.mean(dpg[:, entries[j]] > 0))}
                                 for j in top},
@@ -130,17 +145,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--theta", help="theta.json to check at (default theta0)")
     parser.add_argument("--json", help="write the full result here")
+    parser.add_argument("--fd-from", help="reuse the finite-difference gradient of an earlier --json at this theta")
     a = parser.parse_args(argv)
     scenario = load(a.scenario)
     theta = None
     if a.theta:
         from .params import layout, load_json
         theta = load_json(a.theta, layout(scenario))
-    result = check(scenario, theta, a.fd_episodes, a.batches, a.rel_h, a.workers, a.seed)
+    fd = json.loads(Path(a.fd_from).read_text())["fd_gradient"] if a.fd_from else None
+    result = check(scenario, theta, a.fd_episodes, a.batches, a.rel_h, a.workers, a.seed, fd_gradient=fd)
     if a.json:
         Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: result[k] for k in ("scenario", "episodes_per_batch", "cosine_per_batch", "cosine_mean",
-                                            "cosine_of_mean", "sign_agreement_top8", "wall_s")}, indent=2))
+                                            "cosine_of_mean", "step_cosine_per_batch", "step_cosine_mean",
+                                            "steps_rejected", "sign_agreement_top8", "wall_s")}, indent=2))
     return 0
 
 

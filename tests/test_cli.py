@@ -5,7 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from scbf_mujoco import learning, run
@@ -146,3 +145,42 @@ def test_interrupted_learning_resumes(tmp_path, monkeypatch, capsys):
     assert run.main([*args, "--resume", str(out), "-q"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert len(metrics["learning"]["J"]) == 2
+
+
+def test_seed_specs_are_parsed_and_bad_ones_rejected():
+    from scbf_mujoco.protocol import parse_seeds
+    assert parse_seeds("1-5") == [1, 2, 3, 4, 5]
+    assert parse_seeds("1,4, 9") == [1, 4, 9]
+    assert parse_seeds("0-1,7") == [0, 1, 7]
+    for bad in ("5-1", "a", "1,1", "1-3,2", ""):
+        with pytest.raises(ValueError):
+            parse_seeds(bad)
+
+
+@pytest.mark.parametrize("extra", [["--seeds", "3-1"], ["--seeds", "1-2", "--theta", "x.json"],
+                                   ["--seeds", "1-2", "--rl-steps", "0"], ["--workers", "0"]])
+def test_bad_protocol_options_exit_2(tmp_path, extra):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "scbf_mujoco.run", "path_planning", "--out", str(out), *extra],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert not out.exists()
+
+
+def test_seeds_protocol_writes_per_seed_and_aggregate_metrics(tmp_path):
+    out = tmp_path / "seeds"
+    assert run.main(["path_planning", "--seeds", "1-2", "--rl-steps", "1", "--episode-steps", "6",
+                     "--eval-episodes", "2", "--workers", "2", "--out", str(out), "-q"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [r["seed"] for r in metrics["per_seed"]] == [1, 2]
+    assert metrics["aggregate"]["collision_rate"]["per_seed"] == [r["learned"]["collision_rate"]
+                                                                 for r in metrics["per_seed"]]
+    for s in (1, 2):
+        assert (out / f"seed-{s}" / "theta.json").is_file() and (out / f"seed-{s}" / "history.csv").is_file()
+    # the same command again resumes: nothing is learned twice, and the numbers are the same
+    assert run.main(["path_planning", "--seeds", "1-2", "--rl-steps", "1", "--episode-steps", "6",
+                     "--eval-episodes", "2", "--workers", "2", "--out", str(out), "-q"]) == 0
+    again = json.loads((out / "metrics.json").read_text())
+    for a, b in zip(again["per_seed"], metrics["per_seed"]):       # timings aside, the same run
+        assert a["J"] == b["J"]
+        assert a["learned"]["closed_loop_cost"] == b["learned"]["closed_loop_cost"]
