@@ -21,7 +21,8 @@ from helpers import failing
 
 @pytest.fixture(scope="module")
 def planner():
-    return StochasticCbfMpc("path_planning", compiled=False)
+    # these tests check solutions, not timing: a deadline that a loaded machine cannot miss
+    return StochasticCbfMpc("path_planning", compiled=False, deadline_ms=2000.0)
 
 
 @pytest.mark.parametrize("eps", [0.01, 0.05, 0.1, 0.3, 0.5, 0.9])

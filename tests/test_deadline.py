@@ -111,9 +111,10 @@ def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
         ctrl.close()
 
 
-def test_a_crashed_solver_process_is_a_failed_solve_and_is_replaced(planner):
+def test_a_crashed_solver_process_is_a_failed_solve_and_is_replaced():
     import os
     import signal
+    planner = StochasticCbfMpc("path_planning", compiled=False, deadline_ms=2000.0)   # a cold start: time it
     fatrop = planner.solvers["fatrop"]
     fatrop.warm_up()
     os.kill(fatrop._process.pid, signal.SIGKILL)
@@ -122,6 +123,7 @@ def test_a_crashed_solver_process_is_a_failed_solve_and_is_replaced(planner):
     solution = within(10, planner.solve, np.array([0.0, 0.0, 0.0]), 0.0)
     assert solution.stats.success                    # the dead child was replaced before the request
     assert np.all(np.isfinite(solution.inputs))
+    planner.close()
 
 
 @pytest.mark.parametrize("pose, entry", [([np.nan, 0.0, 0.0], "x"), ([0.0, np.inf, 0.0], "y"),
