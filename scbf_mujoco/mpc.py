@@ -103,7 +103,7 @@ def _solver_options(name: str, tol: float, equality: list[bool], wall_s: float) 
 
 
 FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second gets what is left
-RESERVE_MS = 10.0            # kept back for the previous-plan fallback and scheduling jitter
+RESERVE_MS = 20.0            # kept back for the fallback: after forking a new solver process the parent pays for copying memory on write
 NAMES = ("x", "y", "psi")
 
 
@@ -267,7 +267,7 @@ class StochasticCbfMpc:
         """
         start = time.perf_counter()
         collecting = gc.isenabled()
-        gc.disable()               # a full collection can take ~50 ms: not inside the deadline
+        gc.disable()               # a collection inside the deadline cost a soak a 57 ms overrun
         try:
             return self._solve(start, x, t, theta, warm_start)
         finally:
