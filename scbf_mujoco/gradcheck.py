@@ -53,12 +53,14 @@ def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
 def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     """The learner's DPG estimate from one RL step's batch of exploring episodes, and the step
     the learner takes with it (its line search on J included; zero when it rejects)."""
-    from .learning import TrustRegion, dpg_gradient, exploration_std, exploring_episodes, rl_step
+    from .learning import (TrustRegion, batch_J, dpg_gradient, exploration_std, exploring_episodes,
+                           line_search)
     env, ctrl = _setup(scenario)
     mask = ctrl.layout.mask(scenario.learning.learn)
     episodes = exploring_episodes(env, ctrl, theta, step, seed)
     grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
-    new_theta, _, _ = rl_step(env, ctrl, theta, TrustRegion.for_scenario(scenario), mask, step, seed)
+    J = batch_J(episodes, scenario.learning.discount)
+    new_theta = line_search(env, ctrl, theta, grad, J, TrustRegion.for_scenario(scenario), mask, step, seed)[0]
     return grad, new_theta - theta
 
 

@@ -360,6 +360,27 @@ def batch_J(episodes: list[Episode], gamma: float) -> float:
     return float(np.mean([discounted_cost(ep.costs, gamma) for ep in episodes]))
 
 
+def line_search(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, grad: np.ndarray, J: float,
+                region: TrustRegion, mask: np.ndarray, step: int, seed: int) -> tuple[np.ndarray, float, int, float]:
+    """The update (28) along the scaled gradient, kept only where J, re-measured on RL step
+    ``step``'s noise and exploration seeds (common random numbers), falls below the batch's J.
+
+    Returns the new theta (theta itself when rejected), its J, the tries and the step length
+    taken (0 when rejected); updates the trust region."""
+    gamma = env.scenario.learning.discount
+    direction = region.direction(grad, parameter_scale(controller.theta0))
+    direction[~mask] = 0.0
+    tries = 0
+    for tries, t in enumerate(region.line(), start=1):
+        candidate = controller.layout.project(theta - t * direction)
+        J_candidate = batch_J(exploring_episodes(env, controller, candidate, step, seed, sensitivities=False), gamma)
+        if J_candidate < J:
+            region.accepted(first_try=tries == 1)
+            return candidate, J_candidate, tries, t
+    region.rejected()
+    return theta, J, tries, 0.0
+
+
 def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion, mask: np.ndarray,
             step: int, seed: int) -> tuple[np.ndarray, dict, list[Episode]]:
     """One RL step: rollouts, critic, gradient (29), and the update (28) kept only where J,
@@ -374,20 +395,9 @@ def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, regio
     except LearningError as err:
         raise LearningError(f"RL step {step}: {err}") from None
     J = batch_J(episodes, gamma)
-    direction = region.direction(grad, parameter_scale(controller.theta0))
-    direction[~mask] = 0.0
-    new_theta, J_new, tries, length = theta, J, 0, 0.0
-    for tries, t in enumerate(region.line(), start=1):
-        candidate = controller.layout.project(theta - t * direction)
-        J_candidate = batch_J(exploring_episodes(env, controller, candidate, step, seed, sensitivities=False), gamma)
-        if J_candidate < J:
-            new_theta, J_new, length = candidate, J_candidate, t
-            region.accepted(first_try=tries == 1)
-            break
-    else:
-        region.rejected()
+    new_theta, J_new, tries, length = line_search(env, controller, theta, grad, J, region, mask, step, seed)
     diagnostics = {
-        "step": step, "J": J, "J_after": J_new, "accepted": bool(new_theta is not theta), "tries": tries,
+        "step": step, "J": J, "J_after": J_new, "accepted": bool(length != 0.0), "tries": tries,
         "step_length": float(length), "trust_radius": region.radius,
         "collisions": int(sum(ep.metrics["collided"] for ep in episodes)),
         **critic,
