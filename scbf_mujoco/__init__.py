@@ -30,7 +30,7 @@ import gymnasium as _gym  # noqa: E402
 
 __version__ = "0.1.0"
 
-_gym.register(id="scbf_mujoco/Tracking-v0", entry_point="scbf_mujoco.env:ScbfEnv",
+_gym.register(id="scbf_mujoco/Tracking-v0", entry_point="scbf_mujoco.sim.env:ScbfEnv",
               kwargs={"scenario": "tracking"})
-_gym.register(id="scbf_mujoco/PathPlanning-v0", entry_point="scbf_mujoco.env:ScbfEnv",
+_gym.register(id="scbf_mujoco/PathPlanning-v0", entry_point="scbf_mujoco.sim.env:ScbfEnv",
               kwargs={"scenario": "path_planning"})

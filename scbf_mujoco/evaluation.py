@@ -7,18 +7,39 @@ seeds that large (see :func:`scbf_mujoco.learning.training_seed`).
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
+from typing import TypedDict
 
 import numpy as np
 
-from .env import ScbfEnv
-from .mpc import StochasticCbfMpc, solver_health
+from .control.controller import Controller, solver_health
 from .rollout import Episode, run_episode
+from .sim.env import ScbfEnv
 
 EVAL_SEED_BASE = 10 ** 9
 
 
+class Summary(TypedDict):
+    """One controller's block of ``metrics.json``: over the evaluated episodes."""
+
+    episodes: int
+    collision_rate: float                 # episodes with any contact or h_true < 0
+    collision_rate_ci95: list[float]      # Wilson 95% interval
+    unsafe_step_rate: float               # unsafe steps / all steps
+    min_clearance: float                  # m, smallest over all episodes
+    tracking_rmse: float                  # m (goal tasks: final distance to the goal)
+    closed_loop_cost: float               # mean discounted RL cost, a sample of J (27)
+    solve_ms_median: float
+    solve_ms_p95: float
+    solve_ms_p99: float
+    solve_ms_max: float
+    fallbacks: int
+    solver_health: dict[str, int]         # :func:`~scbf_mujoco.control.controller.solver_health`
+    collision_steps_per_episode: float
+
+
 def evaluation_seeds(seed: int, episodes: int) -> list[int]:
+    """The held-out noise seeds of an evaluation with ``seed``."""
     return [EVAL_SEED_BASE + seed * 10_000 + i for i in range(episodes)]
 
 
@@ -33,7 +54,7 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def summarise(episodes: list[Episode]) -> dict:
+def summarise(episodes: list[Episode]) -> Summary:
     """The metrics block of ``metrics.json`` for one controller."""
     n = len(episodes)
     collided = sum(ep.metrics["collided"] for ep in episodes)
@@ -59,9 +80,20 @@ def summarise(episodes: list[Episode]) -> dict:
     }
 
 
-def evaluate(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, seeds: list[int],
-             on_episode: Callable[[int, Episode], None] | None = None) -> tuple[dict, list[Episode]]:
-    """Run one episode per seed without exploration; returns the summary and the episodes."""
+def evaluate(env: ScbfEnv, controller: Controller, theta: np.ndarray, seeds: list[int],
+             on_episode: Callable[[int, Episode], None] | None = None) -> tuple[Summary, list[Episode]]:
+    """Evaluate a controller without exploration, one episode per held-out seed.
+
+    Args:
+        env: the MuJoCo env.
+        controller: any :class:`~scbf_mujoco.control.controller.Controller`.
+        theta: its parameters.
+        seeds: the episodes' noise seeds (:func:`evaluation_seeds`).
+        on_episode: ``on_episode(i, episode)`` after each episode (progress).
+
+    Returns:
+        The :class:`Summary` over the episodes, and the episodes.
+    """
     episodes = []
     for i, seed in enumerate(seeds):
         ep = run_episode(env, controller, theta, seed=seed)

@@ -34,8 +34,8 @@ _CACHE: dict = {}
 
 
 def _setup(scenario: Scenario):
-    from .env import ScbfEnv
-    from .mpc import StochasticCbfMpc
+    from .control.mpc import StochasticCbfMpc
+    from .sim.env import ScbfEnv
     if scenario not in _CACHE:
         _CACHE[scenario] = (ScbfEnv(scenario), StochasticCbfMpc(scenario))
     return _CACHE[scenario]
@@ -53,8 +53,7 @@ def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
 def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     """The learner's DPG estimate from one RL step's batch of exploring episodes, and the step
     the learner takes with it (its line search on J included; zero when it rejects)."""
-    from .learning import (TrustRegion, batch_J, dpg_gradient, exploration_std, exploring_episodes,
-                           line_search)
+    from .learning import TrustRegion, batch_J, dpg_gradient, exploration_std, exploring_episodes, line_search
     env, ctrl = _setup(scenario)
     mask = ctrl.layout.mask(scenario.learning.learn)
     episodes = exploring_episodes(env, ctrl, theta, step, seed)
@@ -76,8 +75,8 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
 
     ``fd_gradient`` (name -> value, from an earlier check at the same theta) skips the
     finite differences."""
+    from .control.theta import layout
     from .learning import parameter_scale
-    from .params import layout
     lay = layout(scenario)
     theta = lay.initial.copy() if theta is None else lay.check(theta)
     mask = lay.mask(scenario.learning.learn)
@@ -152,12 +151,14 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load(a.scenario)
     theta = None
     if a.theta:
-        from .params import layout, load_json
+        from .control.theta import layout, load_json
         theta = load_json(a.theta, layout(scenario))
+    from .files import write_json
+
     fd = json.loads(Path(a.fd_from).read_text())["fd_gradient"] if a.fd_from else None
     result = check(scenario, theta, a.fd_episodes, a.batches, a.rel_h, a.workers, a.seed, fd_gradient=fd)
     if a.json:
-        Path(a.json).write_text(json.dumps(result, indent=2) + "\n")
+        write_json(a.json, result)
     print(json.dumps({k: result[k] for k in ("scenario", "episodes_per_batch", "cosine_per_batch", "cosine_mean",
                                             "cosine_of_mean", "step_cosine_per_batch", "step_cosine_mean",
                                             "steps_rejected", "sign_agreement_top8", "wall_s")}, indent=2))

@@ -16,8 +16,8 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing as mp
 import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -49,12 +49,13 @@ def parse_seeds(text: str) -> list[int]:
 
 def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds: list[int], out_dir: str) -> dict:
     """One seed of the protocol (runs in a worker): learn (resuming a checkpoint), then evaluate."""
-    from . import report
-    from .env import ScbfEnv
+    from .control.mpc import StochasticCbfMpc
+    from .control.theta import save_json
     from .evaluation import evaluate
+    from .files import write_atomic, write_json
     from .learning import CHECKPOINT, learn
-    from .mpc import StochasticCbfMpc
-    from .params import save_json
+    from .reporting.tables import history_csv
+    from .sim.env import ScbfEnv
 
     out = Path(out_dir)
     controller = StochasticCbfMpc(scenario)
@@ -62,21 +63,21 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
                    controller=controller, progress=False)
     save_json(out / "theta.json", controller.layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
                                                                            "rl_steps": rl_steps})
-    report.write_atomic(out / "history.csv", report.history_csv(result))
+    write_atomic(out / "history.csv", history_csv(result))
     summary, _ = evaluate(ScbfEnv(scenario), controller, result.theta, eval_seeds)
     record = {"seed": seed, "learned": summary, "J": result.J, "accepted_steps": int(sum(d.get("accepted", True)
                                                                                        for d in result.diagnostics)),
               "learning_wall_s": result.wall_s}
-    report.write_json(out / "metrics.json", record)
+    write_json(out / "metrics.json", record)
     controller.close()
     return record
 
 
 def evaluate_nominal(scenario: Scenario, eval_seeds: list[int]) -> dict:
     """The nominal controller (theta0) on the held-out episodes (runs in a worker)."""
-    from .env import ScbfEnv
+    from .control.mpc import StochasticCbfMpc
     from .evaluation import evaluate
-    from .mpc import StochasticCbfMpc
+    from .sim.env import ScbfEnv
     controller = StochasticCbfMpc(scenario)
     summary, _ = evaluate(ScbfEnv(scenario), controller, controller.theta0, eval_seeds)
     controller.close()

@@ -2,16 +2,35 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TypedDict
 
 import numpy as np
 
-from .cost import stage_cost
-from .env import ScbfEnv
-from .mpc import SolveStats, StochasticCbfMpc, solver_health
-from .reference import reference
-from .render import Overlay, label
+from .control.controller import Controller, DifferentiableController, SolveStats, solver_health
+from .rl_cost import rl_stage_cost
+from .sim.env import ScbfEnv
+from .sim.reference import reference
+from .sim.render import Overlay, label
+
+
+class EpisodeMetrics(TypedDict):
+    """Per-episode figures (:func:`episode_metrics`)."""
+
+    steps: int
+    collision_steps: int        # steps with a MuJoCo contact
+    unsafe_steps: int           # steps with info["unsafe"]
+    collided: bool              # any unsafe step
+    min_clearance: float        # m
+    tracking_rmse: float        # m (goal tasks: final distance to the goal)
+    closed_loop_cost: float     # discounted RL cost of the episode
+    solve_ms_median: float
+    solve_ms_p95: float
+    solve_ms_max: float
+    fallbacks: int
+    failures: int               # steps where no NLP solver converged
+    solver_health: dict[str, int]
 
 
 @dataclass
@@ -24,14 +43,14 @@ class Episode:
     costs: np.ndarray
     infos: list[dict]
     stats: list[SolveStats]
-    metrics: dict
+    metrics: EpisodeMetrics
     jacobians: np.ndarray | None = None          # (T, 2, n_theta) d pi / d theta, when asked for
     jacobian_ok: np.ndarray | None = None        # (T,) whether each derivative is defined
     frames: list[np.ndarray] = field(default_factory=list)
 
 
 def episode_metrics(env: ScbfEnv, poses: np.ndarray, costs: np.ndarray, infos: list[dict],
-                    stats: list[SolveStats], discount: float) -> dict:
+                    stats: list[SolveStats], discount: float) -> EpisodeMetrics:
     """Collisions, clearance, tracking RMSE (final distance to the goal for goal tasks), J, solve times."""
     scenario = env.scenario
     times = scenario.Ts * np.arange(1, len(poses))
@@ -44,8 +63,8 @@ def episode_metrics(env: ScbfEnv, poses: np.ndarray, costs: np.ndarray, infos: l
     return {
         "steps": len(infos),
         "collision_steps": int(sum(i["collision"] for i in infos)),
-        "unsafe_steps": int(sum(i["cost"] > 0 for i in infos)),
-        "collided": bool(any(i["cost"] > 0 for i in infos)),
+        "unsafe_steps": int(sum(i["unsafe"] > 0 for i in infos)),
+        "collided": bool(any(i["unsafe"] > 0 for i in infos)),
         "min_clearance": float(min(i["min_clearance"] for i in infos)),
         "tracking_rmse": tracking,
         "closed_loop_cost": float(np.sum(discount ** np.arange(len(costs)) * costs)),
@@ -58,11 +77,31 @@ def episode_metrics(env: ScbfEnv, poses: np.ndarray, costs: np.ndarray, infos: l
     }
 
 
-def run_episode(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray | None = None,
+def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController, theta: np.ndarray | None = None,
                 seed: int | None = None, explore: Callable[[np.ndarray, int], np.ndarray] | None = None,
                 sensitivities: bool = False, render: bool = False, title: str = "",
                 steps: int | None = None) -> Episode:
-    """Run one episode; ``explore(u, k)`` perturbs the policy's input before it is applied."""
+    """Run one closed-loop episode of ``controller`` in ``env``.
+
+    Args:
+        env: the MuJoCo env; reset with ``seed`` (its noise stream).
+        controller: any :class:`~scbf_mujoco.control.controller.Controller`; reset first.
+        theta: its parameters (default its theta0).
+        seed: the episode's noise seed.
+        explore: ``explore(u, k)`` perturbs the policy's input before it is applied.
+        sensitivities: also record d pi / d theta per step (needs a
+            :class:`~scbf_mujoco.control.controller.DifferentiableController`).
+        render: also record labelled frames (the env needs ``render_mode="rgb_array"``).
+        title: first line of each frame's label.
+        steps: episode length (default the scenario's).
+
+    Returns:
+        The :class:`Episode`: poses, inputs, RL stage costs L (27), env infos, solve stats
+        per step, and its metrics (:func:`episode_metrics`).
+    """
+    if sensitivities and not isinstance(controller, DifferentiableController):
+        raise TypeError(f"{type(controller).__name__} has no derivative in theta (last_policy_jacobian): "
+                        "sensitivities need a DifferentiableController")
     theta = controller.theta0 if theta is None else theta
     controller.reset()
     pose, _ = env.reset(seed=seed)
@@ -73,24 +112,25 @@ def run_episode(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray | 
     for k in range(n):
         t = k * scenario.Ts
         u_policy = controller.act(pose, t, theta)
-        solution = controller.last_solution
         if sensitivities:
-            jac, ok = controller.policy_jacobian_of(solution)
+            jac, ok = controller.last_policy_jacobian()
             jacs.append(jac)
             jac_ok.append(ok)
         u = explore(u_policy, k) if explore is not None else u_policy
         if render:
-            env.set_overlay(Overlay(believed=circles, predicted=solution.poses[:, :2], trail=np.asarray(poses)[:, :2]))
+            plan = controller.last_plan
+            env.set_overlay(Overlay(believed=circles, predicted=np.empty((0, 2)) if plan is None else plan[:, :2],
+                                    trail=np.asarray(poses)[:, :2]))
             collisions = sum(i["collision"] for i in infos)
             frames.append(label(env.render(), [title, f"t = {t:5.1f} s", f"steps in collision: {collisions}"]))
         pose, _, terminated, truncated, info = env.step(u)
         _, u_ref = reference(scenario, np.array([t]))
-        costs.append(stage_cost(scenario, pose, u, info["x_ref"], u_ref[0], info))
+        costs.append(rl_stage_cost(scenario, pose, u, info["x_ref"], u_ref[0], info))
         poses.append(pose)
         inputs.append(np.clip(u, env.action_space.low, env.action_space.high))
         policy_inputs.append(u_policy)
         infos.append(info)
-        stats.append(solution.stats)
+        stats.append(controller.last_stats)
         if terminated:
             break
     poses = np.array(poses)

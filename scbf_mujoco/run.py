@@ -14,9 +14,17 @@ import datetime as _dt
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING
+
+from .scenario import BACKOFF_KINDS
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .scenario import Scenario
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -57,7 +65,7 @@ def parse_args(argv: Sequence[str] | None) -> Options:
     parser.add_argument("--eval-episodes", type=int, default=50, metavar="K",
                         help="held-out evaluation episodes per controller (default 50)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed of learning and evaluation (default 0)")
-    parser.add_argument("--backoff", choices=("cantelli", "gaussian"),
+    parser.add_argument("--backoff", choices=BACKOFF_KINDS,
                         help="back-off of the stochastic CBF (default: the scenario's)")
     parser.add_argument("--out", metavar="DIR", help="output folder (default runs/<scenario>-<timestamp>/)")
     parser.add_argument("--resume", metavar="DIR", help="continue an interrupted learning run from its checkpoint")
@@ -117,9 +125,20 @@ def _writable_folder(path: Path, fresh: bool) -> Path:
     return path
 
 
-def _load_setup(opts: Options):
+@dataclass(frozen=True)
+class RunSetup:
+    """Everything a run needs, validated before anything is written."""
+
+    scenario: Scenario
+    seed: int
+    rl_steps: int
+    theta_file: np.ndarray | None     # a theta given with --theta (then no learning)
+    out: Path
+
+
+def _load_setup(opts: Options) -> RunSetup:
     """Scenario, run options and output folder, all validated before anything is written."""
-    from .params import ThetaError, layout, load_json
+    from .control.theta import ThetaError, layout, load_json
     from .scenario import ScenarioError, load, parse, tomllib
 
     run_table: dict = {}
@@ -167,7 +186,7 @@ def _load_setup(opts: Options):
             raise UsageError(f"cannot write --json {target}: {parent} is not a writable folder")
     # last: nothing is created for bad input; a --seeds protocol may continue in its own folder
     out = _writable_folder(out, fresh=not (opts.resume or (opts.seeds and (out / "config.toml").is_file())))
-    return scenario, seed, rl_steps, theta_file, out
+    return RunSetup(scenario, seed, rl_steps, theta_file, out)
 
 
 class Log:
@@ -184,69 +203,120 @@ class Log:
 
 
 def run(opts: Options) -> Path:
-    scenario, seed, rl_steps, theta_file, out = _load_setup(opts)
+    """One experiment: learn (or read theta), evaluate nominal and learned, write the folder.
+
+    Returns:
+        The output folder (also printed).
+
+    Raises:
+        UsageError: bad input, before anything is written.
+    """
+    setup = _load_setup(opts)
     log = Log(opts.quiet)
     if opts.seeds:
-        return run_seeds(opts, scenario, rl_steps, out, log)
+        return run_seeds(opts, setup, log)
 
-    from . import report
-    from .evaluation import evaluate, evaluation_seeds
-    from .learning import LearningResult, learn, read_checkpoint
-    from .mpc import StochasticCbfMpc
-    from .env import ScbfEnv
-    from .params import save_json
-    from .scenario import dumps_toml, to_dict
+    from .control.mpc import StochasticCbfMpc
+    from .control.theta import save_json
+    from .evaluation import evaluation_seeds
+    from .sim.env import ScbfEnv
 
-    out.mkdir(parents=True, exist_ok=True)
-    config = to_dict(scenario)
-    config["run"] = {"seed": seed, "rl_steps": rl_steps, "eval_episodes": opts.eval_episodes,
-                     "backoff": scenario.controller.backoff, "render": opts.render,
-                     "theta_file": str(opts.theta or ""), "episode_steps": scenario.episode_steps}
-    report.write_atomic(out / "config.toml", dumps_toml(config))
+    scenario, out = setup.scenario, setup.out
+    _write_config(out, scenario, {"seed": setup.seed, "rl_steps": setup.rl_steps, "eval_episodes": opts.eval_episodes,
+                                  "backoff": scenario.controller.backoff, "render": opts.render,
+                                  "theta_file": str(opts.theta or ""), "episode_steps": scenario.episode_steps})
     log(f"scbf_mujoco: {scenario.name} ({scenario.description}); output in {out}")
-
     started = time.perf_counter()
     controller = StochasticCbfMpc(scenario)
     env = ScbfEnv(scenario)
-    theta0 = controller.theta0
-    result: LearningResult | None = None
-    if rl_steps > 0:
-        log(f"learning: {rl_steps} RL steps of {scenario.learning.episodes_per_step} episodes")
-
-        def on_step(step: int, res: LearningResult) -> None:
-            if not log.tty and not log.quiet:
-                d = res.diagnostics[-1]
-                kept = (f"step kept (J -> {d['J_after']:.2f} on the same seeds)" if d["accepted"]
-                        else "step rejected (J rose on the same seeds)")
-                log(f"  RL step {step + 1}/{rl_steps}: J = {d['J']:.2f}, collisions "
-                    f"{d['collisions']}/{scenario.learning.episodes_per_step}, {kept}, {d['wall_s']:.1f} s")
-
-        try:
-            result = learn(scenario, rl_steps=rl_steps, seed=seed, out_dir=out, resume=bool(opts.resume),
-                           controller=controller, progress=log.tty and not log.quiet, on_step=on_step)
-        except KeyboardInterrupt:
-            done = 0
-            try:
-                done = int(read_checkpoint(out)["next_step"])
-            except Exception:
-                pass
-            print(f"\ninterrupted after {done} RL steps; the checkpoint in {out} is intact. Resume with:\n"
-                  f"  python -m scbf_mujoco.run {opts.scenario} --resume {out}", file=sys.stderr)
-            raise
-        report.write_atomic(out / "history.csv", report.history_csv(result))
-        learned_theta = result.theta
-    elif theta_file is not None:
-        learned_theta = theta_file
-    else:
-        learned_theta = None
+    result = _learn(opts, setup, controller, log) if setup.rl_steps > 0 else None
+    learned_theta = result.theta if result is not None else setup.theta_file
     if learned_theta is not None:
-        extra = {"scenario": scenario.name, "rl_steps": rl_steps, "seed": seed}
+        extra = {"scenario": scenario.name, "rl_steps": setup.rl_steps, "seed": setup.seed}
         save_json(out / "theta.json", controller.layout, learned_theta, extra=extra)
 
-    seeds = evaluation_seeds(seed, opts.eval_episodes)
-    controllers = {"nominal": theta0} if learned_theta is None else {"nominal": theta0, "learned": learned_theta}
+    seeds = evaluation_seeds(setup.seed, opts.eval_episodes)
+    thetas = {"nominal": controller.theta0}
+    if learned_theta is not None:
+        thetas["learned"] = learned_theta
+    summaries, episodes = _evaluate_all(env, controller, thetas, seeds, log)
+    metrics = {
+        "scenario": scenario.name, "seed": setup.seed, "backoff": scenario.controller.backoff,
+        "epsilon": scenario.epsilon, "controllers": summaries,
+        "learning": {"rl_steps": setup.rl_steps, "J": [] if result is None else result.J,
+                     "collisions": [] if result is None else result.collisions,
+                     "wall_s": 0.0 if result is None else result.wall_s},
+        "evaluation_seeds": [seeds[0], seeds[-1]],
+        "tracking_rmse_meaning": "final distance to the goal (m)" if scenario.task.kind == "goal"
+        else "RMS position error to the reference (m)",
+        "wall_s": time.perf_counter() - started,
+    }
+    _write_metrics(opts, out, metrics)
+    if opts.render:
+        _render(out, scenario, controller, env, thetas, episodes, result, seeds, log)
+    if not opts.quiet:
+        _print_summary(summaries)
+    print(out)
+    return out
+
+
+def _write_config(out: Path, scenario: Scenario, run_table: dict) -> None:
+    """config.toml: the scenario as run, plus a [run] table of the command's options."""
+    from .files import write_atomic
+    from .scenario import dumps_toml, to_dict
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(out / "config.toml", dumps_toml({**to_dict(scenario), "run": run_table}))
+
+
+def _write_metrics(opts: Options, out: Path, metrics: dict) -> None:
+    from .files import write_json
+
+    write_json(out / "metrics.json", metrics)
+    if opts.json:
+        write_json(Path(opts.json), metrics)
+
+
+def _learn(opts: Options, setup: RunSetup, controller, log: Log):
+    """Learning with progress (a bar on a terminal, one line per RL step otherwise); on Ctrl-C
+    says how to resume. Writes history.csv; returns the LearningResult."""
+    from .files import write_atomic
+    from .learning import LearningResult, learn, read_checkpoint
+    from .reporting.tables import history_csv
+
+    scenario, rl_steps, out = setup.scenario, setup.rl_steps, setup.out
+    log(f"learning: {rl_steps} RL steps of {scenario.learning.episodes_per_step} episodes")
+
+    def on_step(step: int, res: LearningResult) -> None:
+        if not log.tty and not log.quiet:
+            d = res.diagnostics[-1]
+            kept = (f"step kept (J -> {d['J_after']:.2f} on the same seeds)" if d["accepted"]
+                    else "step rejected (J rose on the same seeds)")
+            log(f"  RL step {step + 1}/{rl_steps}: J = {d['J']:.2f}, collisions "
+                f"{d['collisions']}/{scenario.learning.episodes_per_step}, {kept}, {d['wall_s']:.1f} s")
+
+    try:
+        result = learn(scenario, rl_steps=rl_steps, seed=setup.seed, out_dir=out, resume=bool(opts.resume),
+                       controller=controller, progress=log.tty and not log.quiet, on_step=on_step)
+    except KeyboardInterrupt:
+        done = 0
+        try:
+            done = int(read_checkpoint(out)["next_step"])
+        except Exception:
+            pass
+        print(f"\ninterrupted after {done} RL steps; the checkpoint in {out} is intact. Resume with:\n"
+              f"  python -m scbf_mujoco.run {opts.scenario} --resume {out}", file=sys.stderr)
+        raise
+    write_atomic(out / "history.csv", history_csv(result))
+    return result
+
+
+def _evaluate_all(env, controller, thetas: dict, seeds: list[int], log: Log) -> tuple[dict, dict]:
+    """Every theta on the same held-out seeds, with progress; summaries and episodes by name."""
+    from .evaluation import evaluate
+
     summaries, episodes = {}, {}
-    for name, theta in controllers.items():
+    for name, theta in thetas.items():
         bar = None
         if log.tty and not log.quiet:
             from tqdm.auto import tqdm
@@ -261,80 +331,57 @@ def run(opts: Options) -> Path:
         summaries[name], episodes[name] = evaluate(env, controller, theta, seeds, on_episode=on_episode)
         if bar is not None:
             bar.close()
-    metrics = {
-        "scenario": scenario.name, "seed": seed, "backoff": scenario.controller.backoff,
-        "epsilon": scenario.epsilon, "controllers": summaries,
-        "learning": {"rl_steps": rl_steps, "J": [] if result is None else result.J,
-                     "collisions": [] if result is None else result.collisions,
-                     "wall_s": 0.0 if result is None else result.wall_s},
-        "evaluation_seeds": [seeds[0], seeds[-1]],
-        "tracking_rmse_meaning": "final distance to the goal (m)" if scenario.task.kind == "goal"
-        else "RMS position error to the reference (m)",
-        "wall_s": time.perf_counter() - started,
-    }
-    report.write_json(out / "metrics.json", metrics)
-    if opts.json:
-        report.write_json(Path(opts.json), metrics)
-
-    if opts.render:
-        _render(out, scenario, controller, env, controllers, episodes, result, seeds, log)
-
-    if not opts.quiet:
-        _print_summary(summaries)
-    print(out)
-    return out
+    return summaries, episodes
 
 
-def run_seeds(opts: Options, scenario, rl_steps: int, out: Path, log: "Log") -> Path:
+def run_seeds(opts: Options, setup: RunSetup, log: Log) -> Path:
     """The multi-seed protocol (:mod:`scbf_mujoco.protocol`)."""
-    from . import report
     from .evaluation import evaluation_seeds
     from .protocol import run_protocol
-    from .scenario import dumps_toml, to_dict
+    from .reporting.figures import seeds_figure
+    from .reporting.tables import seeds_table
 
-    config = to_dict(scenario)
-    config["run"] = {"seeds": list(opts.seeds), "rl_steps": rl_steps, "eval_episodes": opts.eval_episodes,
-                     "evaluation_seed": opts.seed, "backoff": scenario.controller.backoff,
-                     "episode_steps": scenario.episode_steps}
-    report.write_atomic(out / "config.toml", dumps_toml(config))
-    log(f"scbf_mujoco: {scenario.name}, learning seeds {', '.join(map(str, opts.seeds))}, {rl_steps} RL steps each, "
-        f"{opts.workers} workers; output in {out}")
+    scenario, out = setup.scenario, setup.out
+    _write_config(out, scenario, {"seeds": list(opts.seeds), "rl_steps": setup.rl_steps,
+                                  "eval_episodes": opts.eval_episodes, "evaluation_seed": opts.seed,
+                                  "backoff": scenario.controller.backoff, "episode_steps": scenario.episode_steps})
+    log(f"scbf_mujoco: {scenario.name}, learning seeds {', '.join(map(str, opts.seeds))}, {setup.rl_steps} RL steps "
+        f"each, {opts.workers} workers; output in {out}")
     started = time.perf_counter()
-    metrics = run_protocol(scenario, list(opts.seeds), rl_steps, evaluation_seeds(opts.seed, opts.eval_episodes),
+    metrics = run_protocol(scenario, list(opts.seeds), setup.rl_steps, evaluation_seeds(opts.seed, opts.eval_episodes),
                            out, opts.workers, log)
     metrics["wall_s"] = time.perf_counter() - started
-    report.write_json(out / "metrics.json", metrics)
-    if opts.json:
-        report.write_json(Path(opts.json), metrics)
+    _write_metrics(opts, out, metrics)
     if opts.render:
         (out / "figures").mkdir(exist_ok=True)
-        report.seeds_figure(out / "figures" / "J_seeds.png", metrics)
+        seeds_figure(out / "figures" / "J_seeds.png", metrics)
     if not opts.quiet:
-        print(report.seeds_table(metrics), file=sys.stderr)
+        print(seeds_table(metrics), file=sys.stderr)
     print(out)
     return out
 
 
 def _render(out, scenario, controller, env, controllers, episodes, result, seeds, log) -> None:
-    from . import report
-    from .render import write_video
+    from .reporting import figures
+    from .reporting.video import side_by_side, write_video
     from .rollout import run_episode
 
     log("rendering figures and video")
-    figures = out / "figures"
-    figures.mkdir(exist_ok=True)
+    folder = out / "figures"
+    folder.mkdir(exist_ok=True)
     footprint = controller.footprint
     learned = episodes.get("learned")
     shown = slice(0, min(10, len(seeds)))
-    report.trajectories_figure(figures / "trajectories.png", scenario, footprint, episodes["nominal"][shown],
+    figures.trajectories_figure(folder / "trajectories.png", scenario, footprint, episodes["nominal"][shown],
                                None if learned is None else learned[shown],
                                controller.believed_circles(controllers["nominal"]),
                                controller.believed_circles(controllers.get("learned", controllers["nominal"])),
                                result.paths if result is not None else ())
     if result is not None and result.J:
-        report.performance_figure(figures / "performance.png", result.J, result.collisions,
+        figures.performance_figure(folder / "performance.png", result.J, result.collisions,
                                   scenario.learning.episodes_per_step)
-    report.inputs_figure(figures / "inputs.png", scenario, episodes["nominal"][0], None if learned is None else learned[0])
+    figures.inputs_figure(folder / "inputs.png", scenario, episodes["nominal"][0],
+                          None if learned is None else learned[0])
     render_env = type(env)(scenario, render_mode="rgb_array", width=400, height=300)
     panels = []
     for name, theta in controllers.items():
@@ -342,7 +389,7 @@ def _render(out, scenario, controller, env, controllers, episodes, result, seeds
                          title=f"{'learned' if name == 'learned' else 'nominal (no learning)'}")
         panels.append(ep.frames)
     render_env.close()
-    frames = report.side_by_side(panels[0], panels[1]) if len(panels) == 2 else panels[0]
+    frames = side_by_side(panels[0], panels[1]) if len(panels) == 2 else panels[0]
     write_video(out / ("compare.mp4" if len(panels) == 2 else "nominal.mp4"), frames, fps=1 / scenario.Ts)
 
 

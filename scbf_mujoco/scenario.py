@@ -13,17 +13,23 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 if sys.version_info >= (3, 11):
+    from importlib.resources.abc import Traversable
+
     import tomllib
 else:  # pragma: no cover - exercised on Python 3.10 only
+    from importlib.abc import Traversable
+
     import tomli as tomllib
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-BACKOFF_KINDS = ("cantelli", "gaussian")
+BACKOFF_KINDS = ("cantelli", "gaussian")     # eq. (13) distribution-free, eq. (19) Gaussian
+DEADLINE_CLOCKS = ("cpu", "wall")
 TASK_KINDS = ("tracking", "goal")
 PHYSICS_MARGIN_MS = 10.0   # of each control period, kept for the physics step and the rest of the loop
 
@@ -148,7 +154,7 @@ class Scenario:
     learning: LearningConfig = field(default_factory=LearningConfig)
     source: str = "<memory>"
 
-    def replace(self, **changes: Any) -> "Scenario":
+    def replace(self, **changes: Any) -> Scenario:
         return dataclasses.replace(self, **changes)
 
 
@@ -240,7 +246,7 @@ class _Reader:
             raise self.fail(key, f"must be [low, high] with low < high, got {[lo, hi]}")
         return (lo, hi)
 
-    def sub(self, key: str, required: bool = False) -> "_Reader":
+    def sub(self, key: str, required: bool = False) -> _Reader:
         value = self.raw(key, ... if required else {})
         return _Reader(value, self.where(key), self.source)
 
@@ -254,7 +260,7 @@ def _parse_obstacle(r: _Reader) -> Obstacle:
     center = r.vector("center", 2)
     radius = r.number("radius", gt=0.0)
     believed = r.number("believed_radius", radius, gt=0.0)
-    height = r.number("height", 0.3, gt=0.0)
+    height = r.number("height", Obstacle.height, gt=0.0)
     r.finish()
     return Obstacle(center=(center[0], center[1]), radius=radius, believed_radius=believed, height=height)
 
@@ -277,7 +283,7 @@ def _parse_task(r: _Reader) -> Task:
         r.finish()
         return Task(kind=kind, waypoints=tuple(waypoints), speed=speed)
     goal = r.vector("goal", 2)
-    tol = r.number("goal_tolerance", 0.1, gt=0.0)
+    tol = r.number("goal_tolerance", Task.goal_tolerance, gt=0.0)
     r.finish()
     return Task(kind=kind, goal=(goal[0], goal[1]), goal_tolerance=tol)
 
@@ -303,7 +309,7 @@ def _parse_controller(r: _Reader, Ts: float) -> ControllerConfig:
         lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
         sigma_hat=r.vector("sigma_hat", 3, d.sigma_hat, ge=0.0),
         deadline_ms=r.number("deadline_ms", default_deadline_ms(Ts), gt=0.0, le=1000.0 * Ts),
-        deadline_clock=r.string("deadline_clock", d.deadline_clock, choices=("cpu", "wall")),
+        deadline_clock=r.string("deadline_clock", d.deadline_clock, choices=DEADLINE_CLOCKS),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")
@@ -358,18 +364,18 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     robot.finish()
 
     nr = top.sub("noise")
-    noise = Noise(sigma1=nr.number("sigma1", 0.3, ge=0.0), sigma2=nr.number("sigma2", 0.4, ge=0.0),
-                  enabled=nr.boolean("enabled", True))
+    noise = Noise(sigma1=nr.number("sigma1", Noise.sigma1, ge=0.0), sigma2=nr.number("sigma2", Noise.sigma2, ge=0.0),
+                  enabled=nr.boolean("enabled", Noise.enabled))
     nr.finish()
     pr = top.sub("physics")
-    physics = Physics(friction=pr.number("friction", 1.0, gt=0.0),
-                      timestep=pr.number("timestep", 0.002, gt=0.0, le=0.01),
+    physics = Physics(friction=pr.number("friction", Physics.friction, gt=0.0),
+                      timestep=pr.number("timestep", Physics.timestep, gt=0.0, le=0.01),
                       wheel_accel=pr.number("wheel_accel", Physics.wheel_accel, gt=0.0))
     pr.finish()
     if abs(Ts / physics.timestep - round(Ts / physics.timestep)) > 1e-9:
         raise top.fail("Ts", f"must be a whole multiple of physics.timestep ({physics.timestep:g}), got {Ts:g}")
     ir = top.sub("inputs")
-    inputs = InputBounds(v=ir.interval("v", [0.0, 1.0]), omega=ir.interval("omega", [-1.5, 1.5]))
+    inputs = InputBounds(v=ir.interval("v", list(InputBounds.v)), omega=ir.interval("omega", list(InputBounds.omega)))
     ir.finish()
     controller = _parse_controller(top.sub("controller"), Ts)
     learning = _parse_learning(top.sub("learning"))
@@ -392,12 +398,17 @@ def check_geometry(scenario: Scenario, footprint: float) -> None:
                                 f"(centre {list(obs.center)}, radius {obs.radius:g} + robot {footprint:g})")
 
 
+def scenario_dir() -> Traversable:
+    """The scenarios shipped with the package (the checkout's ``scenarios/``, see pyproject.toml)."""
+    return resources.files("scbf_mujoco.scenarios")
+
+
 def available() -> list[str]:
     """Names of the scenarios shipped in ``scenarios/``."""
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+    return sorted(p.name.removesuffix(".toml") for p in scenario_dir().iterdir() if p.name.endswith(".toml"))
 
 
-def resolve(name_or_path: str | Path) -> Path:
+def resolve(name_or_path: str | Path) -> Path | Traversable:
     """A scenario name from ``scenarios/`` or a path to a file of the user's."""
     text = str(name_or_path)
     path = Path(text)
@@ -405,7 +416,7 @@ def resolve(name_or_path: str | Path) -> Path:
         if not path.is_file():
             raise ScenarioError(f"{text}: no such scenario file")
         return path
-    candidate = SCENARIO_DIR / f"{text}.toml"
+    candidate = scenario_dir() / f"{text}.toml"
     if not candidate.is_file():
         raise ScenarioError(f"unknown scenario {text!r}: choose one of {', '.join(available())} "
                             "or give the path to a .toml file")
@@ -451,43 +462,11 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")
-
-
 def dumps_toml(data: Mapping[str, Any]) -> str:
-    """Write nested plain data (tables, arrays of tables, scalars, lists) as TOML."""
-    lines: list[str] = []
+    """Nested plain data (tables, arrays of tables, scalars, lists) as TOML (tomli-w)."""
+    import tomli_w
 
-    def emit(table: Mapping[str, Any], prefix: str) -> None:
-        subtables = []
-        for key, value in table.items():
-            if isinstance(value, Mapping):
-                subtables.append((key, value, False))
-            elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
-                subtables.append((key, value, True))
-            else:
-                lines.append(f"{key} = {_toml_value(value)}")
-        for key, value, is_array in subtables:
-            name = f"{prefix}{key}"
-            if is_array:
-                for item in value:
-                    lines.extend(["", f"[[{name}]]"])
-                    emit(item, name + ".")
-            else:
-                lines.extend(["", f"[{name}]"])
-                emit(value, name + ".")
-
-    emit(data, "")
-    return "\n".join(lines).lstrip("\n") + "\n"
+    return tomli_w.dumps(data)
 
 
 def to_toml(scenario: Scenario) -> str:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .mpc import HEALTH_KEYS
+from .control.controller import HEALTH_KEYS
 
 SCENARIOS = ("tracking", "path_planning")
 NOISE_SCALES = (1.0, 2.0, 3.0)
@@ -49,7 +49,7 @@ _CONTROLLERS: dict = {}
 
 def _controller(name: str, clock: str):
     """One controller per scenario and worker process (building one takes seconds)."""
-    from .mpc import StochasticCbfMpc
+    from .control.mpc import StochasticCbfMpc
     if (name, clock) not in _CONTROLLERS:
         _CONTROLLERS[name, clock] = StochasticCbfMpc(name, deadline_clock=clock)
     return _CONTROLLERS[name, clock]
@@ -57,8 +57,8 @@ def _controller(name: str, clock: str):
 
 def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wall") -> dict:
     """One soak episode; never raises: an exception is part of the record."""
-    from .env import ScbfEnv
     from .rollout import run_episode
+    from .sim.env import ScbfEnv
 
     started = time.perf_counter()
     record = {"index": case.index, "scenario": case.scenario, "noise_scale": case.noise_scale, "seed": case.seed}
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
                     keep(future.result())
     summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
     summary.update(seed=a.seed, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
-    from .report import write_json
+    from .files import write_json
     write_json(out / "soak.json", summary)
     print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))
     for e in summary["errors"]:

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import contextlib
 
-
-from scbf_mujoco.bounded import Attempt
+from scbf_mujoco.control.bounded import Attempt
 
 
 class FailingSolver:

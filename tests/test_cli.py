@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from scbf_mujoco import learning, run
-from scbf_mujoco.render import video_frame_count
-from scbf_mujoco.scenario import SCENARIO_DIR
+from scbf_mujoco import run
+from scbf_mujoco.learning import dpg
+from scbf_mujoco.reporting.video import video_frame_count
+from scbf_mujoco.scenario import scenario_dir
 
 SHORT = ["--rl-steps", "1", "--episode-steps", "25", "--eval-episodes", "2"]
 METRIC_KEYS = {"episodes", "collision_rate", "collision_rate_ci95", "unsafe_step_rate", "min_clearance",
@@ -17,7 +18,7 @@ METRIC_KEYS = {"episodes", "collision_rate", "collision_rate_ci95", "unsafe_step
 
 
 def short_scenario(tmp_path: Path) -> Path:
-    text = (SCENARIO_DIR / "path_planning.toml").read_text()
+    text = (scenario_dir() / "path_planning.toml").read_text()
     text = text.replace("episodes_per_step = 3", "episodes_per_step = 2")
     path = tmp_path / "short.toml"
     path.write_text(text.replace('name = "path_planning"', 'name = "short"'))
@@ -75,7 +76,7 @@ def test_subprocess_nominal_only(tmp_path):
 
 
 def bad_theta(tmp_path: Path, change) -> Path:
-    from scbf_mujoco.params import layout, save_json
+    from scbf_mujoco.control.theta import layout, save_json
     from scbf_mujoco.scenario import load
     lay = layout(load("path_planning"))
     path = save_json(tmp_path / "theta.json", lay, lay.initial)
@@ -96,7 +97,7 @@ def test_bad_input_exits_2_with_one_line_and_leaves_nothing(tmp_path, case):
         scenario, expect = "trackng", "unknown scenario 'trackng'"
     elif case == "invalid":
         bad = tmp_path / "bad.toml"
-        bad.write_text((SCENARIO_DIR / "tracking.toml").read_text().replace("epsilon = 0.1", "epsilon = 2"))
+        bad.write_text((scenario_dir() / "tracking.toml").read_text().replace("epsilon = 0.1", "epsilon = 2"))
         scenario, expect = str(bad), "epsilon: must be < 1"
     elif case == "theta_missing":
         extra, expect = ["--theta", str(bad_theta(tmp_path, lambda t: t.pop("radius_1")))], "missing entries radius_1"
@@ -126,7 +127,7 @@ def test_bad_input_exits_2_with_one_line_and_leaves_nothing(tmp_path, case):
 
 def test_interrupted_learning_resumes(tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
-    original = learning.rl_step
+    original = dpg.rl_step
     calls = {"n": 0}
 
     def interrupt_second(*args, **kwargs):
@@ -135,13 +136,13 @@ def test_interrupted_learning_resumes(tmp_path, monkeypatch, capsys):
             raise KeyboardInterrupt
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(learning, "rl_step", interrupt_second)
+    monkeypatch.setattr(dpg, "rl_step", interrupt_second)
     args = [str(short_scenario(tmp_path)), "--rl-steps", "2", "--episode-steps", "15", "--eval-episodes", "1"]
     assert run.main([*args, "--out", str(out)]) == run.EXIT_INTERRUPTED
     assert "--resume" in capsys.readouterr().err
     checkpoint = json.loads((out / "checkpoint.json").read_text())
     assert checkpoint["next_step"] == 1 and not (out / "metrics.json").exists()
-    monkeypatch.setattr(learning, "rl_step", original)
+    monkeypatch.setattr(dpg, "rl_step", original)
     assert run.main([*args, "--resume", str(out), "-q"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert len(metrics["learning"]["J"]) == 2

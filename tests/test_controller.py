@@ -6,17 +6,16 @@ import pytest
 import scipy.linalg
 import scipy.optimize
 import scipy.stats
+from helpers import failing
 
-from scbf_mujoco import cbf
-from scbf_mujoco.dynamics import disturbed_step, lqr_gain, reference_frame_linearisation, rk4, rk4_unicycle
-from scbf_mujoco.env import ScbfEnv
-from scbf_mujoco.mpc import StochasticCbfMpc
-from scbf_mujoco.ocp import reference_error
-from scbf_mujoco.params import ThetaError, layout, load_json, save_json
+from scbf_mujoco.control import cbf
+from scbf_mujoco.control.dynamics import disturbed_step, lqr_gain, reference_frame_linearisation, rk4, rk4_unicycle
+from scbf_mujoco.control.mpc import StochasticCbfMpc
+from scbf_mujoco.control.theta import ThetaError, layout, load_json, save_json
 from scbf_mujoco.rollout import run_episode
 from scbf_mujoco.scenario import load
-
-from helpers import failing
+from scbf_mujoco.sim.env import ScbfEnv
+from scbf_mujoco.sim.geometry import reference_error
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +80,9 @@ def test_cbf_gradient_and_kappa_prime_match_finite_differences():
         fd_k = (float(kappa(hv + step)) - float(kappa(hv - step))) / (2 * step)
         assert float(kappa_prime(hv)) == pytest.approx(fd_k, rel=1e-6)
         # eq. (7a) by hand
-        ha = lambda x: (x[0] - center[0]) ** 2 + (x[1] - center[1]) ** 2 - radius ** 2
+        def ha(x):
+            return (x[0] - center[0]) ** 2 + (x[1] - center[1]) ** 2 - radius ** 2
+
         by_hand = ha(b) - ha(a) + coeffs[0] * ha(a) + coeffs[1] * ha(a) ** 3
         assert float(value(a, b)) == pytest.approx(by_hand, rel=1e-12)
 
@@ -109,11 +110,12 @@ def test_covariance_propagation_matches_monte_carlo_of_linearised_model(planner)
     K = ctrl.ocp.K + theta[lay.index("K_hat")].reshape(2, 3)
     p = solution.p
     N = ctrl.horizon
-    x_ref = p[3:3 + 3 * (N + 1)].reshape(N + 1, 3)
+    x_ref = ctrl.ocp.unpack_parameters(p)[1]
     x, d = ca.SX.sym("x", 3), ca.SX.sym("d", 3)
     ubar = ca.SX.sym("ubar", 2)
     xr = ca.SX.sym("xr", 3)
-    step = ca.Function("F", [x, ubar, d, xr], [disturbed_step(x, ubar + K @ reference_error(x, xr), d, ctrl.scenario.Ts)])
+    step = ca.Function("F", [x, ubar, d, xr],
+                       [disturbed_step(x, ubar + K @ reference_error(x, xr), d, ctrl.scenario.Ts)])
 
     def numeric_jacobian(fun, z, eps=1e-6):
         return np.column_stack([(np.array(fun(z + eps * e)).ravel() - np.array(fun(z - eps * e)).ravel()) / (2 * eps)
@@ -184,7 +186,8 @@ def test_closed_loop_episode_has_no_nan(planner):
         assert np.isfinite(m[key])
     assert m["fallbacks"] <= 3
     low, high = planner.scenario.inputs.low, planner.scenario.inputs.high
-    assert np.all(episode.policy_inputs >= np.array(low) - 1e-6) and np.all(episode.policy_inputs <= np.array(high) + 1e-6)
+    assert np.all(episode.policy_inputs >= np.array(low) - 1e-6)
+    assert np.all(episode.policy_inputs <= np.array(high) + 1e-6)
     # the robot made progress towards the goal
     goal = np.array(planner.scenario.task.goal)
     assert np.linalg.norm(episode.poses[-1, :2] - goal) < np.linalg.norm(episode.poses[0, :2] - goal) - 1.0
@@ -232,16 +235,17 @@ def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
 
 
 def test_structured_and_straightforward_formulations_agree():
-    """Sigma as stage states (FATROP) and Sigma eliminated (Opti/IPOPT, bench.py): the same scheme (21)."""
-    from scbf_mujoco.bench import StraightforwardMpc
+    """Sigma as stage states (FATROP) and Sigma eliminated (Opti/IPOPT): the same scheme (21)."""
+    from scbf_mujoco.control.straightforward import StraightforwardMpc
     ctrl = StochasticCbfMpc("tracking", horizon=10, compiled=False)
     naive = StraightforwardMpc(StochasticCbfMpc("tracking", horizon=10, compiled=False))
     theta = ctrl.layout.project(ctrl.theta0 + 0.01)
     for x, t in [(np.array([1.6, 0.02, 0.1]), 2.7), (np.array([4.0, -0.1, -0.2]), 8.4)]:
         ctrl.reset()
         u_structured = ctrl.act(x, t, theta)
-        u_naive, _, ok = naive.act(x, t, theta)
-        assert ok and ctrl.last_solution.stats.success
+        naive.reset()
+        u_naive = naive.act(x, t, theta)
+        assert naive.last_stats.success and ctrl.last_stats.success
         np.testing.assert_allclose(u_structured, u_naive, atol=2e-4)
 
 
@@ -257,3 +261,45 @@ def test_initial_covariance_sigma_hat_enters_the_first_stage():
     np.testing.assert_allclose(np.diag(b.covariances[0]), hat, atol=1e-8)
     # the initial uncertainty adds Phi Sigma_hat Phi^T (PSD) along the horizon: more total variance
     assert np.all([np.trace(b.covariances[k]) > np.trace(a.covariances[k]) for k in range(1, 9)])
+
+
+def test_every_controller_satisfies_the_protocol_and_runs_an_episode():
+    """One interface (reset, act, last_stats, last_plan): the rollout never asks which controller it holds."""
+    from scbf_mujoco.control.controller import Controller, DifferentiableController
+    from scbf_mujoco.control.straightforward import StraightforwardMpc
+    from scbf_mujoco.rollout import run_episode
+    from scbf_mujoco.sim.env import ScbfEnv
+
+    mpc = StochasticCbfMpc("tracking", horizon=10, compiled=False)
+    naive = StraightforwardMpc(StochasticCbfMpc("tracking", horizon=10, compiled=False))
+    assert isinstance(mpc, DifferentiableController) and isinstance(naive, Controller)
+    assert not isinstance(naive, DifferentiableController)
+    env = ScbfEnv("tracking")
+    for controller in (mpc, naive):
+        controller.reset()
+        assert controller.last_stats is None and controller.last_plan is None
+        episode = run_episode(env, controller, seed=3, steps=5)
+        assert len(episode.stats) == 5 and all(s.success for s in episode.stats)
+        assert controller.last_plan.shape == (11, 3)
+    with pytest.raises(TypeError, match="derivative"):
+        run_episode(env, naive, seed=3, steps=2, sensitivities=True)
+    jac, ok = mpc.last_policy_jacobian()
+    assert ok and jac.shape == (2, mpc.layout.size)
+
+
+def test_parameter_vector_packs_and_unpacks(planner):
+    """p = [x0, x_ref, u_ref, theta]: unpacking inverts packing, for NumPy and for CasADi symbols."""
+    ocp = planner.ocp
+    N = planner.horizon
+    rng = np.random.default_rng(0)
+    x0, x_ref, u_ref, theta = rng.normal(size=3), rng.normal(size=(N + 1, 3)), rng.normal(size=(N, 2)), planner.theta0
+    p = ocp.pack_parameters(x0, x_ref, u_ref, theta)
+    assert p.size == ocp.p.numel()
+    for packed, unpacked in zip((x0, x_ref, u_ref, theta), ocp.unpack_parameters(p), strict=True):
+        np.testing.assert_array_equal(packed, unpacked)
+    symbolic = ocp.unpack_parameters(ocp.p)
+    f = ca.Function("unpack", [ocp.p], list(symbolic))
+    x0_s, x_ref_s, u_ref_s, theta_s = (np.array(v) for v in f(p))
+    np.testing.assert_array_equal(x_ref_s.T, x_ref)
+    np.testing.assert_array_equal(u_ref_s.T, u_ref)
+    np.testing.assert_array_equal(theta_s.ravel(), theta)

@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scbf_mujoco.env import ScbfEnv
-from scbf_mujoco.mpc import StochasticCbfMpc, solver_health
+from scbf_mujoco.control.controller import solver_health
+from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.rollout import run_episode
 from scbf_mujoco.scenario import ScenarioError
+from scbf_mujoco.sim.env import ScbfEnv
 
 HANG = Path(__file__).resolve().parents[2] / "shared" / "repro" / "fatrop-hang" / "solve_inputs.npz"
 

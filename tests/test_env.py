@@ -1,14 +1,15 @@
 """The MuJoCo environment against the physics it claims: kinematics, noise, contacts, video."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
-import gymnasium as gym
 from gymnasium.utils.env_checker import check_env
 
 import scbf_mujoco  # noqa: F401  (registers the ids)
-from scbf_mujoco.env import ScbfEnv, wrap_angle
-from scbf_mujoco.render import video_frame_count, write_video
+from scbf_mujoco.reporting.video import video_frame_count, write_video
 from scbf_mujoco.scenario import load
+from scbf_mujoco.sim.env import ScbfEnv
+from scbf_mujoco.sim.geometry import wrap_angle
 
 IDS = ["scbf_mujoco/Tracking-v0", "scbf_mujoco/PathPlanning-v0"]
 
@@ -24,7 +25,10 @@ def rk4_unicycle(x, u, duration, h=0.001):
         return np.array([u[0] * np.cos(s[2]), u[0] * np.sin(s[2]), u[1]])
     x = np.array(x, float)
     for _ in range(int(round(duration / h))):
-        k1 = f(x); k2 = f(x + h / 2 * k1); k3 = f(x + h / 2 * k2); k4 = f(x + h * k3)
+        k1 = f(x)
+        k2 = f(x + h / 2 * k1)
+        k3 = f(x + h / 2 * k2)
+        k4 = f(x + h * k3)
         x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x
 
@@ -82,10 +86,10 @@ def test_driving_into_an_obstacle_is_a_collision():
     infos = [env.step([0.5, 0.0])[-1] for _ in range(60)]
     hits = [i for i in infos if i["collision"]]
     assert hits, "no contact reported while driving into the obstacle"
-    assert all(i["cost"] == 1.0 for i in hits)
+    assert all(i["unsafe"] == 1.0 for i in hits)
     assert min(np.min(i["h_true"]) for i in hits) < 0.0
     assert min(i["min_clearance"] for i in hits) <= 0.0
-    assert infos[0]["cost"] == 0.0 and not infos[0]["collision"]
+    assert infos[0]["unsafe"] == 0.0 and not infos[0]["collision"]
 
 
 def test_same_seed_same_actions_same_trajectory():
@@ -134,7 +138,8 @@ def test_missing_gl_backend_gives_a_clear_message():
     """With a GL backend that cannot start, rendering fails with one actionable message."""
     import subprocess
     import sys
-    code = ("import scbf_mujoco\nfrom scbf_mujoco.env import ScbfEnv\nfrom scbf_mujoco.render import RenderError\n"
+    code = ("import scbf_mujoco\nfrom scbf_mujoco.sim.env import ScbfEnv\n"
+            "from scbf_mujoco.sim.render import RenderError\n"
             "env = ScbfEnv('tracking', render_mode='rgb_array')\nenv.reset(seed=0)\n"
             "try:\n    frame = env.render()\n    print('rendered', frame.shape)\n"
             "except RenderError as err:\n    print('message:', err)\n")

@@ -6,16 +6,22 @@ import dataclasses
 import numpy as np
 import pytest
 import scipy.optimize
+from helpers import failing
 
 from scbf_mujoco import learning
-from scbf_mujoco.env import ScbfEnv
+from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.evaluation import evaluate, evaluation_seeds, wilson_interval
-from scbf_mujoco.learning import (CentredExploration, LearningError, compatible_weights, learn, lstd_value,
-                                  policy_gradient)
-from scbf_mujoco.mpc import StochasticCbfMpc
+from scbf_mujoco.learning import (
+    CentredExploration,
+    LearningError,
+    compatible_weights,
+    critic,
+    learn,
+    lstd_value,
+    policy_gradient,
+)
 from scbf_mujoco.scenario import load
-
-from helpers import failing
+from scbf_mujoco.sim.env import ScbfEnv
 
 
 def toy_scenario(**learning_changes):
@@ -142,7 +148,7 @@ def test_nan_stops_the_step_without_touching_theta(tmp_path, monkeypatch):
     ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
     learn(sc, rl_steps=1, seed=0, out_dir=tmp_path, controller=ctrl, progress=False)
     saved = (tmp_path / "checkpoint.json").read_text()
-    monkeypatch.setattr(learning, "lstd_value", lambda *a, **k: np.full(a[0].shape[1], np.nan))
+    monkeypatch.setattr(critic, "lstd_value", lambda *a, **k: np.full(a[0].shape[1], np.nan))
     with pytest.raises(LearningError, match="NaN"):
         learn(sc, rl_steps=2, seed=0, out_dir=tmp_path, controller=ctrl, progress=False, resume=True)
     assert (tmp_path / "checkpoint.json").read_text() == saved

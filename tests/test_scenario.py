@@ -5,9 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from scbf_mujoco.scenario import SCENARIO_DIR, ScenarioError, available, load, to_toml
+from scbf_mujoco.scenario import ScenarioError, available, load, scenario_dir, to_toml
 
-TRACKING = (SCENARIO_DIR / "tracking.toml").read_text()
+TRACKING = (scenario_dir() / "tracking.toml").read_text()
 
 
 def test_shipped_scenarios_load_and_round_trip(tmp_path):

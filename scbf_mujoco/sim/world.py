@@ -1,17 +1,19 @@
-"""Build the MuJoCo world of a scenario: the robot of ``models/diffdrive.xml``
-plus the scenario's cylinder obstacles, friction and time step (via MjSpec)."""
+"""Build the MuJoCo world of a scenario: the robot of ``models/diffdrive.xml`` (shipped as
+``scbf_mujoco.models``) plus the scenario's cylinder obstacles, friction and time step (via MjSpec)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-from .scenario import Scenario, ScenarioError, check_geometry
+from ..scenario import Scenario, ScenarioError, check_geometry
+from .geometry import quat_of_yaw
 
-MODEL_PATH = Path(__file__).resolve().parent.parent / "models" / "diffdrive.xml"
+ROBOT_MODEL = "diffdrive.xml"
 OBSTACLE_PREFIX = "obstacle_"
 WHEEL_NAMES = ("left_wheel", "right_wheel")
 
@@ -47,17 +49,24 @@ def _robot_geometry(spec: mujoco.MjSpec) -> RobotGeometry:
                          footprint_radius=float(chassis.size[0]))
 
 
-def robot_geometry(scenario: Scenario, model_path: Path = MODEL_PATH) -> RobotGeometry:
+def robot_spec(model_path: str | Path | None = None) -> mujoco.MjSpec:
+    """The robot's MjSpec: the packaged model (``models/diffdrive.xml``) or the file at ``model_path``."""
+    if model_path is not None:
+        return mujoco.MjSpec.from_file(str(model_path))
+    return mujoco.MjSpec.from_string((resources.files("scbf_mujoco.models") / ROBOT_MODEL).read_text(encoding="utf-8"))
+
+
+def robot_geometry(scenario: Scenario, model_path: str | Path | None = None) -> RobotGeometry:
     """The robot's kinematic constants for a scenario (footprint overridden by ``robot.radius``)."""
-    geometry = _robot_geometry(mujoco.MjSpec.from_file(str(model_path)))
+    geometry = _robot_geometry(robot_spec(model_path))
     if scenario.robot_radius is not None:
         geometry = RobotGeometry(geometry.wheel_radius, geometry.track_width, scenario.robot_radius)
     return geometry
 
 
-def build(scenario: Scenario, model_path: Path = MODEL_PATH) -> World:
+def build_world(scenario: Scenario, model_path: str | Path | None = None) -> World:
     """Compile the scenario's world; obstacles are static cylinders with real collision geometry."""
-    spec = mujoco.MjSpec.from_file(str(model_path))
+    spec = robot_spec(model_path)
     spec.option.timestep = scenario.physics.timestep
     if scenario.robot_radius is not None:
         geometry = _robot_geometry(spec)
@@ -86,11 +95,12 @@ def build(scenario: Scenario, model_path: Path = MODEL_PATH) -> World:
     chassis_body = model.body("chassis").id
     joint = model.joint("root")
     model.qpos0[joint.qposadr[0]:joint.qposadr[0] + 7] = [x0, y0, model.body_pos[chassis_body][2],
-                                                          np.cos(psi0 / 2), 0.0, 0.0, np.sin(psi0 / 2)]
+                                                          *quat_of_yaw(psi0)]
     robot_bodies = {chassis_body, model.body("left_wheel").id, model.body("right_wheel").id}
     robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in robot_bodies])
     obstacle_geoms = np.array([model.geom(f"{OBSTACLE_PREFIX}{i}").id for i in range(len(scenario.obstacles))],
                               dtype=int)
     return World(model=model, geometry=geometry, root_qpos=int(joint.qposadr[0]),
-                 chassis_body=chassis_body, actuators=(model.actuator("left_wheel").id, model.actuator("right_wheel").id),
+                 chassis_body=chassis_body,
+                 actuators=(model.actuator("left_wheel").id, model.actuator("right_wheel").id),
                  robot_geoms=robot_geoms, obstacle_geoms=obstacle_geoms)

@@ -25,10 +25,11 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ..scenario import Scenario
+from ..sim.geometry import reference_error, reference_rotation
 from . import cbf
 from .dynamics import NU, NX, disturbed_step, lqr_gain, reference_frame_linearisation
-from .params import ThetaLayout, layout
-from .scenario import Scenario
+from .theta import ThetaLayout, layout
 
 NS = NX + 6          # stage state: pose + the 6 entries of the symmetric Sigma
 TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -51,13 +52,6 @@ def vech_to_matrix(v: np.ndarray) -> np.ndarray:
         out[..., i, j] = v[..., n]
         out[..., j, i] = v[..., n]
     return out
-
-
-def reference_error(x, x_ref):
-    """Pose error in the reference's frame: [R(psi_ref)^T (p - p_ref), psi - psi_ref]."""
-    c, s = ca.cos(x_ref[2]), ca.sin(x_ref[2])
-    dx, dy = x[0] - x_ref[0], x[1] - x_ref[1]
-    return ca.vertcat(c * dx + s * dy, -s * dx + c * dy, x[2] - x_ref[2])
 
 
 @dataclass(frozen=True)
@@ -110,35 +104,69 @@ class Ocp:
     initial_guess: ca.Function  # p -> w from a closed-loop rollout of the nominal model
 
     def pack_parameters(self, x0: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """p = [x0, x_ref (N+1 poses), u_ref (N inputs), theta], the inverse of :meth:`unpack_parameters`."""
         return np.concatenate([x0, x_ref.reshape(-1), u_ref.reshape(-1), theta])
 
+    def unpack_parameters(self, p):
+        """(x0 (3,), x_ref (3, N+1), u_ref (2, N), theta) of a parameter vector, NumPy or CasADi.
 
-def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> Ocp:
-    """Formulate (21) for a scenario: N = horizon, back-off kind, robot footprint radius (m).
+        NumPy parts come back in the layout :meth:`pack_parameters` takes them: x_ref (N+1, 3),
+        u_ref (N, 2)."""
+        N = self.horizon
+        end_x, end_u = NX + NX * (N + 1), NX + NX * (N + 1) + NU * N
+        x0, x_ref, u_ref, theta = p[:NX], p[NX:end_x], p[end_x:end_u], p[self.theta_offset:]
+        if isinstance(p, np.ndarray):
+            return x0, x_ref.reshape(N + 1, NX), u_ref.reshape(N, NU), theta
+        return x0, ca.reshape(x_ref, NX, N + 1), ca.reshape(u_ref, NU, N), theta
 
-    The NLP is an MX graph of calls to per-stage SX functions; solvers expand it."""
-    N = horizon
-    Ts = scenario.Ts
+
+@dataclass(frozen=True)
+class StageFunctions:
+    """One stage of (21) as SX functions of their own symbols: the NLP calls them per stage, so
+    generated code holds each stage derivative once, not N times."""
+
+    stage: ca.Function        # (x, vech Sigma, u_bar, delta, x_ref, theta) -> x+, vech Sigma+, u, CBF rows
+    stage_first: ca.Function  # the same with Sigma = 0
+    stage_cost: ca.Function   # (x, vech Sigma, u_bar, delta, x_ref, u_ref, theta, k) -> gamma^k (L + phi + p delta)
+    terminal: ca.Function     # (x, x_ref, theta) -> T_theta
+
+
+def build_ocp(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> Ocp:
+    """Formulate (21) for a scenario.
+
+    Args:
+        scenario: the task, obstacles (believed radii in theta) and controller settings.
+        horizon: N.
+        backoff: "cantelli" (13) or "gaussian" (19).
+        footprint: the robot's footprint radius (m), added to every believed radius.
+
+    Returns:
+        The :class:`Ocp`: an MX graph of calls to the per-stage SX functions (solvers expand it).
+    """
     lay = layout(scenario)
-    n_obs = len(scenario.obstacles)
     beta = cbf.backoff(scenario.epsilon, backoff)
     cc = scenario.controller
-    A_r, B_r = reference_frame_linearisation(Ts, cc.lqr_speed)
+    A_r, B_r = reference_frame_linearisation(scenario.Ts, cc.lqr_speed)
     K, _ = lqr_gain(A_r, B_r, np.diag(cc.lqr_Q), np.diag(cc.lqr_R))       # eq. (23)-(24)
-    u_lo, u_hi = np.array(scenario.inputs.low), np.array(scenario.inputs.high)
+    stages = stage_functions(scenario, lay, K, footprint, beta)
+    return _assemble(scenario, horizon, lay, K, beta, footprint, stages)
+
+
+def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footprint: float,
+                    beta: float) -> StageFunctions:
+    """The stage functions of (21b)-(21d), (22), (25), (26) with the pre-stabilising gain K (23)."""
+    Ts = scenario.Ts
+    n_obs = len(scenario.obstacles)
+    cc = scenario.controller
     centers = [o.center for o in scenario.obstacles]
     slack_penalty = cc.slack_penalty
     gamma = cc.gamma
-
-    # One stage, eq. (21b)-(21d), (22), as an SX function of its own symbols; the NLP calls it
-    # per stage, so generated code holds each stage derivative once, not N times.
     theta = ca.SX.sym("theta", lay.size)
     th = split_theta(theta, lay, n_obs)
     K_theta = ca.DM(K) + th.K_hat
     safe_radius = th.radius + footprint                  # believed obstacle radius + robot footprint
     Lambda = ca.diag(th.Lambda)
 
-    # One stage as a function of its own symbols, eq. (21b)-(21d), (22).
     xs, Ss = ca.SX.sym("x", NX), ca.SX.sym("S", 6)
     ubar, delta = ca.SX.sym("ubar", NU), ca.SX.sym("delta", n_obs)
     xr = ca.SX.sym("xr", NX)
@@ -167,14 +195,23 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
     L = err.T @ ca.diag(th.Q) @ err + du.T @ ca.diag(th.R) @ du                   # L_theta, eq. (25)
     # The Hessian of L in x is T^T 2Q T, T the rotation into the reference frame, and
     # trace(T^T 2Q T M Sigma) = trace(2Q M T Sigma T^T): eq. (26).
-    c, sn = ca.cos(xr[2]), ca.sin(xr[2])
-    T = ca.vertcat(ca.horzcat(c, sn, 0), ca.horzcat(-sn, c, 0), ca.horzcat(0, 0, 1))
+    T = reference_rotation(xr[2])
     phi = ca.trace(2 * ca.diag(th.Q) @ ca.diag(th.M) @ T @ Sigma @ T.T)
     stage_cost = ca.Function("stage_cost", [xs, Ss, ubar, delta, xr, ur, theta, k_sym],
                              [gamma ** k_sym * (L + phi + slack_penalty * ca.sum1(delta))])
     terminal = ca.Function("terminal", [xs, xr, theta],
                            [(lambda e: e.T @ ca.diag(th.P) @ e)(reference_error(xs, xr))])
+    return StageFunctions(stage=stage, stage_first=stage_first, stage_cost=stage_cost, terminal=terminal)
 
+
+def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta: float, footprint: float,
+              stages: StageFunctions) -> Ocp:
+    """The NLP (21) over N stages: decision variables, cost, constraints and their bounds."""
+    n_obs = len(scenario.obstacles)
+    cc = scenario.controller
+    gamma = cc.gamma
+    u_lo, u_hi = np.array(scenario.inputs.low), np.array(scenario.inputs.high)
+    stage, stage_first, stage_cost, terminal = stages.stage, stages.stage_first, stages.stage_cost, stages.terminal
     sym = ca.MX
     x0 = sym.sym("x0", NX)
     x_ref = sym.sym("x_ref", NX, N + 1)
@@ -231,6 +268,17 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
     control_index = np.array(control_index)
     lbg, ubg = np.array(lbg, float), np.array(ubg, float)
 
+    outputs = _outputs_function(w, p, x_ref, K_theta_p, state_index, control_index)
+    initial_guess = _initial_guess_function(p, x0, x_ref, u_ref, theta_p, K_theta_p, sigma_hat_vech, stage, N, n_obs,
+                                            u_lo, u_hi)
+    return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, layout=lay, K=K, w=w, p=p, f=cost,
+               g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, n_obs=n_obs, state_index=state_index,
+               control_index=control_index, theta_offset=p.numel() - lay.size, outputs=outputs,
+               initial_guess=initial_guess)
+
+
+def _outputs_function(w, p, x_ref, K_theta_p, state_index: np.ndarray, control_index: np.ndarray) -> ca.Function:
+    """(w, p) -> predicted poses (N+1, 3), applied inputs (N, 2), vech Sigma (N+1, 6), slacks."""
     poses = ca.horzcat(*[w[idx[:NX].tolist()] for idx in state_index]).T
     sigmas = ca.horzcat(*[w[idx[NX:].tolist()] for idx in state_index]).T
     inputs, slacks = [], []
@@ -238,23 +286,21 @@ def build(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> O
         xk = w[state_index[k][:NX].tolist()]
         inputs.append(w[idx[:NU].tolist()] + K_theta_p @ reference_error(xk, x_ref[:, k]))
         slacks.append(w[idx[NU:].tolist()])
-    outputs = ca.Function("outputs", [w, p], [poses, ca.horzcat(*inputs).T, sigmas, ca.horzcat(*slacks).T],
-                          ["w", "p"], ["poses", "inputs", "sigmas", "slacks"]).expand()
+    return ca.Function("outputs", [w, p], [poses, ca.horzcat(*inputs).T, sigmas, ca.horzcat(*slacks).T],
+                       ["w", "p"], ["poses", "inputs", "sigmas", "slacks"]).expand()
 
-    # Initial guess: the pre-stabilised nominal model driven by u_ref, slacks at what makes (21d) hold.
+
+def _initial_guess_function(p, x0, x_ref, u_ref, theta_p, K_theta_p, sigma_hat_vech: np.ndarray, stage: ca.Function,
+                            N: int, n_obs: int, u_lo: np.ndarray, u_hi: np.ndarray) -> ca.Function:
+    """p -> w: the pre-stabilised nominal model driven by u_ref, slacks at what makes (21d) hold."""
     guess, s = [], ca.vertcat(x0, ca.DM(sigma_hat_vech))
     for k in range(N):
         xk, Sk = s[:NX], s[NX:]
         err_k = reference_error(xk, x_ref[:, k])
         ubar_k = ca.fmin(ca.fmax(u_ref[:, k] + K_theta_p @ err_k, u_lo), u_hi) - K_theta_p @ err_k
         xn, Sn, _, cbf_k = stage(xk, Sk, ubar_k, ca.DM.zeros(n_obs), x_ref[:, k], theta_p)
-        delta_k = ca.fmax(-cbf_k, 0) + 1e-3 if n_obs else sym.zeros(0)
+        delta_k = ca.fmax(-cbf_k, 0) + 1e-3 if n_obs else ca.MX.zeros(0)
         guess += [s, ubar_k, delta_k]
         s = ca.vertcat(xn, Sn)
     guess.append(s)
-    initial_guess = ca.Function("initial_guess", [p], [ca.vertcat(*guess)], ["p"], ["w"]).expand()
-
-    return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, layout=lay, K=K, w=w, p=p, f=cost,
-               g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, n_obs=n_obs, state_index=state_index,
-               control_index=control_index, theta_offset=p.numel() - lay.size, outputs=outputs,
-               initial_guess=initial_guess)
+    return ca.Function("initial_guess", [p], [ca.vertcat(*guess)], ["p"], ["w"]).expand()

@@ -21,7 +21,7 @@ import numpy as np
 from .scenario import Scenario
 
 
-def stage_cost(scenario: Scenario, pose: np.ndarray, u: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray,
+def rl_stage_cost(scenario: Scenario, pose: np.ndarray, u: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray,
                info: dict) -> float:
     """L(x_k, u_k) of eq. (27) for the transition that ended with ``info``."""
     lc = scenario.learning
@@ -30,5 +30,5 @@ def stage_cost(scenario: Scenario, pose: np.ndarray, u: np.ndarray, x_ref: np.nd
     violation = float(np.sum(np.maximum(0.0, -np.asarray(info["h_true"]))))
     proximity = max(0.0, lc.proximity_margin - float(info["min_clearance"]))
     return float(lc.tracking_weight * err @ err + lc.input_weight * du @ du
-                 + lc.collision_penalty * float(info["cost"]) + lc.violation_penalty * violation
+                 + lc.collision_penalty * float(info["unsafe"]) + lc.violation_penalty * violation
                  + lc.proximity_penalty * proximity)

@@ -1,50 +1,17 @@
-"""What a run leaves behind: history table, metrics, figures (paper Fig. 1-4) and the comparison video."""
+"""The figures of a run: trajectories (paper Fig. 1-4), J per RL step, inputs, J over learning seeds."""
 
 from __future__ import annotations
 
-import csv
-import io
-import json
-import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
-from .learning import LearningResult
-from .mpc import HEALTH_KEYS
-from .reference import path_points
-from .rollout import Episode
-from .scenario import Scenario
+from ..rollout import Episode
+from ..scenario import Scenario
+from ..sim.reference import path_points
 
 NOMINAL_COLOUR, LEARNED_COLOUR = "tab:blue", "c"
-
-
-def write_atomic(path: Path, text: str) -> Path:
-    """Write a text file via a temporary name, so a killed run never leaves it half-written."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
-
-
-def write_json(path: Path, data: dict) -> Path:
-    return write_atomic(path, json.dumps(data, indent=2) + "\n")
-
-
-def history_csv(result: LearningResult) -> str:
-    """One row per RL step: J, collisions, mean solve time, fallbacks, the solver-health counts
-    (:func:`~scbf_mujoco.mpc.solver_health`) and every theta entry."""
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(["rl_step", "J", "collisions", "solve_ms_mean", "fallbacks", *HEALTH_KEYS, *result.theta_names])
-    for i, diag in enumerate(result.diagnostics):
-        health = diag.get("solver_health", {})
-        writer.writerow([i + 1, f"{diag['J']:.6g}", diag["collisions"], f"{diag['solve_ms_mean']:.4g}",
-                         diag["fallbacks"], *[health.get(k, "") for k in HEALTH_KEYS],
-                         *[f"{v:.8g}" for v in result.thetas[i + 1]]])
-    return buffer.getvalue()
 
 
 def _axes_equal(ax, scenario: Scenario) -> None:
@@ -170,14 +137,6 @@ def inputs_figure(path: Path, scenario: Scenario, nominal: Episode, learned: Epi
     return path
 
 
-def side_by_side(left: Sequence[np.ndarray], right: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """Two frame sequences as one, the shorter padded with its last frame."""
-    n = max(len(left), len(right))
-    pad = lambda seq: list(seq) + [seq[-1]] * (n - len(seq))
-    gap = np.full((left[0].shape[0], 6, 3), 255, dtype=np.uint8)
-    return [np.concatenate([a, gap, b], axis=1) for a, b in zip(pad(left), pad(right))]
-
-
 def seeds_figure(path: Path, metrics: dict) -> Path:
     """J(pi_theta) per RL step for every learning seed of a protocol run (log scale)."""
     import matplotlib
@@ -197,25 +156,3 @@ def seeds_figure(path: Path, metrics: dict) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
-
-
-def seeds_table(metrics: dict) -> str:
-    """The per-seed table of a protocol run, as Markdown (the README's format)."""
-    nominal = metrics["nominal"]
-    lines = ["| | J step 1 | J last | collision rate (95% CI) | tracking RMSE (m) | closed-loop cost |",
-             "| --- | --- | --- | --- | --- | --- |",
-             f"| nominal | | | {nominal['collision_rate']:.0%} ({nominal['collision_rate_ci95'][0]:.0%}-"
-             f"{nominal['collision_rate_ci95'][1]:.0%}) | {nominal['tracking_rmse']:.3f} | "
-             f"{nominal['closed_loop_cost']:.2f} |"]
-    for r in metrics["per_seed"]:
-        m = r["learned"]
-        lines.append(f"| seed {r['seed']} | {r['J'][0]:.2f} | {r['J'][-1]:.2f} | {m['collision_rate']:.0%} "
-                     f"({m['collision_rate_ci95'][0]:.0%}-{m['collision_rate_ci95'][1]:.0%}) | "
-                     f"{m['tracking_rmse']:.3f} | {m['closed_loop_cost']:.2f} |")
-    agg = metrics["aggregate"]
-    lines.append(f"| mean ± std | | | {agg['collision_rate']['mean']:.1%} ± {agg['collision_rate']['std']:.1%} "
-                 f"(pooled {agg['pooled_collision_rate']:.1%}, {agg['pooled_collision_rate_ci95'][0]:.1%}-"
-                 f"{agg['pooled_collision_rate_ci95'][1]:.1%}) | {agg['tracking_rmse']['mean']:.3f} ± "
-                 f"{agg['tracking_rmse']['std']:.3f} | {agg['closed_loop_cost']['mean']:.2f} ± "
-                 f"{agg['closed_loop_cost']['std']:.2f} |")
-    return "\n".join(lines)

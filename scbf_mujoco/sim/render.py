@@ -8,15 +8,14 @@ ffmpeg binary, so no system ffmpeg is needed.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Sequence
 
 import mujoco
 import numpy as np
 
+from ..scenario import Scenario
 from .reference import path_points
-from .scenario import Scenario
 
 REFERENCE_RGBA = (0.1, 0.1, 0.1, 0.9)
 BELIEVED_RGBA = (0.1, 0.7, 0.2, 1.0)
@@ -69,13 +68,14 @@ class SceneRenderer:
         self.camera = _top_camera(scenario, width / height)
         self.reference = path_points(scenario)
 
-    def _add(self, geom_type: int, size, pos, mat=np.eye(3), rgba=(1, 1, 1, 1)) -> mujoco.MjvGeom | None:
+    def _add(self, geom_type: int, size, pos, mat=None, rgba=(1, 1, 1, 1)) -> mujoco.MjvGeom | None:
         scene = self.renderer.scene
         if scene.ngeom >= scene.maxgeom:
             return None
         g = scene.geoms[scene.ngeom]
+        rotation = np.eye(3) if mat is None else np.asarray(mat, float)
         mujoco.mjv_initGeom(g, geom_type, np.asarray(size, float), np.asarray(pos, float),
-                            np.asarray(mat, float).reshape(9), np.asarray(rgba, np.float32))
+                            rotation.reshape(9), np.asarray(rgba, np.float32))
         scene.ngeom += 1
         return g
 
@@ -120,28 +120,3 @@ def label(frame: np.ndarray, lines: Sequence[str]) -> np.ndarray:
     draw.rectangle((box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2), fill=(255, 255, 255))
     draw.multiline_text((6, 4), text, fill=(0, 0, 0))
     return np.asarray(image)
-
-
-def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: float) -> Path:
-    """Write an H.264 mp4 with mediapy, using imageio-ffmpeg's ffmpeg binary."""
-    import imageio_ffmpeg
-    import mediapy
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
-    tmp = path.with_name(path.stem + ".partial" + path.suffix)
-    mediapy.write_video(tmp, np.asarray(frames), fps=fps)
-    tmp.replace(path)
-    return path
-
-
-def video_frame_count(path: str | Path) -> int:
-    """Number of frames in a video, counted by decoding it with imageio-ffmpeg."""
-    import imageio_ffmpeg
-
-    reader = imageio_ffmpeg.read_frames(str(path))
-    next(reader)  # metadata
-    count = sum(1 for _ in reader)
-    reader.close()
-    return count

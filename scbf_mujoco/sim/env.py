@@ -2,7 +2,10 @@
 
 Action ``u = [v, omega]`` (m/s, rad/s), observation the measured pose
 ``[x, y, psi]`` (psi wrapped to [-pi, pi)). Nothing else is observed: the
-controller sees the pose, the learner sees the cost in ``info``.
+controller sees the pose, the learner sees the safety signals in ``info``
+(:class:`StepInfo`). The reward is ``-info["unsafe"]``: -1 for a step in contact
+with or inside an obstacle, 0 otherwise. The task's RL stage cost L (27), which the
+learner minimises, is computed from ``info`` by :mod:`scbf_mujoco.rl_cost`.
 
 Disturbances, eq. (36)-(37). At each control step (Ts, physics sub-stepped) the
 env draws ``d1 ~ N(0, sigma1^2)`` and ``d2 ~ N(0, sigma2^2)`` from its seeded
@@ -20,27 +23,17 @@ wheel/floor friction (slip) decide what the robot really does.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypedDict
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
-from . import render as render_mod
+from ..scenario import Scenario, load, parse, to_dict
+from .geometry import quat_of_yaw, wrap_angle, yaw_of
 from .reference import reference
-from .scenario import Scenario, load, parse, to_dict
-from .world import World, build
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
-    """Wrap to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
-
-
-def yaw_of(quat: np.ndarray) -> float:
-    """Heading of a MuJoCo quaternion (w, x, y, z)."""
-    w, x, y, z = quat
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+from .render import Overlay, SceneRenderer
+from .world import World, build_world
 
 
 def obstacle_arrays(scenario: Scenario, footprint: float) -> tuple[np.ndarray, np.ndarray]:
@@ -78,14 +71,31 @@ def with_overrides(scenario: Scenario, noise: bool | None = None, friction: floa
     return parse(data, source=f"{scenario.source} (with env overrides)")
 
 
+class StepInfo(TypedDict):
+    """``info`` of :meth:`ScbfEnv.step`."""
+
+    t: float                    # s, after the step
+    unsafe: float               # 1.0 when the robot touched or entered an obstacle during the step
+    collision: bool             # a robot-obstacle contact in MuJoCo's contact list
+    h_true: np.ndarray          # the real CBFs ||p - c_i||^2 - (r_i + r_robot)^2, per obstacle
+    min_clearance: float        # m, smallest gap over the step's physics sub-steps
+    disturbance: np.ndarray     # [d1, d2] drawn, eq. (37)
+    applied_input: np.ndarray   # [v_a, omega_a] commanded to the wheels
+    x_ref: np.ndarray           # the reference pose at t
+
+
 class ScbfEnv(gym.Env):
     """Gymnasium env of a scenario; ``render_mode="rgb_array"`` gives a top-down view.
 
-    ``info`` per step: ``cost`` (1.0 when the robot touches or enters an obstacle),
-    ``collision`` (from MuJoCo's contact list), ``h_true`` (per obstacle),
-    ``min_clearance`` (m, smallest over the step's physics sub-steps),
-    ``disturbance`` ([d1, d2] drawn), ``applied_input`` ([v_a, omega_a]),
-    ``t`` (s, after the step) and ``x_ref`` (the reference pose at that time).
+    Args:
+        scenario: a scenario name, path or :class:`~scbf_mujoco.scenario.Scenario`.
+        render_mode: None or "rgb_array".
+        width, height: frame size of :meth:`render`.
+        noise, friction, episode_steps: overrides of the scenario's settings, validated
+            like the scenario file.
+
+    ``step`` returns (pose, reward = -unsafe, terminated = False, truncated at the
+    scenario's episode length, :class:`StepInfo`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -98,7 +108,7 @@ class ScbfEnv(gym.Env):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.scenario.Ts}
-        self.world: World = build(self.scenario)
+        self.world: World = build_world(self.scenario)
         self.model = self.world.model
         self.data = mujoco.MjData(self.model)
         self.substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
@@ -108,8 +118,8 @@ class ScbfEnv(gym.Env):
         self.action_space = gym.spaces.Box(np.array(low), np.array(high), dtype=np.float64)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
         self._width, self._height = width, height
-        self._renderer: render_mod.SceneRenderer | None = None
-        self.overlay: render_mod.Overlay = render_mod.Overlay()
+        self._renderer: SceneRenderer | None = None
+        self.overlay: Overlay = Overlay()
         self.step_count = 0
 
     # ------------------------------------------------------------------ state
@@ -140,10 +150,10 @@ class ScbfEnv(gym.Env):
             x, y, psi = np.asarray(options["x0"], dtype=float)
             q = self.data.qpos[self.world.root_qpos:self.world.root_qpos + 7]
             q[:2] = x, y
-            q[3:7] = np.cos(psi / 2), 0.0, 0.0, np.sin(psi / 2)
+            q[3:7] = quat_of_yaw(psi)
         mujoco.mj_forward(self.model, self.data)
         self.step_count = 0
-        self.overlay = render_mod.Overlay()
+        self.overlay = Overlay()
         return self.pose(), {"t": 0.0}
 
     def wheel_speeds(self, v: float, omega: float) -> np.ndarray:
@@ -201,9 +211,9 @@ class ScbfEnv(gym.Env):
         pose = self.pose()
         h_true = true_safety(pose, self._centers, self._safe_radii)
         unsafe = collision or min_gap <= 0.0
-        info = {
+        info: StepInfo = {
             "t": self.time,
-            "cost": 1.0 if unsafe else 0.0,
+            "unsafe": 1.0 if unsafe else 0.0,
             "collision": collision,
             "h_true": h_true,
             "min_clearance": float(min_gap),
@@ -212,11 +222,11 @@ class ScbfEnv(gym.Env):
             "x_ref": reference(self.scenario, np.array([self.time]))[0][0],
         }
         truncated = self.step_count >= self.scenario.episode_steps
-        reward = -info["cost"]
+        reward = -info["unsafe"]
         return pose, reward, False, truncated, info
 
     # ------------------------------------------------------------------ rendering
-    def set_overlay(self, overlay: "render_mod.Overlay") -> None:
+    def set_overlay(self, overlay: Overlay) -> None:
         """Controller-provided drawings (believed circles, predicted path) for the next frames."""
         self.overlay = overlay
 
@@ -224,7 +234,7 @@ class ScbfEnv(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         if self._renderer is None:
-            self._renderer = render_mod.SceneRenderer(self.world, self.scenario, self._width, self._height)
+            self._renderer = SceneRenderer(self.world, self.scenario, self._width, self._height)
         return self._renderer.frame(self.data, self.overlay)
 
     def close(self):

@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import Scenario
+from ..files import write_json
+from ..scenario import Scenario
 
 GROUPS = ("Q", "R", "P", "K_hat", "Lambda", "d_bar", "M", "kappa", "radius")
 
@@ -116,8 +117,8 @@ def layout(scenario: Scenario) -> ThetaLayout:
         add("R", f"R_{axis}", r, 1e-3, 1e3)
     for axis, p in zip(("x", "y", "psi"), c.P):
         add("P", f"P_{axis}", p, 0.0, 1e3)
-    for i, out in enumerate(("v", "omega")):
-        for j, err in enumerate(("x", "y", "psi")):
+    for out in ("v", "omega"):
+        for err in ("x", "y", "psi"):
             add("K_hat", f"K_hat_{out}_{err}", 0.0, -2.0, 2.0)
     s1, s2 = scenario.noise.sigma1, scenario.noise.sigma2
     for i, var in enumerate((s1 ** 2, s2 ** 2, s2 ** 2)):
@@ -141,10 +142,7 @@ def save_json(path: str | Path, layout_: ThetaLayout, theta: np.ndarray, extra: 
     payload = {"theta": layout_.to_dict(theta), "initial": layout_.to_dict(layout_.initial)}
     if extra:
         payload.update(extra)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
-    tmp.replace(path)
-    return path
+    return write_json(path, payload)
 
 
 def load_json(path: str | Path, layout_: ThetaLayout) -> np.ndarray:

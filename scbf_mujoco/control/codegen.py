@@ -20,6 +20,8 @@ from pathlib import Path
 
 import casadi as ca
 
+from ..files import atomic_path
+
 
 def enabled() -> bool:
     """Whether compiled callbacks are wanted and a C compiler is there."""
@@ -51,10 +53,10 @@ def _cached_build(prefix: str, write_source, quiet: bool) -> Path:
             if not quiet:
                 print(f"scbf_mujoco: compiling {prefix} once ({source.stat().st_size // 1024} KiB of C); "
                       f"cached in {directory}", file=sys.stderr, flush=True)
-            partial = Path(tmp) / library.name
-            subprocess.run([os.environ.get("CC", "gcc"), "-O1", "-shared", "-fPIC", str(source), "-o", str(partial)],
-                           check=True, capture_output=True)
-            os.replace(partial, library)   # atomic: a half-written library is never loaded
+            # One temporary name per process: two may compile the same library at once.
+            with atomic_path(library, suffix=f".{os.getpid()}.tmp") as partial:   # never half-written
+                subprocess.run([os.environ.get("CC", "gcc"), "-O1", "-shared", "-fPIC", str(source), "-o",
+                                str(partial)], check=True, capture_output=True)
     return library
 
 

@@ -4,12 +4,12 @@ back-off (13), (19), (20). Everything works on CasADi symbols and numbers alike.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import casadi as ca
 from scipy.special import erfinv
 
-BACKOFFS = ("cantelli", "gaussian")
+from ..scenario import BACKOFF_KINDS as BACKOFFS
 
 
 def backoff(eps: float, kind: str = "cantelli") -> float:

@@ -14,65 +14,23 @@ from __future__ import annotations
 import gc
 import math
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
 
+from ..scenario import Scenario, load
+from ..sim.reference import reference
+from ..sim.world import robot_geometry
 from . import codegen
 from .bounded import CLOCKS, Attempt, BoundedSolver
-from . import ocp as ocp_mod
+from .controller import SolveStats
 from .dynamics import NU, NX
-from .params import ThetaLayout
-from .reference import reference
-from .scenario import Scenario, load
+from .ocp import build_ocp, vech_to_matrix
 from .sensitivity import PolicySensitivity, SensitivityStats
-from .world import robot_geometry
+from .theta import ThetaLayout
 
 SOLVERS = ("fatrop", "ipopt")
-
-
-@dataclass(frozen=True)
-class SolveStats:
-    """What one call of :meth:`StochasticCbfMpc.act` did.
-
-    ``attempts`` lists each solver tried and how it ended, e.g.
-    ``("fatrop:timeout", "ipopt:success")``; ``timeouts`` counts the ones cut off at
-    their time limit. ``solve_ms`` is the whole call, parameters to plan;
-    ``deadline_missed`` says whether it took longer than ``deadline_ms``."""
-
-    solve_ms: float
-    iterations: int
-    status: str
-    solver: str              # "fatrop", "ipopt" or "previous_plan"
-    fallback: bool           # True unless the first-choice solver succeeded
-    success: bool            # an NLP solver converged
-    max_slack: float
-    attempts: tuple[str, ...] = ()
-    timeouts: int = 0
-    deadline_ms: float = float("inf")
-    deadline_missed: bool = False
-
-
-HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "previous_plan",
-               "deadline_misses")
-
-
-def solver_health(stats: Iterable[SolveStats]) -> dict[str, int]:
-    """Counts over steps: solves; first-choice solver succeeded / failed (its timeouts included);
-    rescued by the second solver; attempts cut off at their time limit; steps that applied the
-    shifted previous plan (both failed); steps past their deadline."""
-    counts = dict.fromkeys(HEALTH_KEYS, 0)
-    for s in stats:
-        counts["solves"] += 1
-        counts["first_choice_ok"] += int(not s.fallback)
-        counts["first_choice_failed"] += int(s.fallback)
-        counts["rescued"] += int(s.fallback and s.success)
-        counts["timeouts"] += s.timeouts
-        counts["previous_plan"] += int(not s.success)
-        counts["deadline_misses"] += int(s.deadline_missed)
-    return counts
 
 
 @dataclass(frozen=True)
@@ -103,7 +61,8 @@ def _solver_options(name: str, tol: float, equality: list[bool], wall_s: float) 
 
 
 FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second gets what is left
-RESERVE_MS = 20.0            # kept back for the fallback: after forking a new solver process the parent pays for copying memory on write
+# Kept back for the fallback: after forking a new solver process the parent pays for copying memory on write.
+RESERVE_MS = 20.0
 NAMES = ("x", "y", "psi")
 
 
@@ -148,7 +107,7 @@ class StochasticCbfMpc:
         self.backoff = backoff or self.scenario.controller.backoff
         self.horizon = int(horizon or self.scenario.controller.horizon)
         self.footprint = robot_geometry(self.scenario).footprint_radius
-        self.ocp = ocp_mod.build(self.scenario, self.horizon, self.backoff, self.footprint)
+        self.ocp = build_ocp(self.scenario, self.horizon, self.backoff, self.footprint)
         nlp = {"x": self.ocp.w, "p": self.ocp.p, "f": self.ocp.f, "g": self.ocp.g}
         order = [solver] + [s for s in SOLVERS if s != solver]
         self.compiled = codegen.enabled() if compiled is None else bool(compiled)
@@ -194,6 +153,22 @@ class StochasticCbfMpc:
     @property
     def theta_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return self.layout.lower.copy(), self.layout.upper.copy()
+
+    @property
+    def last_stats(self) -> SolveStats | None:
+        """How the last :meth:`act` obtained its input (None before the first call)."""
+        return None if self.last_solution is None else self.last_solution.stats
+
+    @property
+    def last_plan(self) -> np.ndarray | None:
+        """The poses (N+1, 3) the last :meth:`act` predicted."""
+        return None if self.last_solution is None else self.last_solution.poses
+
+    def last_policy_jacobian(self) -> tuple[np.ndarray, bool]:
+        """d pi / d theta (2, n_theta) at the last :meth:`act` (eq. 34), and whether it is defined."""
+        if self.last_solution is None:
+            raise RuntimeError("last_policy_jacobian() needs an act() first")
+        return self.policy_jacobian_of(self.last_solution)
 
     @property
     def bounded(self) -> bool:
@@ -310,7 +285,7 @@ class StochasticCbfMpc:
                            fallback=result.solver != self._order[0], success=True,
                            max_slack=float(slacks.max()) if slacks.size else 0.0,
                            deadline_missed=solve_ms > self.deadline_ms, **summary)
-        return Solution(poses=poses, inputs=inputs, covariances=ocp_mod.vech_to_matrix(sigmas), slacks=slacks,
+        return Solution(poses=poses, inputs=inputs, covariances=vech_to_matrix(sigmas), slacks=slacks,
                         stats=stats, w=w, lam_g=result.lam_g, p=p, g=result.g)
 
     def _fallback(self, p: np.ndarray, start: float, iterations: int, status: str, summary: dict) -> Solution:
@@ -324,7 +299,7 @@ class StochasticCbfMpc:
         else:
             w = np.asarray(self.ocp.initial_guess(p)).ravel()
             poses, inputs, sigmas, slacks = (np.asarray(a) for a in self.ocp.outputs(w, p))
-            covariances = ocp_mod.vech_to_matrix(sigmas)
+            covariances = vech_to_matrix(sigmas)
             slacks = slacks.reshape(self.horizon, self.ocp.n_obs)
         inputs = np.clip(np.nan_to_num(inputs, nan=0.0), low, high)
         solve_ms = 1000 * (time.perf_counter() - start)

@@ -1,0 +1,95 @@
+"""What every controller of the benchmark offers its callers (rollouts, learning, reports).
+
+A controller maps the measured pose and the time to an input, ``act(x, t, theta)``, and
+says how it got it (:class:`SolveStats` of the last call). The stochastic CBF-MPC, the
+straightforward reference formulation and the baselines all satisfy :class:`Controller`;
+callers never ask which one they hold. A controller whose policy can be differentiated
+in theta (eq. 34) also satisfies :class:`DifferentiableController`, which learning needs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SolveStats:
+    """What one call of :meth:`StochasticCbfMpc.act` did.
+
+    ``attempts`` lists each solver tried and how it ended, e.g.
+    ``("fatrop:timeout", "ipopt:success")``; ``timeouts`` counts the ones cut off at
+    their time limit. ``solve_ms`` is the whole call, parameters to plan;
+    ``deadline_missed`` says whether it took longer than ``deadline_ms``."""
+
+    solve_ms: float
+    iterations: int
+    status: str
+    solver: str              # "fatrop", "ipopt" or "previous_plan"
+    fallback: bool           # True unless the first-choice solver succeeded
+    success: bool            # an NLP solver converged
+    max_slack: float
+    attempts: tuple[str, ...] = ()
+    timeouts: int = 0
+    deadline_ms: float = float("inf")
+    deadline_missed: bool = False
+
+
+HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "previous_plan",
+               "deadline_misses")
+
+
+def solver_health(stats: Iterable[SolveStats]) -> dict[str, int]:
+    """Counts over steps: solves; first-choice solver succeeded / failed (its timeouts included);
+    rescued by the second solver; attempts cut off at their time limit; steps that applied the
+    shifted previous plan (both failed); steps past their deadline."""
+    counts = dict.fromkeys(HEALTH_KEYS, 0)
+    for s in stats:
+        counts["solves"] += 1
+        counts["first_choice_ok"] += int(not s.fallback)
+        counts["first_choice_failed"] += int(s.fallback)
+        counts["rescued"] += int(s.fallback and s.success)
+        counts["timeouts"] += s.timeouts
+        counts["previous_plan"] += int(not s.success)
+        counts["deadline_misses"] += int(s.deadline_missed)
+    return counts
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A feedback law of the measured pose and time, parameterised by theta."""
+
+    @property
+    def theta0(self) -> np.ndarray:
+        """The parameters it starts from (its nominal theta)."""
+
+    @property
+    def last_stats(self) -> SolveStats | None:
+        """How the last :meth:`act` obtained its input (None before the first call)."""
+
+    @property
+    def last_plan(self) -> np.ndarray | None:
+        """The poses it predicted at the last call, (N+1, 3), or None (a non-predictive law)."""
+
+    def reset(self) -> None:
+        """Forget everything of the previous episode."""
+
+    def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
+        """The input u (2,) at pose x (3,) and time t (s), inside the input bounds."""
+
+    def believed_circles(self, theta: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
+        """(cx, cy, radius the controller keeps clear of, footprint included) per obstacle, for drawing."""
+
+    def close(self) -> None:
+        """Release processes or solvers it holds."""
+
+
+@runtime_checkable
+class DifferentiableController(Controller, Protocol):
+    """A controller whose policy has a derivative in theta (learning needs it)."""
+
+    def last_policy_jacobian(self) -> tuple[np.ndarray, bool]:
+        """d pi / d theta (2, n_theta) at the last :meth:`act`, and whether it is defined there."""

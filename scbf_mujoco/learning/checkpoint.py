@@ -1,0 +1,81 @@
+"""What learning produced (theta per RL step, J, diagnostics) and its checkpoint, written
+atomically after every RL step so that a resumed run gives the same theta."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..files import write_json
+from .errors import LearningError
+
+CHECKPOINT = "checkpoint.json"
+
+
+@dataclass
+class LearningResult:
+    """theta per RL step (steps + 1, n_theta; row 0 the initial), J and diagnostics per step."""
+
+    theta_names: list[str]
+    thetas: list[np.ndarray] = field(default_factory=list)
+    J: list[float] = field(default_factory=list)
+    collisions: list[int] = field(default_factory=list)
+    diagnostics: list[dict] = field(default_factory=list)
+    paths: list[list[list[float]]] = field(default_factory=list)   # one episode's path per step
+    wall_s: float = 0.0
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.thetas[-1]
+
+    def to_json(self) -> dict:
+        return {"theta_names": self.theta_names, "thetas": [t.tolist() for t in self.thetas], "J": self.J,
+                "collisions": self.collisions, "diagnostics": self.diagnostics, "paths": self.paths,
+                "wall_s": self.wall_s}
+
+    @classmethod
+    def from_json(cls, data: dict) -> LearningResult:
+        return cls(theta_names=list(data["theta_names"]), thetas=[np.array(t) for t in data["thetas"]],
+                   J=list(data["J"]), collisions=list(data["collisions"]), diagnostics=list(data["diagnostics"]),
+                   paths=list(data.get("paths", [])), wall_s=float(data.get("wall_s", 0.0)))
+
+
+def write_checkpoint(out_dir: Path, result: LearningResult, optimiser_state: dict, seed: int,
+                     next_step: int) -> None:
+    """The learning state after an RL step, written atomically (a crash leaves the previous one)."""
+    write_json(out_dir / CHECKPOINT, {"version": 2, "seed": seed, "next_step": next_step,
+                                      "trust_region": optimiser_state, "result": result.to_json()}, indent=None)
+
+
+def read_checkpoint(out_dir: str | Path) -> dict:
+    """The checkpoint of a run's folder, or :class:`LearningError` saying why there is none."""
+    path = Path(out_dir) / CHECKPOINT
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise LearningError(f"{path}: no checkpoint to resume from") from None
+    except json.JSONDecodeError as err:
+        raise LearningError(f"{path}: checkpoint is not valid JSON ({err})") from None
+
+
+def resumed_state(out_dir: Path | None, seed: int, theta_names: list[str]) -> tuple[LearningResult, dict, int]:
+    """The result so far, the optimiser's state and the next RL step of an interrupted run.
+
+    Raises:
+        LearningError: no folder or checkpoint, another seed, another controller, or a
+            checkpoint of an older version.
+    """
+    if out_dir is None:
+        raise LearningError("resume needs the output folder of the run to continue")
+    state = read_checkpoint(out_dir)
+    if state.get("seed") != seed:
+        raise LearningError(f"{out_dir}: the checkpoint was made with seed {state.get('seed')}, not {seed}")
+    result = LearningResult.from_json(state["result"])
+    if result.theta_names != list(theta_names):
+        raise LearningError(f"{out_dir}: the checkpoint's theta does not fit this scenario's controller")
+    if "trust_region" not in state:
+        raise LearningError(f"{out_dir}: the checkpoint was written by an older version; start a new run")
+    return result, state["trust_region"], int(state["next_step"])

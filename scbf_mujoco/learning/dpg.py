@@ -1,0 +1,161 @@
+"""Learn theta from MuJoCo rollouts: MPC-based deterministic policy gradient (section IV).
+
+One RL step:
+  1. run ``episodes_per_step`` episodes of the MPC policy with centred exploration,
+     recording the RL cost L (27), the policy pi_theta(x_k) and d pi / d theta (34);
+  2. fit the compatible critic (30)-(31), (32) on the batch: the baseline
+     ``V^nu(x) = Upsilon(x)^T nu`` by LSTD(0), then the advantage weights ``w`` by
+     least squares of ``Psi_k^T w`` on the lambda-returns of the TD errors
+     ``delta_k = L_k + gamma V(x_{k+1}) - V(x_k)``, with ``Psi_k = d pi / d theta^T (u_k - pi(x_k))``
+     in actions whitened by the exploration std (see :func:`batch_from_episodes`)
+     (both problems solved with ``lstsq``, never through normal equations). With
+     lambda = 0 the target is the TD error itself; contact with a solid obstacle
+     lasts many steps, and lambda near 1 lets the advantage see the cost an
+     exploratory input saves later, which a linear V cannot carry;
+  3. take the policy gradient (29) with the compatible critic,
+     ``grad J = mean_k d pi_k/d theta^T d pi_k/d theta w``, and step (28) along its
+     steepest descent in coordinates scaled per parameter, projected onto theta's
+     bounds, by the length of a trust region (:class:`TrustRegion`);
+  4. keep the step only if J, re-measured at the new theta on the same noise and
+     exploration seeds (common random numbers), falls: a line search along the
+     estimate's axis (:class:`TrustRegion`), rejecting the step when no point on it
+     lowers J. Why: measured with ``python -m scbf_mujoco.gradcheck``, the estimate
+     from one RL step's batch has a cosine of about +-0.3 with the finite-difference
+     gradient and a sign that flips from batch to batch; Adam, which normalised every
+     entry to the same step, turned that noise into a steady drift of all of them.
+
+A transition whose solve failed, or whose derivative is undefined, is dropped and
+ends its TD segment. A NaN stops the RL step with :class:`LearningError` before
+theta changes. After every RL step the state is checkpointed atomically; a run
+resumed from its checkpoint gives the same theta as an uninterrupted one.
+
+Seeds: RL step i, episode b of a run with seed s uses noise seed
+``s * 1_000_003 + 1000 i + b`` and exploration seed ``+ 500``. Evaluation seeds
+(:mod:`scbf_mujoco.evaluation`) start at 10**9 and never meet these.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ..control.controller import solver_health
+from ..control.mpc import StochasticCbfMpc
+from ..rollout import Episode
+from ..scenario import Scenario, load
+from ..sim.env import ScbfEnv
+from .checkpoint import LearningResult, resumed_state, write_checkpoint
+from .critic import dpg_gradient
+from .errors import LearningError
+from .exploration import exploration_std, exploring_episodes
+from .optimiser import TrustRegion, batch_J, line_search
+
+
+def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion, mask: np.ndarray,
+            step: int, seed: int) -> tuple[np.ndarray, dict, list[Episode]]:
+    """One RL step: rollouts, critic, gradient (29), and the update (28) kept only where J,
+    re-measured with common random numbers, does not rise (:class:`TrustRegion`)."""
+    scenario = env.scenario
+    gamma = scenario.learning.discount
+    std = exploration_std(scenario, step)
+    start = time.perf_counter()
+    episodes = exploring_episodes(env, controller, theta, step, seed)
+    try:
+        grad, critic = dpg_gradient(scenario, episodes, std, mask)
+    except LearningError as err:
+        raise LearningError(f"RL step {step}: {err}") from None
+    J = batch_J(episodes, gamma)
+    new_theta, J_new, tries, length = line_search(env, controller, theta, grad, J, region, mask, step, seed)
+    diagnostics = {
+        "step": step, "J": J, "J_after": J_new, "accepted": bool(length != 0.0), "tries": tries,
+        "step_length": float(length), "trust_radius": region.radius,
+        "collisions": int(sum(ep.metrics["collided"] for ep in episodes)),
+        **critic,
+        "grad_norm": float(np.linalg.norm(grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
+        "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),
+        "fallbacks": int(sum(ep.metrics["fallbacks"] for ep in episodes)),
+        "solver_health": solver_health(s for ep in episodes for s in ep.stats),
+        "exploration_std": std.tolist(), "wall_s": time.perf_counter() - start,
+    }
+    return new_theta.copy(), diagnostics, episodes
+
+
+def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, out_dir: str | Path | None = None,
+          resume: bool = False, theta0: np.ndarray | None = None, controller: StochasticCbfMpc | None = None,
+          backoff: str | None = None, progress: bool = True,
+          on_step: Callable[[int, LearningResult], None] | None = None, **overrides) -> LearningResult:
+    """Learn theta by DPG (section IV) on MuJoCo rollouts of a scenario.
+
+    Args:
+        scenario: a scenario name, path or :class:`~scbf_mujoco.scenario.Scenario`.
+        rl_steps: RL steps (default the scenario's ``learning.rl_steps``).
+        seed: the learning seed (noise and exploration seeds of every episode, module doc).
+        out_dir: receives ``checkpoint.json`` after every RL step (atomically).
+        resume: continue from the checkpoint in ``out_dir`` (same seed and controller).
+        theta0: where to start (default the controller's theta0).
+        controller: the MPC to learn with (default one built from the scenario).
+        backoff: the back-off kind when the controller is built here.
+        progress: show a progress bar.
+        on_step: ``on_step(step, result)`` after each checkpoint.
+        **overrides: fields of the scenario's ``[learning]`` table, e.g.
+            ``learning_rate=0.05``, ``episodes_per_step=8``.
+
+    Returns:
+        The :class:`~scbf_mujoco.learning.checkpoint.LearningResult` (theta per RL step, J,
+        diagnostics).
+
+    Raises:
+        LearningError: an unknown setting, a NaN in the critic or gradient (theta unchanged),
+            or a checkpoint that does not fit.
+    """
+    scenario = load(scenario)
+    if overrides:
+        try:
+            scenario = scenario.replace(learning=dataclasses.replace(scenario.learning, **overrides))
+        except TypeError as err:
+            raise LearningError(f"unknown learning setting: {err}") from None
+    steps = scenario.learning.rl_steps if rl_steps is None else int(rl_steps)
+    controller = controller or StochasticCbfMpc(scenario, backoff=backoff)
+    env = ScbfEnv(controller.scenario)
+    lay = controller.layout
+    mask = lay.mask(scenario.learning.learn)
+    theta = lay.check(controller.theta0 if theta0 is None else theta0)
+    region = TrustRegion.for_scenario(scenario)
+    result = LearningResult(theta_names=list(lay.names), thetas=[theta.copy()])
+    first = 0
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    if resume:
+        result, optimiser_state, first = resumed_state(out, seed, list(lay.names))
+        region.load(optimiser_state)
+        theta = result.theta.copy()
+    bar = None
+    if progress and steps > first:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=steps, initial=first, desc="learning", unit="RL step", dynamic_ncols=True)
+    started = time.perf_counter() - result.wall_s
+    try:
+        for step in range(first, steps):
+            theta, diag, episodes = rl_step(env, controller, theta, region, mask, step, seed)
+            result.thetas.append(theta.copy())
+            result.J.append(diag["J"])
+            result.collisions.append(diag["collisions"])
+            result.diagnostics.append(diag)
+            result.paths.append(np.round(episodes[0].poses[:, :2], 4).tolist())
+            result.wall_s = time.perf_counter() - started
+            if out is not None:
+                write_checkpoint(out, result, region.state(), seed, step + 1)
+            if bar is not None:
+                bar.set_postfix(J=f"{diag['J']:.2f}", collisions=f"{diag['collisions']}/{len(episodes)}")
+                bar.update(1)
+            if on_step is not None:
+                on_step(step, result)
+    finally:
+        if bar is not None:
+            bar.close()
+    return result

@@ -1,0 +1,66 @@
+"""Exploration of an RL step: centred Gaussian perturbations of the policy's input and the
+episodes they drive, on seeds that a second call replays (common random numbers).
+
+Seeds: RL step i, episode b of a run with seed s uses noise seed
+``s * 1_000_003 + 1000 i + b`` and exploration seed ``+ 500``. Evaluation seeds
+(:mod:`scbf_mujoco.evaluation`) start at 10**9 and never meet these.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..control.mpc import StochasticCbfMpc
+from ..rollout import Episode, run_episode
+from ..scenario import Scenario
+from ..sim.env import ScbfEnv
+
+
+class CentredExploration:
+    """Gaussian perturbation of u kept inside the input bounds without bias.
+
+    Each component is drawn from N(0, std^2) truncated to [-m, m], m the distance of
+    u to the nearer bound: a symmetric truncation, so the perturbation has mean zero
+    (clipping to the bounds would not) and the applied input never leaves the box."""
+
+    def __init__(self, std: np.ndarray, low: np.ndarray, high: np.ndarray, seed: int):
+        self.std = np.asarray(std, dtype=float)
+        self.low, self.high = np.asarray(low, float), np.asarray(high, float)
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, u: np.ndarray, k: int = 0) -> np.ndarray:
+        margin = np.maximum(np.minimum(u - self.low, self.high - u), 0.0)
+        z = np.zeros_like(u)
+        for i in range(u.size):
+            if self.std[i] <= 0 or margin[i] <= 1e-9:
+                continue
+            for _ in range(50):
+                candidate = self.rng.normal(0.0, self.std[i])
+                if abs(candidate) <= margin[i]:
+                    z[i] = candidate
+                    break
+        return u + z
+
+
+def training_seed(seed: int, step: int, episode: int) -> int:
+    return seed * 1_000_003 + 1000 * step + episode
+
+
+def exploration_std(scenario: Scenario, step: int) -> np.ndarray:
+    """The exploration std of RL step ``step`` (decaying geometrically)."""
+    lc = scenario.learning
+    return np.asarray(lc.exploration_std) * lc.exploration_decay ** step
+
+
+def exploring_episodes(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, step: int,
+                       seed: int, sensitivities: bool = True) -> list[Episode]:
+    """The episodes of RL step ``step``, with exploration (seeds: module doc). The same call with
+    another theta replays the same noise and exploration draws (common random numbers)."""
+    lc = env.scenario.learning
+    std = exploration_std(env.scenario, step)
+    episodes = []
+    for b in range(lc.episodes_per_step):
+        s = training_seed(seed, step, b)
+        explore = CentredExploration(std, env.action_space.low, env.action_space.high, seed=s + 500)
+        episodes.append(run_episode(env, controller, theta, seed=s, explore=explore, sensitivities=sensitivities))
+    return episodes

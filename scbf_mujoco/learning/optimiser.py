@@ -1,0 +1,100 @@
+"""The update (28): a step along the estimated gradient in scaled coordinates, kept only
+where J, re-measured on common random numbers, falls (a trust region with a line search)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..control.mpc import StochasticCbfMpc
+from ..rollout import Episode
+from ..scenario import Scenario
+from ..sim.env import ScbfEnv
+from .exploration import exploring_episodes
+
+
+@dataclass
+class TrustRegion:
+    """The step length of the update, in coordinates scaled per parameter, kept by a test on J.
+
+    A step goes a distance t along the steepest descent of the scaled gradient
+    (``theta = theta0 + scale * eta``, so ``dJ/d eta = scale * grad``):
+    ``theta' = Proj(theta - t * scale * g_eta / ||g_eta||)``, eq. (28), and is taken only if
+    J, re-measured on the same noise and exploration seeds (common random numbers), falls.
+    The line search tries t = radius, then -radius, radius / 2 and -radius / 2, and keeps
+    the first that lowers J; when none does, the step is rejected. Why both signs: on the
+    tracking task the sign of the estimate is a coin flip from one batch to the next
+    while its axis carries the information (see ``python -m scbf_mujoco.gradcheck``), and
+    the measurement on common random numbers tells the sign reliably. The radius grows
+    after the first try succeeds and halves after a rejection, between ``min_radius`` and
+    ``max_radius``."""
+
+    radius: float
+    min_radius: float
+    max_radius: float
+    grow: float = 1.5
+
+    def line(self) -> tuple[float, ...]:
+        """The step lengths the line search tries, in order."""
+        return (self.radius, -self.radius, self.radius / 2, -self.radius / 2)
+
+    def direction(self, grad: np.ndarray, scale: np.ndarray) -> np.ndarray:
+        """The unit step of the scaled gradient, mapped back to theta's coordinates."""
+        g_eta = scale * grad
+        norm = np.linalg.norm(g_eta)
+        return scale * g_eta / norm if norm > 0 else np.zeros_like(grad)
+
+    def accepted(self, first_try: bool) -> None:
+        if first_try:
+            self.radius = min(self.radius * self.grow, self.max_radius)
+
+    def rejected(self) -> None:
+        self.radius = max(self.radius / 2, self.min_radius)
+
+    def state(self) -> dict:
+        return {"radius": self.radius}
+
+    def load(self, state: dict) -> None:
+        self.radius = float(state["radius"])
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario) -> TrustRegion:
+        lr = scenario.learning.learning_rate
+        return cls(radius=lr, min_radius=lr / 16, max_radius=8 * lr)
+
+
+def parameter_scale(theta0: np.ndarray) -> np.ndarray:
+    """Per-parameter step scale: relative for sizeable entries, 0.1 for those that start near 0."""
+    return np.maximum(np.abs(theta0), 0.1)
+
+
+def discounted_cost(costs: np.ndarray, gamma: float) -> float:
+    """sum_k gamma^k L_k of one episode: its sample of J (27)."""
+    return float(np.sum(gamma ** np.arange(len(costs)) * np.asarray(costs)))
+
+
+def batch_J(episodes: list[Episode], gamma: float) -> float:
+    """The mean discounted RL cost of a batch of episodes."""
+    return float(np.mean([discounted_cost(ep.costs, gamma) for ep in episodes]))
+
+
+def line_search(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, grad: np.ndarray, J: float,
+                region: TrustRegion, mask: np.ndarray, step: int, seed: int) -> tuple[np.ndarray, float, int, float]:
+    """The update (28) along the scaled gradient, kept only where J, re-measured on RL step
+    ``step``'s noise and exploration seeds (common random numbers), falls below the batch's J.
+
+    Returns the new theta (theta itself when rejected), its J, the tries and the step length
+    taken (0 when rejected); updates the trust region."""
+    gamma = env.scenario.learning.discount
+    direction = region.direction(grad, parameter_scale(controller.theta0))
+    direction[~mask] = 0.0
+    tries = 0
+    for tries, t in enumerate(region.line(), start=1):
+        candidate = controller.layout.project(theta - t * direction)
+        J_candidate = batch_J(exploring_episodes(env, controller, candidate, step, seed, sensitivities=False), gamma)
+        if J_candidate < J:
+            region.accepted(first_try=tries == 1)
+            return candidate, J_candidate, tries, t
+    region.rejected()
+    return theta, J, tries, 0.0

@@ -1,0 +1,1 @@
+"""What a run leaves behind besides metrics.json: figures, tables and videos."""
