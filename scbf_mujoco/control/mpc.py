@@ -344,11 +344,21 @@ class StochasticCbfMpc:
         return jac, True
 
     def policy_jacobian(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
-        """d pi_theta(x) / d theta, shape (2, n_theta), consistent with :meth:`act`.
+        """d pi_theta(x) / d theta by the implicit function theorem on the KKT conditions (34).
 
-        Solves the NLP at (x, t, theta) like ``act`` (warm-started, without changing the
-        controller's plan). Where the derivative is undefined (failed solve, weakly active
-        constraint) ``last_sensitivity.ok`` is False and the entries are NaN."""
+        Solves the NLP at (x, t, theta) like :meth:`act` (warm-started, without changing the
+        controller's plan).
+
+        Args:
+            x: measured pose [x, y, psi], shape (3,).
+            t: time (s) since the episode's start.
+            theta: the parameters (default theta0).
+
+        Returns:
+            Shape (2, n_theta), consistent with :meth:`act`. Where the derivative is undefined
+            (failed solve, weakly active constraint) ``last_sensitivity.ok`` is False and the
+            entries are NaN.
+        """
         solution = self.solve(x, t, theta)
         jac, ok = self.policy_jacobian_of(solution)
         return jac if ok else np.full_like(jac, np.nan)
