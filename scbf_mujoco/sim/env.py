@@ -23,6 +23,7 @@ wheel/floor friction (slip) decide what the robot really does.
 
 from __future__ import annotations
 
+import math
 from typing import Any, TypedDict
 
 import gymnasium as gym
@@ -114,6 +115,16 @@ class ScbfEnv(gym.Env):
         self.substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
         self.footprint = self.world.geometry.footprint_radius
         self._centers, self._safe_radii = obstacle_arrays(self.scenario, self.footprint)
+        # per physics sub-step, in plain floats and lookup tables (50 sub-steps per control step)
+        self._obstacle_circles = [(float(c[0]), float(c[1]), float(r)) for c, r in zip(self._centers, self._safe_radii)]
+        self._is_obstacle = np.zeros(self.model.ngeom, dtype=bool)
+        self._is_obstacle[self.world.obstacle_geoms] = True
+        self._is_robot = np.zeros(self.model.ngeom, dtype=bool)
+        self._is_robot[self.world.robot_geoms] = True
+        self._actuators = np.array(self.world.actuators)
+        self._root = self.world.root_qpos
+        self._wheel_step = (self.scenario.physics.wheel_accel * self.model.opt.timestep
+                            / self.world.geometry.wheel_radius)
         low, high = self.scenario.inputs.low, self.scenario.inputs.high
         self.action_space = gym.spaces.Box(np.array(low), np.array(high), dtype=np.float64)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
@@ -137,10 +148,19 @@ class ScbfEnv(gym.Env):
         if ncon == 0 or self.world.obstacle_geoms.size == 0:
             return False
         pairs = self.data.contact.geom[:ncon]
-        hits_obstacle = np.isin(pairs, self.world.obstacle_geoms)
-        hits_robot = np.isin(pairs, self.world.robot_geoms)
+        hits_obstacle = self._is_obstacle[pairs]
+        hits_robot = self._is_robot[pairs]
         touching = (hits_obstacle[:, 0] & hits_robot[:, 1]) | (hits_obstacle[:, 1] & hits_robot[:, 0])
         return bool(np.any(touching & (self.data.contact.dist[:ncon] <= 0.0)))
+
+    def _clearance(self) -> float:
+        """:func:`clearance` of the current pose, in plain floats (the same operations)."""
+        x, y = self.data.qpos[self._root], self.data.qpos[self._root + 1]
+        gap = math.inf
+        for cx, cy, r in self._obstacle_circles:
+            dx, dy = x - cx, y - cy
+            gap = min(gap, math.sqrt(dx * dx + dy * dy) - r)
+        return gap
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -166,13 +186,12 @@ class ScbfEnv(gym.Env):
         """Motor driver: move both wheel-speed set points toward the target together, at most
         ``physics.wheel_accel`` (m/s^2 at the rim) per wheel, scaling both by the same fraction so
         the ratio of the wheels, i.e. the curvature, is kept while the tyres keep their grip."""
-        ctrl = self.data.ctrl[list(self.world.actuators)]
+        ctrl = self.data.ctrl[self._actuators]
         delta = target - ctrl
-        largest = np.max(np.abs(delta))
-        limit = self.scenario.physics.wheel_accel * self.model.opt.timestep / self.world.geometry.wheel_radius
-        if largest > limit:
-            delta *= limit / largest
-        self.data.ctrl[list(self.world.actuators)] = ctrl + delta
+        largest = max(abs(delta[0]), abs(delta[1]))
+        if largest > self._wheel_step:
+            delta *= self._wheel_step / largest
+        self.data.ctrl[self._actuators] = ctrl + delta
 
     def step(self, action):
         """Apply ``action = [v, omega]`` for one control period Ts.
@@ -205,7 +224,7 @@ class ScbfEnv(gym.Env):
             self._drive(target)
             mujoco.mj_step(self.model, self.data)
             collision = collision or self._touching_obstacle()
-            min_gap = min(min_gap, clearance(self.data.qpos[self.world.root_qpos:], self._centers, self._safe_radii))
+            min_gap = min(min_gap, self._clearance())
         self.step_count += 1
 
         pose = self.pose()
