@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -56,6 +56,19 @@ def solver_health(stats: Iterable[SolveStats]) -> dict[str, int]:
         counts["previous_plan"] += int(not s.success)
         counts["deadline_misses"] += int(s.deadline_missed)
     return counts
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """How to build a controller again in another process (a worker, a Ray actor):
+    ``factory(scenario, **options)`` gives a controller that acts exactly like the original."""
+
+    factory: Any                                  # a class (pickled by its qualified name)
+    scenario: Any                                 # the Scenario
+    options: tuple[tuple[str, Any], ...] = ()
+
+    def build(self) -> Controller:
+        return self.factory(self.scenario, **dict(self.options))
 
 
 @runtime_checkable

@@ -24,7 +24,7 @@ from ..sim.reference import reference
 from ..sim.world import robot_geometry
 from . import codegen
 from .bounded import CLOCKS, Attempt, BoundedSolver
-from .controller import SolveStats
+from .controller import ControllerSpec, SolveStats
 from .dynamics import NU, NX
 from .ocp import build_ocp, vech_to_matrix
 from .sensitivity import PolicySensitivity, SensitivityStats
@@ -106,13 +106,19 @@ class StochasticCbfMpc:
             raise ValueError(f"deadline_clock must be one of {', '.join(CLOCKS)}, got {deadline_clock!r}")
         self.backoff = backoff or self.scenario.controller.backoff
         self.horizon = int(horizon or self.scenario.controller.horizon)
+        self.spec = ControllerSpec(type(self), self.scenario, (
+            ("backoff", self.backoff), ("horizon", self.horizon), ("solver", solver), ("tol", tol),
+            ("compiled", compiled), ("deadline_ms", self.deadline_ms), ("isolate", isolate),
+            ("deadline_clock", self.deadline_clock)))
         self.footprint = robot_geometry(self.scenario).footprint_radius
         self.ocp = build_ocp(self.scenario, self.horizon, self.backoff, self.footprint)
         nlp = {"x": self.ocp.w, "p": self.ocp.p, "f": self.ocp.f, "g": self.ocp.g}
         order = [solver] + [s for s in SOLVERS if s != solver]
         self.compiled = codegen.enabled() if compiled is None else bool(compiled)
         equality = self.ocp.equality.tolist()
-        wall_s = self.deadline_ms / 1000
+        # IPOPT's own wall-time stop is the deadline only when real time is what is limited; under
+        # the CPU clock a busy machine would otherwise cut IPOPT where the clock says it may go on.
+        wall_s = self.deadline_ms / 1000 if self.deadline_clock == "wall" else max(10 * self.deadline_ms / 1000, 1.0)
 
         def options(name: str) -> dict:
             return _solver_options(name, tol, equality, wall_s)
