@@ -12,9 +12,9 @@ from typing import TypedDict
 
 import numpy as np
 
-from .control.controller import Controller, solver_health
-from .rollout import Episode, run_episode
-from .sim.env import ScbfEnv
+from .control.controller import solver_health
+from .rollout import Episode
+from .runner import EpisodeJob, EpisodeRunner
 
 EVAL_SEED_BASE = 10 ** 9
 
@@ -80,24 +80,22 @@ def summarise(episodes: list[Episode]) -> Summary:
     }
 
 
-def evaluate(env: ScbfEnv, controller: Controller, theta: np.ndarray, seeds: list[int],
-             on_episode: Callable[[int, Episode], None] | None = None) -> tuple[Summary, list[Episode]]:
+def evaluate(runner: EpisodeRunner, theta: np.ndarray, seeds: list[int],
+             on_episode: Callable[[int, Episode], None] | None = None,
+             steps: int | None = None) -> tuple[Summary, list[Episode]]:
     """Evaluate a controller without exploration, one episode per held-out seed.
 
     Args:
-        env: the MuJoCo env.
-        controller: any :class:`~scbf_mujoco.control.controller.Controller`.
-        theta: its parameters.
+        runner: plays the episodes (:func:`~scbf_mujoco.runner.make_runner`; for one
+            controller in this process ``SerialRunner(env, controller)``).
+        theta: the controller's parameters.
         seeds: the episodes' noise seeds (:func:`evaluation_seeds`).
-        on_episode: ``on_episode(i, episode)`` after each episode (progress).
+        on_episode: ``on_episode(i, episode)`` as each episode ends (progress; any order).
+        steps: episode length (default the scenario's).
 
     Returns:
-        The :class:`Summary` over the episodes, and the episodes.
+        The :class:`Summary` over the episodes, and the episodes in the order of ``seeds``.
     """
-    episodes = []
-    for i, seed in enumerate(seeds):
-        ep = run_episode(env, controller, theta, seed=seed)
-        episodes.append(ep)
-        if on_episode is not None:
-            on_episode(i, ep)
+    jobs = [EpisodeJob(seed=seed, theta=np.array(theta, dtype=float), steps=steps) for seed in seeds]
+    episodes = runner.run(jobs, on_done=on_episode)
     return summarise(episodes), episodes

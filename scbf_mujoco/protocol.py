@@ -55,6 +55,7 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
     from .files import write_atomic, write_json
     from .learning import CHECKPOINT, learn
     from .reporting.tables import history_csv
+    from .runner import SerialRunner
     from .sim.env import ScbfEnv
 
     out = Path(out_dir)
@@ -64,7 +65,7 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
     save_json(out / "theta.json", controller.layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
                                                                            "rl_steps": rl_steps})
     write_atomic(out / "history.csv", history_csv(result))
-    summary, _ = evaluate(ScbfEnv(scenario), controller, result.theta, eval_seeds)
+    summary, _ = evaluate(SerialRunner(ScbfEnv(scenario), controller), result.theta, eval_seeds)
     record = {"seed": seed, "learned": summary, "J": result.J, "accepted_steps": int(sum(d.get("accepted", True)
                                                                                        for d in result.diagnostics)),
               "learning_wall_s": result.wall_s}
@@ -77,9 +78,10 @@ def evaluate_nominal(scenario: Scenario, eval_seeds: list[int]) -> dict:
     """The nominal controller (theta0) on the held-out episodes (runs in a worker)."""
     from .control.mpc import StochasticCbfMpc
     from .evaluation import evaluate
+    from .runner import SerialRunner
     from .sim.env import ScbfEnv
     controller = StochasticCbfMpc(scenario)
-    summary, _ = evaluate(ScbfEnv(scenario), controller, controller.theta0, eval_seeds)
+    summary, _ = evaluate(SerialRunner(ScbfEnv(scenario), controller), controller.theta0, eval_seeds)
     controller.close()
     return summary
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TypedDict
@@ -47,6 +48,8 @@ class Episode:
     jacobians: np.ndarray | None = None          # (T, 2, n_theta) d pi / d theta, when asked for
     jacobian_ok: np.ndarray | None = None        # (T,) whether each derivative is defined
     frames: list[np.ndarray] = field(default_factory=list)
+    # per transition, ms: act (the solve), d pi / d theta, env.step (physics), the whole transition
+    timings_ms: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
 
 def episode_metrics(env: ScbfEnv, poses: np.ndarray, costs: np.ndarray, infos: list[dict],
@@ -109,13 +112,17 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
     n = steps or scenario.episode_steps
     poses, inputs, policy_inputs, costs, infos, stats, jacs, jac_ok, frames = [pose], [], [], [], [], [], [], [], []
     circles = controller.believed_circles(theta)
+    timings = []
     for k in range(n):
+        started = time.perf_counter()
         t = k * scenario.Ts
         u_policy = controller.act(pose, t, theta)
+        solved = time.perf_counter()
         if sensitivities:
             jac, ok = controller.last_policy_jacobian()
             jacs.append(jac)
             jac_ok.append(ok)
+        differentiated = time.perf_counter()
         u = explore(u_policy, k) if explore is not None else u_policy
         if render:
             plan = controller.last_plan
@@ -123,7 +130,9 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
                                     trail=np.asarray(poses)[:, :2]))
             collisions = sum(i["collision"] for i in infos)
             frames.append(label(env.render(), [title, f"t = {t:5.1f} s", f"steps in collision: {collisions}"]))
+        stepping = time.perf_counter()
         pose, _, terminated, truncated, info = env.step(u)
+        stepped = time.perf_counter()
         _, u_ref = reference(scenario, np.array([t]))
         costs.append(rl_stage_cost(scenario, pose, u, info["x_ref"], u_ref[0], info))
         poses.append(pose)
@@ -131,6 +140,7 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
         policy_inputs.append(u_policy)
         infos.append(info)
         stats.append(controller.last_stats)
+        timings.append((solved - started, differentiated - solved, stepped - stepping, time.perf_counter() - started))
         if terminated:
             break
     poses = np.array(poses)
@@ -139,4 +149,5 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
     return Episode(poses=poses, inputs=np.array(inputs), policy_inputs=np.array(policy_inputs), costs=costs,
                    infos=infos, stats=stats, metrics=metrics,
                    jacobians=np.array(jacs) if sensitivities else None,
-                   jacobian_ok=np.array(jac_ok) if sensitivities else None, frames=frames)
+                   jacobian_ok=np.array(jac_ok) if sensitivities else None, frames=frames,
+                   timings_ms=1000 * np.array(timings).reshape(-1, 4))

@@ -19,6 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from .runner import BACKENDS, RAY_ADDRESS_ENV, import_ray, usable_cores
 from .scenario import BACKOFF_KINDS
 
 if TYPE_CHECKING:
@@ -49,7 +50,9 @@ class Options:
     quiet: bool
     episode_steps: int | None
     seeds: tuple[int, ...] = ()
-    workers: int = 2
+    workers: int = 1
+    backend: str | None = None
+    ray_address: str | None = None
 
 
 def parse_args(argv: Sequence[str] | None) -> Options:
@@ -74,8 +77,13 @@ def parse_args(argv: Sequence[str] | None) -> Options:
     parser.add_argument("--seeds", metavar="SPEC",
                         help="learn from each of these seeds (e.g. 1-5 or 1,4,9) and evaluate every learned theta "
                              "on the same held-out episodes (those of --seed); writes per-seed and aggregate metrics")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, metavar="N",
-                        help="worker processes for --seeds (default: the cores)")
+    parser.add_argument("--workers", type=int, default=usable_cores(), metavar="N",
+                        help="episodes played in parallel (with --seeds: seeds learned in parallel); "
+                             "default: the usable cores; 1 runs everything in this process")
+    parser.add_argument("--backend", choices=BACKENDS,
+                        help="where episodes run: serial, process (default with --workers > 1) or ray")
+    parser.add_argument("--ray-address", metavar="ADDR",
+                        help=f"a Ray cluster to run on (--backend ray; default ${RAY_ADDRESS_ENV} or a local Ray)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print only the output folder and errors")
     a = parser.parse_args(argv)
     seeds: tuple[int, ...] = ()
@@ -92,6 +100,14 @@ def parse_args(argv: Sequence[str] | None) -> Options:
             parser.error("--seeds needs --rl-steps >= 1")
     if a.workers < 1:
         parser.error("--workers must be >= 1")
+    if a.ray_address and a.backend not in (None, "ray"):
+        parser.error("--ray-address goes with --backend ray")
+    backend = "ray" if a.ray_address else a.backend
+    if backend == "ray":
+        try:
+            import_ray()
+        except ImportError as err:
+            parser.error(str(err))
     if a.rl_steps is not None and a.rl_steps < 0:
         parser.error("--rl-steps must be >= 0")
     if a.eval_episodes < 1:
@@ -102,7 +118,8 @@ def parse_args(argv: Sequence[str] | None) -> Options:
         parser.error("--theta and --resume exclude each other")
     return Options(scenario=a.scenario, render=a.render, rl_steps=a.rl_steps, theta=a.theta,
                    eval_episodes=a.eval_episodes, seed=a.seed, backoff=a.backoff, out=a.out, resume=a.resume,
-                   json=a.json, quiet=a.quiet, episode_steps=a.episode_steps, seeds=seeds, workers=a.workers)
+                   json=a.json, quiet=a.quiet, episode_steps=a.episode_steps, seeds=seeds, workers=a.workers,
+                   backend=backend, ray_address=a.ray_address)
 
 
 # ----------------------------------------------------------------------------- setup
@@ -217,19 +234,32 @@ def run(opts: Options) -> Path:
         return run_seeds(opts, setup, log)
 
     from .control.mpc import StochasticCbfMpc
-    from .control.theta import save_json
-    from .evaluation import evaluation_seeds
+    from .runner import make_runner
     from .sim.env import ScbfEnv
 
     scenario, out = setup.scenario, setup.out
     _write_config(out, scenario, {"seed": setup.seed, "rl_steps": setup.rl_steps, "eval_episodes": opts.eval_episodes,
                                   "backoff": scenario.controller.backoff, "render": opts.render,
-                                  "theta_file": str(opts.theta or ""), "episode_steps": scenario.episode_steps})
+                                  "theta_file": str(opts.theta or ""), "episode_steps": scenario.episode_steps,
+                                  "workers": opts.workers, "backend": opts.backend or ""})
     log(f"scbf_mujoco: {scenario.name} ({scenario.description}); output in {out}")
     started = time.perf_counter()
     controller = StochasticCbfMpc(scenario)
     env = ScbfEnv(scenario)
-    result = _learn(opts, setup, controller, log) if setup.rl_steps > 0 else None
+    runner = make_runner(controller, env, backend=opts.backend, workers=opts.workers, ray_address=opts.ray_address)
+    if runner.workers > 1:
+        log(f"episodes in parallel: {runner.workers} {runner.backend} workers")
+    with runner:
+        return _run_with(opts, setup, controller, env, runner, log, started)
+
+
+def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log, started: float) -> Path:
+    """Learning (unless a theta is given), evaluation, metrics, figures: the body of :func:`run`."""
+    from .control.theta import save_json
+    from .evaluation import evaluation_seeds
+
+    scenario, out = setup.scenario, setup.out
+    result = _learn(opts, setup, controller, runner, log) if setup.rl_steps > 0 else None
     learned_theta = result.theta if result is not None else setup.theta_file
     if learned_theta is not None:
         extra = {"scenario": scenario.name, "rl_steps": setup.rl_steps, "seed": setup.seed}
@@ -239,7 +269,7 @@ def run(opts: Options) -> Path:
     thetas = {"nominal": controller.theta0}
     if learned_theta is not None:
         thetas["learned"] = learned_theta
-    summaries, episodes = _evaluate_all(env, controller, thetas, seeds, log)
+    summaries, episodes = _evaluate_all(runner, thetas, seeds, log)
     metrics = {
         "scenario": scenario.name, "seed": setup.seed, "backoff": scenario.controller.backoff,
         "epsilon": scenario.epsilon, "controllers": summaries,
@@ -277,7 +307,7 @@ def _write_metrics(opts: Options, out: Path, metrics: dict) -> None:
         write_json(Path(opts.json), metrics)
 
 
-def _learn(opts: Options, setup: RunSetup, controller, log: Log):
+def _learn(opts: Options, setup: RunSetup, controller, runner, log: Log):
     """Learning with progress (a bar on a terminal, one line per RL step otherwise); on Ctrl-C
     says how to resume. Writes history.csv; returns the LearningResult."""
     from .files import write_atomic
@@ -297,7 +327,7 @@ def _learn(opts: Options, setup: RunSetup, controller, log: Log):
 
     try:
         result = learn(scenario, rl_steps=rl_steps, seed=setup.seed, out_dir=out, resume=bool(opts.resume),
-                       controller=controller, progress=log.tty and not log.quiet, on_step=on_step)
+                       controller=controller, runner=runner, progress=log.tty and not log.quiet, on_step=on_step)
     except KeyboardInterrupt:
         done = 0
         try:
@@ -311,7 +341,7 @@ def _learn(opts: Options, setup: RunSetup, controller, log: Log):
     return result
 
 
-def _evaluate_all(env, controller, thetas: dict, seeds: list[int], log: Log) -> tuple[dict, dict]:
+def _evaluate_all(runner, thetas: dict, seeds: list[int], log: Log) -> tuple[dict, dict]:
     """Every theta on the same held-out seeds, with progress; summaries and episodes by name."""
     from .evaluation import evaluate
 
@@ -328,7 +358,7 @@ def _evaluate_all(env, controller, thetas: dict, seeds: list[int], log: Log) -> 
             elif (i + 1) % 10 == 0 or i + 1 == len(seeds):
                 log(f"  evaluated {name}: {i + 1}/{len(seeds)} episodes")
 
-        summaries[name], episodes[name] = evaluate(env, controller, theta, seeds, on_episode=on_episode)
+        summaries[name], episodes[name] = evaluate(runner, theta, seeds, on_episode=on_episode)
         if bar is not None:
             bar.close()
     return summaries, episodes

@@ -20,6 +20,7 @@ from scbf_mujoco.learning import (
     lstd_value,
     policy_gradient,
 )
+from scbf_mujoco.runner import SerialRunner
 from scbf_mujoco.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 
@@ -182,8 +183,8 @@ def test_short_learning_run_moves_theta_and_lowers_cost(tmp_path):
     np.testing.assert_array_equal(result.theta[others], result.thetas[0][others])
     env = ScbfEnv(sc)
     seeds = evaluation_seeds(0, 3)
-    before, _ = evaluate(env, ctrl, result.thetas[0], seeds)
-    after, _ = evaluate(env, ctrl, result.theta, seeds)
+    before, _ = evaluate(SerialRunner(env, ctrl), result.thetas[0], seeds)
+    after, _ = evaluate(SerialRunner(env, ctrl), result.theta, seeds)
     print("closed-loop cost", before["closed_loop_cost"], "->", after["closed_loop_cost"])
     assert after["closed_loop_cost"] < before["closed_loop_cost"]
 
@@ -234,7 +235,7 @@ def test_short_learning_run_lowers_J_from_several_seeds(tmp_path, seed):
     assert kept and all(d["J_after"] <= d["J"] for d in kept)
     env = ScbfEnv(sc)
     seeds = evaluation_seeds(seed, 3)
-    before, _ = evaluate(env, ctrl, result.thetas[0], seeds)
-    after, _ = evaluate(env, ctrl, result.theta, seeds)
+    before, _ = evaluate(SerialRunner(env, ctrl), result.thetas[0], seeds)
+    after, _ = evaluate(SerialRunner(env, ctrl), result.theta, seeds)
     print(f"seed {seed}: held-out closed-loop cost {before['closed_loop_cost']:.3f} -> {after['closed_loop_cost']:.3f}")
     assert after["closed_loop_cost"] < before["closed_loop_cost"]

@@ -46,8 +46,8 @@ import numpy as np
 from ..control.controller import solver_health
 from ..control.mpc import StochasticCbfMpc
 from ..rollout import Episode
+from ..runner import EpisodeRunner, make_runner
 from ..scenario import Scenario, load
-from ..sim.env import ScbfEnv
 from .checkpoint import LearningResult, resumed_state, write_checkpoint
 from .critic import dpg_gradient
 from .errors import LearningError
@@ -55,21 +55,23 @@ from .exploration import exploration_std, exploring_episodes
 from .optimiser import TrustRegion, batch_J, line_search
 
 
-def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion, mask: np.ndarray,
-            step: int, seed: int) -> tuple[np.ndarray, dict, list[Episode]]:
+def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion,
+            mask: np.ndarray, step: int, seed: int, scenario: Scenario | None = None
+            ) -> tuple[np.ndarray, dict, list[Episode]]:
     """One RL step: rollouts, critic, gradient (29), and the update (28) kept only where J,
     re-measured with common random numbers, does not rise (:class:`TrustRegion`)."""
-    scenario = env.scenario
+    scenario = scenario or controller.scenario
     gamma = scenario.learning.discount
     std = exploration_std(scenario, step)
     start = time.perf_counter()
-    episodes = exploring_episodes(env, controller, theta, step, seed)
+    episodes = exploring_episodes(runner, scenario, theta, step, seed)
     try:
         grad, critic = dpg_gradient(scenario, episodes, std, mask)
     except LearningError as err:
         raise LearningError(f"RL step {step}: {err}") from None
     J = batch_J(episodes, gamma)
-    new_theta, J_new, tries, length = line_search(env, controller, theta, grad, J, region, mask, step, seed)
+    new_theta, J_new, tries, length = line_search(runner, controller, theta, grad, J, region, mask, step, seed,
+                                                  scenario)
     diagnostics = {
         "step": step, "J": J, "J_after": J_new, "accepted": bool(length != 0.0), "tries": tries,
         "step_length": float(length), "trust_radius": region.radius,
@@ -87,7 +89,9 @@ def rl_step(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, regio
 def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, out_dir: str | Path | None = None,
           resume: bool = False, theta0: np.ndarray | None = None, controller: StochasticCbfMpc | None = None,
           backoff: str | None = None, progress: bool = True,
-          on_step: Callable[[int, LearningResult], None] | None = None, **overrides) -> LearningResult:
+          on_step: Callable[[int, LearningResult], None] | None = None, runner: EpisodeRunner | None = None,
+          workers: int = 1, backend: str | None = None, ray_address: str | None = None,
+          **overrides) -> LearningResult:
     """Learn theta by DPG (section IV) on MuJoCo rollouts of a scenario.
 
     Args:
@@ -101,6 +105,12 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
         backoff: the back-off kind when the controller is built here.
         progress: show a progress bar.
         on_step: ``on_step(step, result)`` after each checkpoint.
+        runner: plays the episodes (default one made from ``workers``, ``backend`` and
+            ``ray_address`` by :func:`~scbf_mujoco.runner.make_runner`, closed at the end);
+            the result does not depend on it.
+        workers: parallel episodes (1: serial, in this process).
+        backend: "serial", "process" or "ray".
+        ray_address: a Ray cluster (ray backend).
         **overrides: fields of the scenario's ``[learning]`` table, e.g.
             ``learning_rate=0.05``, ``episodes_per_step=8``.
 
@@ -120,7 +130,11 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
             raise LearningError(f"unknown learning setting: {err}") from None
     steps = scenario.learning.rl_steps if rl_steps is None else int(rl_steps)
     controller = controller or StochasticCbfMpc(scenario, backoff=backoff)
-    env = ScbfEnv(controller.scenario)
+    # the world and the controller are the controller's; the learning settings these (with overrides)
+    scenario = controller.scenario.replace(learning=scenario.learning)
+    own_runner = runner is None
+    if own_runner:
+        runner = make_runner(controller, backend=backend, workers=workers, ray_address=ray_address)
     lay = controller.layout
     mask = lay.mask(scenario.learning.learn)
     theta = lay.check(controller.theta0 if theta0 is None else theta0)
@@ -141,7 +155,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
     started = time.perf_counter() - result.wall_s
     try:
         for step in range(first, steps):
-            theta, diag, episodes = rl_step(env, controller, theta, region, mask, step, seed)
+            theta, diag, episodes = rl_step(runner, controller, theta, region, mask, step, seed, scenario)
             result.thetas.append(theta.copy())
             result.J.append(diag["J"])
             result.collisions.append(diag["collisions"])
@@ -158,4 +172,6 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
     finally:
         if bar is not None:
             bar.close()
+        if own_runner:
+            runner.close()
     return result

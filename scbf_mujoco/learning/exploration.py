@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..control.mpc import StochasticCbfMpc
-from ..rollout import Episode, run_episode
+from ..rollout import Episode
+from ..runner import EpisodeJob, EpisodeRunner
 from ..scenario import Scenario
-from ..sim.env import ScbfEnv
 
 
 class CentredExploration:
@@ -52,15 +51,21 @@ def exploration_std(scenario: Scenario, step: int) -> np.ndarray:
     return np.asarray(lc.exploration_std) * lc.exploration_decay ** step
 
 
-def exploring_episodes(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, step: int,
-                       seed: int, sensitivities: bool = True) -> list[Episode]:
-    """The episodes of RL step ``step``, with exploration (seeds: module doc). The same call with
-    another theta replays the same noise and exploration draws (common random numbers)."""
-    lc = env.scenario.learning
-    std = exploration_std(env.scenario, step)
-    episodes = []
-    for b in range(lc.episodes_per_step):
+def exploring_jobs(scenario: Scenario, theta: np.ndarray, step: int, seed: int,
+                   sensitivities: bool = True) -> list[EpisodeJob]:
+    """The episodes of RL step ``step``, with exploration (seeds: module doc), as jobs."""
+    std = exploration_std(scenario, step)
+    low, high = np.array(scenario.inputs.low, dtype=float), np.array(scenario.inputs.high, dtype=float)
+    jobs = []
+    for b in range(scenario.learning.episodes_per_step):
         s = training_seed(seed, step, b)
-        explore = CentredExploration(std, env.action_space.low, env.action_space.high, seed=s + 500)
-        episodes.append(run_episode(env, controller, theta, seed=s, explore=explore, sensitivities=sensitivities))
-    return episodes
+        jobs.append(EpisodeJob(seed=s, theta=np.array(theta, dtype=float),
+                               explore=CentredExploration(std, low, high, seed=s + 500), sensitivities=sensitivities))
+    return jobs
+
+
+def exploring_episodes(runner: EpisodeRunner, scenario: Scenario, theta: np.ndarray, step: int, seed: int,
+                       sensitivities: bool = True) -> list[Episode]:
+    """The episodes of RL step ``step``, played by ``runner``. The same call with another theta
+    replays the same noise and exploration draws (common random numbers)."""
+    return runner.run(exploring_jobs(scenario, theta, step, seed, sensitivities))

@@ -9,8 +9,8 @@ import numpy as np
 
 from ..control.mpc import StochasticCbfMpc
 from ..rollout import Episode
+from ..runner import EpisodeRunner
 from ..scenario import Scenario
-from ..sim.env import ScbfEnv
 from .exploration import exploring_episodes
 
 
@@ -79,20 +79,22 @@ def batch_J(episodes: list[Episode], gamma: float) -> float:
     return float(np.mean([discounted_cost(ep.costs, gamma) for ep in episodes]))
 
 
-def line_search(env: ScbfEnv, controller: StochasticCbfMpc, theta: np.ndarray, grad: np.ndarray, J: float,
-                region: TrustRegion, mask: np.ndarray, step: int, seed: int) -> tuple[np.ndarray, float, int, float]:
+def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, grad: np.ndarray, J: float,
+                region: TrustRegion, mask: np.ndarray, step: int, seed: int,
+                scenario: Scenario | None = None) -> tuple[np.ndarray, float, int, float]:
     """The update (28) along the scaled gradient, kept only where J, re-measured on RL step
     ``step``'s noise and exploration seeds (common random numbers), falls below the batch's J.
 
     Returns the new theta (theta itself when rejected), its J, the tries and the step length
     taken (0 when rejected); updates the trust region."""
-    gamma = env.scenario.learning.discount
+    scenario = scenario or controller.scenario
+    gamma = scenario.learning.discount
     direction = region.direction(grad, parameter_scale(controller.theta0))
     direction[~mask] = 0.0
     tries = 0
     for tries, t in enumerate(region.line(), start=1):
         candidate = controller.layout.project(theta - t * direction)
-        J_candidate = batch_J(exploring_episodes(env, controller, candidate, step, seed, sensitivities=False), gamma)
+        J_candidate = batch_J(exploring_episodes(runner, scenario, candidate, step, seed, sensitivities=False), gamma)
         if J_candidate < J:
             region.accepted(first_try=tries == 1)
             return candidate, J_candidate, tries, t

@@ -1,0 +1,131 @@
+"""Parallel episodes: the same jobs give the same episodes on every backend and worker count,
+and a worker killed mid-episode costs only that episode (replayed, same result)."""
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from scbf_mujoco.control.mpc import StochasticCbfMpc
+from scbf_mujoco.evaluation import evaluate
+from scbf_mujoco.learning import exploring_jobs, learn
+from scbf_mujoco.runner import EpisodeJob, ProcessRunner, RunnerError, SerialRunner, make_runner
+from scbf_mujoco.scenario import load
+from scbf_mujoco.sim.env import ScbfEnv
+
+
+def short_tracking():
+    sc = load("tracking")
+    return sc.replace(episode_steps=20, learning=dataclasses.replace(sc.learning, episodes_per_step=4))
+
+
+@pytest.fixture(scope="module")
+def controller():
+    ctrl = StochasticCbfMpc(short_tracking(), deadline_ms=2000.0)    # solutions, not timing
+    yield ctrl
+    ctrl.close()
+
+
+def same_episodes(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.poses, y.poses)
+        np.testing.assert_array_equal(x.inputs, y.inputs)
+        np.testing.assert_array_equal(x.costs, y.costs)
+        if x.jacobians is not None:
+            np.testing.assert_array_equal(x.jacobians, y.jacobians)
+            np.testing.assert_array_equal(x.jacobian_ok, y.jacobian_ok)
+        assert [s.solver for s in x.stats] == [s.solver for s in y.stats]
+
+
+def test_backends_and_worker_counts_give_the_same_episodes(controller):
+    sc = controller.scenario
+    jobs = exploring_jobs(sc, controller.theta0 + 0.0, step=3, seed=7)          # exploration + d pi / d theta
+    serial = SerialRunner(ScbfEnv(sc), controller).run(jobs)
+    for workers in (1, 2):
+        with ProcessRunner(controller.spec, workers) as runner:
+            same_episodes(serial, runner.run(jobs))
+    assert all(ep.jacobians is not None for ep in serial)
+
+
+def test_evaluation_does_not_depend_on_the_backend(controller):
+    seeds = [10**9 + i for i in range(3)]
+    serial, _ = evaluate(SerialRunner(ScbfEnv(controller.scenario), controller), controller.theta0, seeds)
+    with make_runner(controller, backend="process", workers=2) as runner:
+        parallel, _ = evaluate(runner, controller.theta0, seeds)
+    timing = {k for k in serial if k.startswith("solve_ms")} | {"solver_health"}
+    def deterministic(summary):
+        return {k: v for k, v in summary.items() if k not in timing}
+
+    assert deterministic(serial) == deterministic(parallel)
+
+
+def test_a_killed_worker_costs_only_its_episode(controller):
+    sc = controller.scenario
+    jobs = [EpisodeJob(seed=100 + i, theta=controller.theta0) for i in range(6)]
+    expected = SerialRunner(ScbfEnv(sc), controller).run(jobs)
+    runner = ProcessRunner(controller.spec, 2)
+    killed = []
+
+    def kill_a_busy_worker(index, episode):
+        if not killed:
+            busy = [w for w in runner._pool if w.job is not None and w.process.is_alive()]
+            if busy:
+                os.kill(busy[0].process.pid, signal.SIGKILL)
+                killed.append(busy[0].job)
+
+    with runner:
+        episodes = runner.run(jobs, on_done=kill_a_busy_worker)
+        assert killed and runner.restarts == 1
+        same_episodes(expected, episodes)
+        same_episodes(expected[:2], runner.run(jobs[:2]))        # the pool works on after the restart
+
+
+def test_an_episode_that_raises_is_reported_not_retried(controller):
+    bad = EpisodeJob(seed=1, theta=np.full(controller.layout.size, np.nan))
+    with ProcessRunner(controller.spec, 1) as runner, pytest.raises(RunnerError, match="theta entry"):
+        runner.run([bad])
+
+
+def test_learning_in_parallel_equals_learning_in_series(tmp_path, controller):
+    sc = controller.scenario
+    serial = learn(sc, rl_steps=2, seed=2, controller=controller, progress=False, workers=1)
+    parallel = learn(sc, rl_steps=2, seed=2, controller=controller, progress=False, workers=2, backend="process")
+    assert serial.J == parallel.J
+    np.testing.assert_array_equal(serial.theta, parallel.theta)
+
+
+def test_bad_runner_settings_are_clear_errors(controller):
+    with pytest.raises(ValueError, match="workers"):
+        make_runner(controller, workers=0)
+    with pytest.raises(ValueError, match="backend"):
+        make_runner(controller, backend="threads", workers=2)
+
+
+def test_ray_backend_without_ray_is_a_one_line_error(tmp_path):
+    pytest.importorskip("scbf_mujoco")
+    try:
+        import ray  # noqa: F401
+        pytest.skip("ray is installed (the ray backend is tested against the process backend)")
+    except ImportError:
+        pass
+    done = subprocess.run([sys.executable, "-m", "scbf_mujoco.run", "tracking", "--backend", "ray", "--out",
+                           str(tmp_path / "r")], capture_output=True, text=True)
+    assert done.returncode == 2
+    assert "pip install -e '.[ray]'" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_ray_backend_equals_the_process_backend(controller):
+    ray = pytest.importorskip("ray")
+    jobs = exploring_jobs(controller.scenario, controller.theta0, step=0, seed=5)
+    with ProcessRunner(controller.spec, 2) as runner:
+        expected = runner.run(jobs)
+    try:
+        with make_runner(controller, backend="ray", workers=2) as runner:
+            same_episodes(expected, runner.run(jobs))
+    finally:
+        ray.shutdown()
