@@ -11,6 +11,7 @@ inputs), IPOPT. Prints median and p95 ms per solve, the ratio and failure counts
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 
@@ -71,6 +72,60 @@ def run_benchmark(scenario: str = "tracking", seed: int = 0, steps: int | None =
     return results
 
 
+def transition_breakdown(scenario: str = "tracking", seed: int = 0, steps: int | None = None) -> dict:
+    """Where a learning transition's time goes: solve, d pi / d theta, physics and the rest
+    (exploration, RL cost, bookkeeping), from one exploring episode with sensitivities."""
+    from .learning import exploring_jobs
+    from .runner import SerialRunner
+
+    controller = StochasticCbfMpc(load(scenario))
+    sc = controller.scenario if steps is None else controller.scenario.replace(episode_steps=steps)
+    job = exploring_jobs(sc, controller.theta0, step=0, seed=seed)[0]
+    runner = SerialRunner(ScbfEnv(sc), controller)
+    runner.run([job])                                      # first calls (allocations, the sensitivity function)
+    timings = runner.run([job])[0].timings_ms
+    controller.close()
+    solve, sensitivity, physics, total = timings.T
+    overhead = total - solve - sensitivity - physics
+    row = {}
+    for name, values in (("solve", solve), ("sensitivity", sensitivity), ("physics", physics),
+                         ("overhead", overhead), ("transition", total)):
+        row[name] = {"median_ms": float(np.median(values)), "p95_ms": float(np.percentile(values, 95))}
+    return row
+
+
+def throughput(scenario: str = "tracking", workers: int = 2, seed: int = 0) -> dict:
+    """Episodes per second of one RL step's batch (with sensitivities) and of an evaluation
+    batch of the same size, serial against ``workers`` processes, side by side; the pool is
+    started (and its solvers loaded) before the clock starts, as it is once per run."""
+    from .learning import exploring_jobs
+    from .runner import EpisodeJob, ProcessRunner, SerialRunner
+
+    controller = StochasticCbfMpc(load(scenario))
+    sc = controller.scenario
+    learning_jobs = exploring_jobs(sc, controller.theta0, step=0, seed=seed)
+    evaluation_jobs = [EpisodeJob(seed=10**9 + i, theta=controller.theta0) for i in range(len(learning_jobs))]
+    serial = SerialRunner(ScbfEnv(sc), controller)
+    serial.run(learning_jobs[:1])
+    out = {}
+    with ProcessRunner(controller.spec, workers) as pool:
+        started = time.perf_counter()
+        pool.run(learning_jobs[:workers])                  # start the workers, load the solvers
+        out["pool_start_s"] = time.perf_counter() - started
+        for name, jobs in (("learning", learning_jobs), ("evaluation", evaluation_jobs)):
+            started = time.perf_counter()
+            serial.run(jobs)
+            serial_s = time.perf_counter() - started
+            started = time.perf_counter()
+            pool.run(jobs)
+            pool_s = time.perf_counter() - started
+            out[name] = {"episodes": len(jobs), "serial_s": serial_s, "process_s": pool_s,
+                         "speedup": serial_s / pool_s}
+    controller.close()
+    out["workers"] = workers
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenario", default="tracking")
@@ -78,7 +133,12 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, help="closed-loop steps (default: the scenario's episode)")
     parser.add_argument("--no-straightforward", action="store_true",
                         help="skip the straightforward formulation (about a minute)")
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes of the throughput comparison (default 2; 1 skips it)")
+    parser.add_argument("--json", help="also write every figure to this file")
     args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error("--workers must be >= 1")
     results = run_benchmark(args.scenario, args.seed, args.steps, straightforward=not args.no_straightforward)
     cols = ("median_ms", "p95_ms", "p99_ms", "max_ms")
     print(f"{'formulation':58}" + "".join(f"{c.replace('_ms', ' ms'):>10}" for c in cols)
@@ -91,6 +151,24 @@ def main(argv=None) -> int:
     if STRAIGHTFORWARD in results:
         print(f"speed-up over the straightforward formulation (median): "
               f"{results[STRAIGHTFORWARD]['median_ms'] / fast['median_ms']:.1f}x")
+    breakdown = transition_breakdown(args.scenario, args.seed, args.steps)
+    print("\none learning transition (exploring episode with d pi / d theta), ms:")
+    print(f"{'':14}{'median':>10}{'p95':>10}")
+    for name, r in breakdown.items():
+        print(f"{name:14}{r['median_ms']:10.2f}{r['p95_ms']:10.2f}")
+    report = {"solvers": results, "transition": breakdown}
+    if args.workers > 1:
+        tp = throughput(args.scenario, args.workers, args.seed)
+        report["throughput"] = tp
+        print(f"\nthroughput, {tp['workers']} worker processes against serial "
+              f"(pool started in {tp['pool_start_s']:.1f} s):")
+        for name in ("learning", "evaluation"):
+            r = tp[name]
+            print(f"  {name:11} {r['episodes']} episodes: serial {r['serial_s']:.1f} s, "
+                  f"process {r['process_s']:.1f} s, {r['speedup']:.2f}x")
+    if args.json:
+        from .files import write_json
+        write_json(args.json, report)
     return 0
 
 

@@ -5,7 +5,8 @@ Hessian of the Lagrangian); gcc turns it into a shared library once, keyed by a
 hash of the source, and later solvers load the library instead of interpreting
 the expression graph (about 2x faster here). Set ``SCBF_MUJOCO_COMPILE=0`` to
 switch compilation off, ``SCBF_MUJOCO_CACHE`` to move the cache (default
-``~/.cache/scbf_mujoco``).
+``~/.cache/scbf_mujoco``), ``SCBF_MUJOCO_CFLAGS`` to change the optimisation flags
+(default ``DEFAULT_CFLAGS``; the flags are part of the cache key).
 """
 
 from __future__ import annotations
@@ -30,6 +31,14 @@ def enabled() -> bool:
     return shutil.which(os.environ.get("CC", "gcc")) is not None
 
 
+DEFAULT_CFLAGS = "-O1"
+
+
+def compiler_flags() -> list[str]:
+    """The optimisation flags for generated code (``SCBF_MUJOCO_CFLAGS`` or the default)."""
+    return os.environ.get("SCBF_MUJOCO_CFLAGS", DEFAULT_CFLAGS).split()
+
+
 def cache_dir() -> Path:
     return Path(os.environ.get("SCBF_MUJOCO_CACHE", Path.home() / ".cache" / "scbf_mujoco"))
 
@@ -47,7 +56,8 @@ def _cached_build(prefix: str, write_source, quiet: bool) -> Path:
         finally:
             os.chdir(cwd)
         source = Path(tmp) / f"{prefix}.c"
-        digest = hashlib.sha256(source.read_bytes()).hexdigest()[:20]
+        flags = compiler_flags()
+        digest = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:20]
         library = directory / f"{prefix}_{digest}.so"
         if not library.exists():
             if not quiet:
@@ -55,7 +65,7 @@ def _cached_build(prefix: str, write_source, quiet: bool) -> Path:
                       f"cached in {directory}", file=sys.stderr, flush=True)
             # One temporary name per process: two may compile the same library at once.
             with atomic_path(library, suffix=f".{os.getpid()}.tmp") as partial:   # never half-written
-                subprocess.run([os.environ.get("CC", "gcc"), "-O1", "-shared", "-fPIC", str(source), "-o",
+                subprocess.run([os.environ.get("CC", "gcc"), *flags, "-shared", "-fPIC", str(source), "-o",
                                 str(partial)], check=True, capture_output=True)
     return library
 
