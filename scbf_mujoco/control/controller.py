@@ -106,3 +106,6 @@ class DifferentiableController(Controller, Protocol):
 
     def last_policy_jacobian(self) -> tuple[np.ndarray, bool]:
         """d pi / d theta (2, n_theta) at the last :meth:`act`, and whether it is defined there."""
+
+    def prepare_sensitivity(self) -> None:
+        """Get the derivative's machinery ready now (e.g. compile it) rather than at its first use."""

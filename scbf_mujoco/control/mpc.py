@@ -336,10 +336,16 @@ class StochasticCbfMpc:
         return solution.inputs[0].copy()
 
     # ------------------------------------------------------------------ sensitivities
-    def policy_jacobian_of(self, solution: Solution) -> tuple[np.ndarray, bool]:
-        """d pi / d theta (2, n_theta) at a solution, and whether it is defined there (eq. 34)."""
+    def prepare_sensitivity(self) -> None:
+        """Build (and compile, once per machine) the KKT derivative (34) now, not at its first use:
+        learning calls it before it starts worker processes, which then load it from the cache
+        instead of each compiling it at once."""
         if self._sensitivity is None:
             self._sensitivity = PolicySensitivity(self.ocp, compiled=self.compiled)
+
+    def policy_jacobian_of(self, solution: Solution) -> tuple[np.ndarray, bool]:
+        """d pi / d theta (2, n_theta) at a solution, and whether it is defined there (eq. 34)."""
+        self.prepare_sensitivity()
         if not solution.stats.success:
             self.last_sensitivity = SensitivityStats(False, "the NLP was not solved", 0, 0, 0.0)
             return np.zeros((NU, self.layout.size)), False

@@ -132,6 +132,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
     controller = controller or StochasticCbfMpc(scenario, backoff=backoff)
     # the world and the controller are the controller's; the learning settings these (with overrides)
     scenario = controller.scenario.replace(learning=scenario.learning)
+    controller.prepare_sensitivity()          # compiled once here, then loaded by every worker
     own_runner = runner is None
     if own_runner:
         runner = make_runner(controller, backend=backend, workers=workers, ray_address=ray_address)
