@@ -263,17 +263,24 @@ class StochasticCbfMpc:
         budget_s = (self.deadline_ms - RESERVE_MS) / 1000
         attempts: list[Attempt] = []
         result = None
+        charged_s = 0.0           # CPU clock: what the attempts so far used of the budget
         for n, name in enumerate(self._order):
             if self.deadline_clock == "wall":
                 left = budget_s - (time.perf_counter() - start)
             else:
-                left = budget_s - sum(np.nan_to_num(a.cpu_ms, nan=a.ms) for a in attempts) / 1000
+                left = budget_s - charged_s
             limit = min(left, FIRST_CHOICE_SHARE * budget_s) if n < len(self._order) - 1 else left
             if limit <= 0:
                 attempts.append(Attempt(name, "timeout", "no time left in this step's deadline", 0, 0.0))
                 continue
             attempt = self.solvers[name].solve(guess, p, limit, clock=self.deadline_clock)
             attempts.append(attempt)
+            # A cut-off attempt is charged its limit, not the CPU time measured when it was stopped:
+            # that measurement varies by milliseconds from run to run, and with it the next
+            # solver's limit and, at the margin, the outcome (the CPU clock is there for
+            # results that do not depend on the machine's load).
+            used_ms = attempt.cpu_ms if np.isfinite(attempt.cpu_ms) else attempt.ms
+            charged_s += limit if attempt.outcome == "timeout" else used_ms / 1000
             if attempt.success:
                 result = attempt
                 break
