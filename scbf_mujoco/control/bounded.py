@@ -310,6 +310,11 @@ class BoundedSolver:
                       f"no answer within {1000 * time_limit_s:.1f} ms ({clock} time); solver process killed")
             return Attempt(self.name, outcome, status, 0, ms, cpu_ms=cpu_ms)
         success, status, iterations, self.last_solver_ms = reply
+        if clock == "cpu" and cpu_ms > 1000 * time_limit_s:
+            # Answered past its limit because the check came late (a busy machine): the outcome
+            # must not depend on when the check ran, so it is a timeout like any other.
+            return Attempt(self.name, "timeout", f"answered after {cpu_ms:.1f} ms of CPU time, past its "
+                           f"{1000 * time_limit_s:.1f} ms limit", iterations, ms, cpu_ms=cpu_ms)
         a = self._buffers.arrays
         x = a["x"].copy()
         finite = bool(np.all(np.isfinite(x)))
