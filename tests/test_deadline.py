@@ -208,3 +208,58 @@ def test_bounded_solver_reports_a_failed_solve_of_nan_parameters(planner):
     p[0] = np.nan                                   # below the controller's checks: straight to the solver
     attempt = within(10, fatrop.solve, guess, p, 1.0)
     assert not attempt.success and attempt.outcome in ("failed", "timeout")
+
+
+def test_cpu_clock_an_answer_past_the_limit_is_a_timeout(planner, monkeypatch):
+    """On the CPU clock the outcome depends on the solver's CPU time only, not on when the check
+    ran: a solver that answers after its limit (the check came late) is a timeout, and the
+    solver process is kept (it answered)."""
+    fatrop = planner.solvers["fatrop"]
+    p = planner.parameters(np.array([0.5, -0.2, 0.1]), 0.0, planner.theta0)
+    guess = np.asarray(planner.ocp.initial_guess(p)).ravel()
+    on_time = within(10, fatrop.solve, guess, p, 1.0, clock="cpu")
+    assert on_time.success and on_time.cpu_ms > 0
+    restarts = fatrop.restarts
+    # a check that comes late: wait for the answer however long it takes
+    monkeypatch.setattr(type(fatrop), "_wait_reply", lambda self, limit, start, clock, cpu0: self._conn.poll(10.0))
+    late = within(10, fatrop.solve, guess, p, 0.2 * on_time.cpu_ms / 1000, clock="cpu")
+    assert late.outcome == "timeout" and "past its" in late.status
+    assert late.cpu_ms > 0.2 * on_time.cpu_ms
+    assert fatrop.restarts == restarts                     # not killed: it had answered
+    monkeypatch.undo()
+    assert within(10, fatrop.solve, guess, p, 1.0, clock="cpu").success
+
+
+class _LateTimeout:
+    """Stands in for a solver that is cut off, measured a few ms past its limit (a late kill)."""
+
+    bounded = True
+
+    def __init__(self, name: str, overshoot_ms: float):
+        self.name, self.overshoot_ms, self.limits = name, overshoot_ms, []
+
+    def solve(self, x0, p, time_limit_s, clock="wall"):
+        from scbf_mujoco.control.bounded import Attempt
+        self.limits.append(time_limit_s)
+        return Attempt(self.name, "timeout", "cut off", 0, 1000 * time_limit_s + self.overshoot_ms,
+                       cpu_ms=1000 * time_limit_s + self.overshoot_ms)
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("overshoot_ms", [0.3, 4.0])
+def test_cpu_clock_charges_a_cut_off_solver_its_limit_not_its_overshoot(overshoot_ms):
+    """The second solver's limit must not depend on how late the first was stopped."""
+    from scbf_mujoco.control.mpc import FIRST_CHOICE_SHARE, RESERVE_MS
+    ctrl = StochasticCbfMpc("tracking", compiled=False, deadline_clock="cpu")
+    saved = dict(ctrl.solvers)
+    try:
+        ctrl.solvers = {n: _LateTimeout(n, overshoot_ms) for n in saved}
+        ctrl.solve(np.array([0.5, 0.0, 0.0]), 0.0)
+        budget = (ctrl.deadline_ms - RESERVE_MS) / 1000
+        assert ctrl.solvers["fatrop"].limits == [pytest.approx(FIRST_CHOICE_SHARE * budget, abs=0)]
+        assert ctrl.solvers["ipopt"].limits == [budget - FIRST_CHOICE_SHARE * budget]
+    finally:
+        ctrl.solvers = saved
+        ctrl.close()
