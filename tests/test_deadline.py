@@ -210,13 +210,14 @@ def test_bounded_solver_reports_a_failed_solve_of_nan_parameters(planner):
     assert not attempt.success and attempt.outcome in ("failed", "timeout")
 
 
-def test_cpu_clock_an_answer_past_the_limit_is_a_timeout(planner, monkeypatch):
+def test_cpu_clock_an_answer_past_the_limit_is_a_timeout(monkeypatch):
     """On the CPU clock the outcome depends on the solver's CPU time only, not on when the check
     ran: a solver that answers after its limit (the check came late) is a timeout, and the
     solver process is kept (it answered)."""
-    fatrop = planner.solvers["fatrop"]
-    p = planner.parameters(np.array([0.5, -0.2, 0.1]), 0.0, planner.theta0)
-    guess = np.asarray(planner.ocp.initial_guess(p)).ravel()
+    ctrl = StochasticCbfMpc("tracking", compiled=False, deadline_clock="cpu")
+    fatrop = ctrl.solvers["fatrop"]
+    p = ctrl.parameters(np.array([0.5, 0.0, 0.0]), 0.0, ctrl.theta0)
+    guess = np.asarray(ctrl.ocp.initial_guess(p)).ravel()
     on_time = within(10, fatrop.solve, guess, p, 1.0, clock="cpu")
     assert on_time.success and on_time.cpu_ms > 0
     restarts = fatrop.restarts
@@ -228,6 +229,7 @@ def test_cpu_clock_an_answer_past_the_limit_is_a_timeout(planner, monkeypatch):
     assert fatrop.restarts == restarts                     # not killed: it had answered
     monkeypatch.undo()
     assert within(10, fatrop.solve, guess, p, 1.0, clock="cpu").success
+    ctrl.close()
 
 
 class _LateTimeout:
@@ -263,3 +265,18 @@ def test_cpu_clock_charges_a_cut_off_solver_its_limit_not_its_overshoot(overshoo
     finally:
         ctrl.solvers = saved
         ctrl.close()
+
+
+def test_a_failed_solve_does_not_spoil_the_next_one():
+    """A failed solve (here: NaN parameters) replaces the solver process, so the next ordinary
+    solve starts clean (with the failed process kept, FATROP's next solve never returned)."""
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_clock="cpu")
+    fatrop = ctrl.solvers["fatrop"]
+    p = ctrl.parameters(np.array([0.5, -0.2, 0.1]), 0.0, ctrl.theta0)
+    guess = np.asarray(ctrl.ocp.initial_guess(p)).ravel()
+    bad = p.copy()
+    bad[0] = np.nan
+    assert within(10, fatrop.solve, guess, bad, 1.0).outcome == "failed"
+    after = within(10, fatrop.solve, guess, p, 1.0, clock="cpu")
+    assert after.success, after.status
+    ctrl.close()

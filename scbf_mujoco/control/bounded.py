@@ -318,6 +318,12 @@ class BoundedSolver:
         a = self._buffers.arrays
         x = a["x"].copy()
         finite = bool(np.all(np.isfinite(x)))
+        if not (success and finite):
+            # A solver that failed may keep state that spoils its next solve (measured: after a
+            # failed solve with NaN parameters FATROP's next, ordinary solve never returned), so
+            # the next request gets a fresh process, as after a timeout.
+            self.restarts += 1
+            self._kill(wait=False)
         return Attempt(self.name, "success" if success and finite else "failed", status, iterations, ms,
                        x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=cpu_ms)
 
