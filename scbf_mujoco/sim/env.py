@@ -49,13 +49,6 @@ def true_safety(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarra
     return np.sum((position[None, :2] - centers) ** 2, axis=1) - safe_radii ** 2
 
 
-def clearance(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarray) -> float:
-    """Smallest gap (m) between the robot's footprint and any obstacle; inf without obstacles."""
-    if not len(centers):
-        return float("inf")
-    return float(np.min(np.sqrt(np.sum((position[None, :2] - centers) ** 2, axis=1)) - safe_radii))
-
-
 def with_overrides(scenario: Scenario, noise: bool | None = None, friction: float | None = None,
                    episode_steps: int | None = None) -> Scenario:
     """The scenario with the env's keyword overrides, validated like a scenario file
@@ -154,7 +147,8 @@ class ScbfEnv(gym.Env):
         return bool(np.any(touching & (self.data.contact.dist[:ncon] <= 0.0)))
 
     def _clearance(self) -> float:
-        """:func:`clearance` of the current pose, in plain floats (the same operations)."""
+        """Smallest gap (m) between the robot's footprint and any obstacle at the current pose
+        (inf without obstacles); plain floats, as it runs at every physics sub-step."""
         x, y = self.data.qpos[self._root], self.data.qpos[self._root + 1]
         gap = math.inf
         for cx, cy, r in self._obstacle_circles:
