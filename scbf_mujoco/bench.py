@@ -72,6 +72,38 @@ def run_benchmark(scenario: str = "tracking", seed: int = 0, steps: int | None =
     return results
 
 
+def with_slots(scenario, slots: int):
+    """The scenario with ``slots`` obstacle slots in the NLP and shared theta (a generated layout's
+    controller); with nominal theta it plans as the scenario's own controller does."""
+    from dataclasses import replace
+
+    sc = load(scenario)
+    return sc.replace(controller=replace(sc.controller, max_obstacles=slots, theta_sharing="shared"))
+
+
+def padded_slots(scenario: str = "tracking", slots: int = 6, seed: int = 0, steps: int | None = None) -> dict:
+    """Solve time of the scenario's controller against one with ``slots`` obstacle slots (the
+    unused ones padded), in-process, at the same poses of one closed-loop episode, and the largest
+    difference of their inputs."""
+    sc = load(scenario)
+    own = StochasticCbfMpc(sc, isolate=False)
+    padded = StochasticCbfMpc(with_slots(sc, slots), isolate=False)
+    env = ScbfEnv(sc)
+    pose, _ = env.reset(seed=seed)
+    times = {"own": [], "padded": []}
+    gap = 0.0
+    for k in range(steps or sc.episode_steps):
+        u = own.act(pose, k * sc.Ts)
+        u_padded = padded.act(pose, k * sc.Ts)
+        gap = max(gap, float(np.max(np.abs(u - u_padded))))
+        times["own"].append(own.last_stats.solve_ms)
+        times["padded"].append(padded.last_stats.solve_ms)
+        pose, *_ = env.step(u)
+    own_row, padded_row = _row(times["own"], own.history), _row(times["padded"], padded.history)
+    return {"obstacles": len(sc.obstacles), "slots": slots, "own": own_row, "padded": padded_row,
+            "ratio_median": padded_row["median_ms"] / own_row["median_ms"], "max_input_difference": gap}
+
+
 def transition_breakdown(scenario: str = "tracking", seed: int = 0, steps: int | None = None) -> dict:
     """Where a learning transition's time goes: solve, d pi / d theta, physics and the rest
     (exploration, RL cost, bookkeeping), from one exploring episode with sensitivities."""
@@ -135,6 +167,8 @@ def main(argv=None) -> int:
                         help="skip the straightforward formulation (about a minute)")
     parser.add_argument("--workers", type=int, default=2,
                         help="processes of the throughput comparison (default 2; 1 skips it)")
+    parser.add_argument("--slots", type=int, default=6,
+                        help="obstacle slots of the padded-controller comparison (default 6; 0 skips it)")
     parser.add_argument("--json", help="also write every figure to this file")
     args = parser.parse_args(argv)
     if args.workers < 1:
@@ -157,6 +191,16 @@ def main(argv=None) -> int:
     for name, r in breakdown.items():
         print(f"{name:14}{r['median_ms']:10.2f}{r['p95_ms']:10.2f}")
     report = {"solvers": results, "transition": breakdown}
+    if args.slots:
+        pad = padded_slots(args.scenario, args.slots, args.seed, args.steps)
+        report["padded_slots"] = pad
+        print(f"\nobstacle slots as run-time parameters: {pad['obstacles']} obstacles in {pad['obstacles']} slots "
+              f"against {pad['slots']} slots (in-process, same poses):")
+        for name in ("own", "padded"):
+            r = pad[name]
+            print(f"  {name:7} median {r['median_ms']:.2f} ms, p95 {r['p95_ms']:.2f} ms, failures {r['failures']}")
+        print(f"  ratio of medians {pad['ratio_median']:.2f}x; "
+              f"largest input difference {pad['max_input_difference']:.2e}")
     if args.workers > 1:
         tp = throughput(args.scenario, args.workers, args.seed)
         report["throughput"] = tp

@@ -11,6 +11,7 @@ import numpy as np
 
 from .control.controller import Controller, DifferentiableController, SolveStats, solver_health
 from .rl_cost import rl_stage_cost
+from .scenario import Obstacle
 from .sim.env import ScbfEnv
 from .sim.reference import reference
 from .sim.render import Overlay, label
@@ -48,6 +49,8 @@ class Episode:
     jacobians: np.ndarray | None = None          # (T, 2, n_theta) d pi / d theta, when asked for
     jacobian_ok: np.ndarray | None = None        # (T,) whether each derivative is defined
     frames: list[np.ndarray] = field(default_factory=list)
+    obstacles: tuple[Obstacle, ...] = ()          # the true layout of the episode (centres at t = 0)
+    layout_seed: int | None = None                # the seed it was generated from (None: fixed layout)
     # per transition, ms: act (the solve), d pi / d theta, env.step (physics), the whole transition
     timings_ms: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
@@ -107,16 +110,16 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
                         "sensitivities need a DifferentiableController")
     theta = controller.theta0 if theta is None else theta
     controller.reset()
-    pose, _ = env.reset(seed=seed)
+    pose, reset_info = env.reset(seed=seed)
+    perceived = reset_info["obstacles"]
     scenario = env.scenario
     n = steps or scenario.episode_steps
     poses, inputs, policy_inputs, costs, infos, stats, jacs, jac_ok, frames = [pose], [], [], [], [], [], [], [], []
-    circles = controller.believed_circles(theta)
     timings = []
     for k in range(n):
         started = time.perf_counter()
         t = k * scenario.Ts
-        u_policy = controller.act(pose, t, theta)
+        u_policy = controller.act(pose, t, theta, perceived)
         solved = time.perf_counter()
         if sensitivities:
             jac, ok = controller.last_policy_jacobian()
@@ -126,7 +129,8 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
         u = explore(u_policy, k) if explore is not None else u_policy
         if render:
             plan = controller.last_plan
-            env.set_overlay(Overlay(believed=circles, predicted=np.empty((0, 2)) if plan is None else plan[:, :2],
+            predicted = np.empty((0, 2)) if plan is None else plan[:, :2]
+            env.set_overlay(Overlay(believed=controller.believed_circles(theta, perceived), predicted=predicted,
                                     trail=np.asarray(poses)[:, :2]))
             collisions = sum(i["collision"] for i in infos)
             frames.append(label(env.render(), [title, f"t = {t:5.1f} s", f"steps in collision: {collisions}"]))
@@ -139,6 +143,7 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
         inputs.append(np.clip(u, env.action_space.low, env.action_space.high))
         policy_inputs.append(u_policy)
         infos.append(info)
+        perceived = info["obstacles"]
         stats.append(controller.last_stats)
         timings.append((solved - started, differentiated - solved, stepped - stepping, time.perf_counter() - started))
         if terminated:
@@ -150,4 +155,5 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
                    infos=infos, stats=stats, metrics=metrics,
                    jacobians=np.array(jacs) if sensitivities else None,
                    jacobian_ok=np.array(jac_ok) if sensitivities else None, frames=frames,
+                   obstacles=env.obstacles, layout_seed=reset_info.get("layout_seed"),
                    timings_ms=1000 * np.array(timings).reshape(-1, 4))

@@ -60,7 +60,9 @@ def parse_args(argv: Sequence[str] | None) -> Options:
         prog="python -m scbf_mujoco.run",
         description="Learning-based stochastic CBF-MPC on MuJoCo: learn theta, then evaluate the nominal and "
                     "the learned controller on the same held-out noise seeds.")
-    parser.add_argument("scenario", help="scenario name in scenarios/ (tracking, path_planning) or a .toml path")
+    parser.add_argument("scenario", nargs="?",
+                        help="scenario name in scenarios/ (see --list) or a .toml path")
+    parser.add_argument("--list", action="store_true", help="print the shipped scenarios with a line each, and exit")
     parser.add_argument("--render", action="store_true", help="also write figures/ and the comparison video")
     parser.add_argument("--rl-steps", type=int, metavar="N",
                         help="RL steps to learn for (default: the scenario's; 0 evaluates the nominal controller only)")
@@ -86,6 +88,11 @@ def parse_args(argv: Sequence[str] | None) -> Options:
                         help=f"a Ray cluster to run on (--backend ray; default ${RAY_ADDRESS_ENV} or a local Ray)")
     parser.add_argument("-q", "--quiet", action="store_true", help="print only the output folder and errors")
     a = parser.parse_args(argv)
+    if a.list:
+        print(scenario_list())
+        parser.exit(0)
+    if a.scenario is None:
+        parser.error("give a scenario (see --list)")
     seeds: tuple[int, ...] = ()
     if a.seeds is not None:
         from .protocol import parse_seeds
@@ -120,6 +127,18 @@ def parse_args(argv: Sequence[str] | None) -> Options:
                    eval_episodes=a.eval_episodes, seed=a.seed, backoff=a.backoff, out=a.out, resume=a.resume,
                    json=a.json, quiet=a.quiet, episode_steps=a.episode_steps, seeds=seeds, workers=a.workers,
                    backend=backend, ray_address=a.ray_address)
+
+
+def scenario_list() -> str:
+    """The shipped scenarios, a line each: name, whether layouts are generated, description."""
+    from .scenario import available, load
+
+    lines = []
+    for name in available():
+        sc = load(name)
+        kind = "generated layouts" if sc.layout is not None else f"{len(sc.obstacles)} fixed obstacles"
+        lines.append(f"{name:15} {sc.task.kind:8} {kind:19} {sc.description}")
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- setup
@@ -277,6 +296,8 @@ def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log,
                      "collisions": [] if result is None else result.collisions,
                      "wall_s": 0.0 if result is None else result.wall_s},
         "evaluation_seeds": [seeds[0], seeds[-1]],
+        # a generated layout is drawn from its episode's seed (scbf_mujoco.layout): these are the held-out layouts
+        "layout_seeds": [seeds[0], seeds[-1]] if scenario.layout is not None else None,
         "tracking_rmse_meaning": "final distance to the goal (m)" if scenario.task.kind == "goal"
         else "RMS position error to the reference (m)",
         "wall_s": time.perf_counter() - started,
@@ -402,6 +423,8 @@ def _render(out, scenario, controller, env, controllers, episodes, result, seeds
     footprint = controller.footprint
     learned = episodes.get("learned")
     shown = slice(0, min(10, len(seeds)))
+    if scenario.layout is not None:
+        figures.layouts_figure(folder / "layouts.png", scenario, footprint, episodes["nominal"], learned)
     figures.trajectories_figure(folder / "trajectories.png", scenario, footprint, episodes["nominal"][shown],
                                None if learned is None else learned[shown],
                                controller.believed_circles(controllers["nominal"]),

@@ -31,6 +31,7 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 BACKOFF_KINDS = ("cantelli", "gaussian")     # eq. (13) distribution-free, eq. (19) Gaussian
 DEADLINE_CLOCKS = ("cpu", "wall")
 TASK_KINDS = ("tracking", "goal")
+THETA_SHARING = ("per_obstacle", "shared")   # theta per obstacle of a fixed layout, or one set for all
 PHYSICS_MARGIN_MS = 10.0   # of each control period, kept for the physics step and the rest of the loop
 
 
@@ -40,12 +41,51 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True)
 class Obstacle:
-    """A static cylinder: true radius (the physics) and the radius the controller believes."""
+    """A cylinder: true radius (the physics), the radius the controller believes, and a constant
+    velocity (m/s; zero for a static one) known to the controller as from a tracker. ``center`` is
+    its position at t = 0."""
 
     center: tuple[float, float]
     radius: float
     believed_radius: float
     height: float = 0.3
+    velocity: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def moving(self) -> bool:
+        return self.velocity != (0.0, 0.0)
+
+    def center_at(self, t: float) -> tuple[float, float]:
+        return (self.center[0] + self.velocity[0] * t, self.center[1] + self.velocity[1] * t)
+
+
+@dataclass(frozen=True)
+class LayoutConfig:
+    """A generator of obstacle layouts, one per episode seed (:mod:`scbf_mujoco.layout`).
+
+    Static obstacles: ``count`` in [lo, hi], radii in ``radius``, centres uniform in ``region``
+    ([[x_min, y_min], [x_max, y_max]]), at least ``min_gap`` m apart (surface to surface) and
+    ``keep_out`` m (plus the radius) from the start and from the goal / the reference's end.
+    ``reference_offset`` (tracking): each centre's distance to the reference path is in this
+    range, so the reference is blocked but a gap remains. Moving obstacles: ``moving`` in
+    [lo, hi], speed in ``speed``, each crossing the straight start-goal line (or the reference)
+    at a point between ``crossing_fraction`` of the way, at a time in ``crossing_time``.
+    The controller believes ``believed_radius_scale * r + N(0, believed_radius_noise^2)``."""
+
+    count: tuple[int, int] = (2, 4)
+    radius: tuple[float, float] = (0.2, 0.4)
+    region: tuple[tuple[float, float], tuple[float, float]] = ((1.0, -1.0), (4.0, 1.0))
+    min_gap: float = 0.4
+    keep_out: float = 0.5
+    reference_offset: tuple[float, float] = (0.0, 0.0)
+    moving: tuple[int, int] = (0, 0)
+    speed: tuple[float, float] = (0.2, 0.4)
+    crossing_fraction: tuple[float, float] = (0.3, 0.7)
+    crossing_time: tuple[float, float] = (3.0, 8.0)
+    moving_radius: tuple[float, float] = (0.2, 0.3)
+    believed_radius_scale: float = 1.0
+    believed_radius_noise: float = 0.0
+    max_tries: int = 2000
 
 
 @dataclass(frozen=True)
@@ -109,6 +149,8 @@ class ControllerConfig:
     lqr_R: tuple[float, float] = (1.0, 1.0)
     lqr_speed: float = 0.5
     sigma_hat: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    max_obstacles: int = 0        # obstacle slots of the NLP; the nearest obstacles fill them (0: none)
+    theta_sharing: str = "per_obstacle"
     deadline_ms: float = 90.0     # per control step; default 1000 Ts - PHYSICS_MARGIN_MS
     deadline_clock: str = "cpu"   # "cpu": the solvers' CPU time (load-independent); "wall": real time
 
@@ -147,6 +189,7 @@ class Scenario:
     task: Task
     obstacles: tuple[Obstacle, ...]
     robot_radius: float | None = None
+    layout: LayoutConfig | None = None      # generated obstacles per episode, besides the fixed ones
     noise: Noise = field(default_factory=Noise)
     physics: Physics = field(default_factory=Physics)
     inputs: InputBounds = field(default_factory=InputBounds)
@@ -261,8 +304,59 @@ def _parse_obstacle(r: _Reader) -> Obstacle:
     radius = r.number("radius", gt=0.0)
     believed = r.number("believed_radius", radius, gt=0.0)
     height = r.number("height", Obstacle.height, gt=0.0)
+    velocity = r.vector("velocity", 2, list(Obstacle.velocity))
     r.finish()
-    return Obstacle(center=(center[0], center[1]), radius=radius, believed_radius=believed, height=height)
+    return Obstacle(center=(center[0], center[1]), radius=radius, believed_radius=believed, height=height,
+                    velocity=(velocity[0], velocity[1]))
+
+
+def _count_range(r: _Reader, key: str, default: tuple[int, int], ge: int) -> tuple[int, int]:
+    value = r.raw(key, list(default))
+    if (not isinstance(value, list) or len(value) != 2
+            or any(isinstance(v, bool) or not isinstance(v, int) for v in value)):
+        raise r.fail(key, f"must be [low, high], two integers, got {value!r}")
+    if not ge <= value[0] <= value[1]:
+        raise r.fail(key, f"must be [low, high] with {ge} <= low <= high, got {value!r}")
+    return (value[0], value[1])
+
+
+def _closed_interval(r: _Reader, key: str, default: tuple[float, float], **bounds: float) -> tuple[float, float]:
+    lo, hi = r.vector(key, 2, list(default), **bounds)
+    if not lo <= hi:
+        raise r.fail(key, f"must be [low, high] with low <= high, got {[lo, hi]}")
+    return (lo, hi)
+
+
+def _parse_layout(r: _Reader) -> LayoutConfig:
+    d = LayoutConfig()
+    region = r.raw("region", [list(p) for p in d.region])
+    if (not isinstance(region, list) or len(region) != 2 or not all(isinstance(p, list) and len(p) == 2
+                                                                    for p in region)
+            or any(isinstance(c, bool) or not isinstance(c, (int, float)) for p in region for c in p)):
+        raise r.fail("region", f"must be [[x_min, y_min], [x_max, y_max]], got {region!r}")
+    (x0, y0), (x1, y1) = region
+    if not (x0 < x1 and y0 < y1):
+        raise r.fail("region", f"must have x_min < x_max and y_min < y_max, got {region!r}")
+    cfg = LayoutConfig(
+        count=_count_range(r, "count", d.count, ge=0),
+        radius=_closed_interval(r, "radius", d.radius, gt=0.0),
+        region=((float(x0), float(y0)), (float(x1), float(y1))),
+        min_gap=r.number("min_gap", d.min_gap, ge=0.0),
+        keep_out=r.number("keep_out", d.keep_out, ge=0.0),
+        reference_offset=_closed_interval(r, "reference_offset", d.reference_offset, ge=0.0),
+        moving=_count_range(r, "moving", d.moving, ge=0),
+        speed=_closed_interval(r, "speed", d.speed, gt=0.0),
+        crossing_fraction=_closed_interval(r, "crossing_fraction", d.crossing_fraction, ge=0.0, le=1.0),
+        crossing_time=_closed_interval(r, "crossing_time", d.crossing_time, ge=0.0),
+        moving_radius=_closed_interval(r, "moving_radius", d.moving_radius, gt=0.0),
+        believed_radius_scale=r.number("believed_radius_scale", d.believed_radius_scale, gt=0.0),
+        believed_radius_noise=r.number("believed_radius_noise", d.believed_radius_noise, ge=0.0),
+        max_tries=r.integer("max_tries", d.max_tries, ge=1),
+    )
+    r.finish()
+    if cfg.count[1] + cfg.moving[1] == 0:
+        raise r.fail("count", "a layout needs at least one obstacle (count or moving high > 0)")
+    return cfg
 
 
 def _parse_task(r: _Reader) -> Task:
@@ -293,8 +387,12 @@ def default_deadline_ms(Ts: float) -> float:
     return max(1000.0 * Ts - PHYSICS_MARGIN_MS, 0.5 * 1000.0 * Ts)
 
 
-def _parse_controller(r: _Reader, Ts: float) -> ControllerConfig:
+def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | None) -> ControllerConfig:
+    """Defaults: one obstacle slot per obstacle there can be, theta per obstacle of a fixed layout
+    and shared by all the obstacles of a generated one."""
     d = ControllerConfig()
+    slots = fixed + (layout.count[1] + layout.moving[1] if layout is not None else 0)
+    sharing = "per_obstacle" if layout is None else "shared"
     c = ControllerConfig(
         horizon=r.integer("horizon", d.horizon, ge=2),
         gamma=r.number("gamma", d.gamma, gt=0.0, le=1.0),
@@ -308,11 +406,18 @@ def _parse_controller(r: _Reader, Ts: float) -> ControllerConfig:
         lqr_R=r.vector("lqr_R", 2, d.lqr_R, gt=0.0),
         lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
         sigma_hat=r.vector("sigma_hat", 3, d.sigma_hat, ge=0.0),
+        max_obstacles=r.integer("max_obstacles", slots, ge=0),
+        theta_sharing=r.string("theta_sharing", sharing, choices=THETA_SHARING),
         deadline_ms=r.number("deadline_ms", default_deadline_ms(Ts), gt=0.0, le=1000.0 * Ts),
         deadline_clock=r.string("deadline_clock", d.deadline_clock, choices=DEADLINE_CLOCKS),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")
+    if c.theta_sharing == "per_obstacle" and (layout is not None or c.max_obstacles != fixed):
+        raise r.fail("theta_sharing", "per_obstacle needs a fixed layout ([[obstacles]], no [layout]) and "
+                                      f"max_obstacles equal to its {fixed} obstacles; use \"shared\"")
+    if c.max_obstacles == 0 and (fixed or layout is not None):
+        raise r.fail("max_obstacles", "must be >= 1 when there are obstacles")
     r.finish()
     return c
 
@@ -377,21 +482,23 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     ir = top.sub("inputs")
     inputs = InputBounds(v=ir.interval("v", list(InputBounds.v)), omega=ir.interval("omega", list(InputBounds.omega)))
     ir.finish()
-    controller = _parse_controller(top.sub("controller"), Ts)
+    layout = _parse_layout(top.sub("layout")) if top.has("layout") else None
+    controller = _parse_controller(top.sub("controller"), Ts, len(obstacles), layout)
     learning = _parse_learning(top.sub("learning"))
     top.finish()
 
     scenario = Scenario(name=name, description=description, Ts=Ts, episode_steps=episode_steps,
                         x0=(x0[0], x0[1], x0[2]), epsilon=epsilon, task=task, obstacles=obstacles,
-                        robot_radius=robot_radius, noise=noise, physics=physics, inputs=inputs,
+                        robot_radius=robot_radius, layout=layout, noise=noise, physics=physics, inputs=inputs,
                         controller=controller, learning=learning, source=source)
     check_geometry(scenario, footprint=robot_radius or 0.0)
     return scenario
 
 
-def check_geometry(scenario: Scenario, footprint: float) -> None:
-    """Reject a start pose inside (or touching) an obstacle, given the robot's footprint radius."""
-    for i, obs in enumerate(scenario.obstacles):
+def check_geometry(scenario: Scenario, footprint: float, obstacles: tuple[Obstacle, ...] | None = None) -> None:
+    """Reject a start pose inside (or touching) an obstacle (default: the fixed ones), given the
+    robot's footprint radius."""
+    for i, obs in enumerate(scenario.obstacles if obstacles is None else obstacles):
         gap = math.dist(scenario.x0[:2], obs.center) - obs.radius - footprint
         if gap <= 0.0:
             raise ScenarioError(f"{scenario.source}: x0: the start pose is inside obstacles[{i}] "
@@ -446,6 +553,8 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
     d.pop("source")
     robot_radius = d.pop("robot_radius")
     d["robot"] = {} if robot_radius is None else {"radius": robot_radius}
+    if d["layout"] is None:
+        d.pop("layout")
     task = d["task"]
     if task["kind"] == "tracking":
         d["task"] = {"kind": "tracking", "waypoints": task["waypoints"], "speed": task["speed"]}

@@ -8,8 +8,11 @@ step past its deadline. Every episode's outcome is appended to ``episodes.jsonl`
 as it ends (an interrupted soak keeps what it did); ``soak.json`` holds the counts
 of each solver outcome, the solve-time median, p99 and max, and the wall time.
 
-Episode i uses scenario ``SCENARIOS[i % 2]``, noise scale ``NOISE_SCALES[(i // 2) % 3]``
-and seed ``--seed * 1_000_000 + i`` for the noise and for theta.
+Episode i of a suite with scenarios S and noise scales A uses scenario ``S[i % len(S)]``,
+noise scale ``A[(i // len(S)) % len(A)]`` and seed ``--seed * 1_000_000 + i`` for the noise,
+theta and (generated layouts) the obstacles. Suites: ``paper`` (default: the two paper
+scenarios at 1x, 2x, 3x) and ``layouts`` (the four generated-layout scenarios at 1x and 3x,
+a new layout every episode).
 """
 
 from __future__ import annotations
@@ -27,8 +30,8 @@ import numpy as np
 
 from .control.controller import HEALTH_KEYS
 
-SCENARIOS = ("tracking", "path_planning")
-NOISE_SCALES = (1.0, 2.0, 3.0)
+SUITES = {"paper": (("tracking", "path_planning"), (1.0, 2.0, 3.0)),
+          "layouts": (("forest_sparse", "forest_dense", "sidewalk", "crossing"), (1.0, 3.0))}
 
 
 @dataclass(frozen=True)
@@ -39,8 +42,9 @@ class SoakCase:
     seed: int
 
 
-def cases(episodes: int, seed: int) -> list[SoakCase]:
-    return [SoakCase(i, SCENARIOS[i % len(SCENARIOS)], NOISE_SCALES[(i // len(SCENARIOS)) % len(NOISE_SCALES)],
+def cases(episodes: int, seed: int, suite: str = "paper") -> list[SoakCase]:
+    scenarios, scales = SUITES[suite]
+    return [SoakCase(i, scenarios[i % len(scenarios)], scales[(i // len(scenarios)) % len(scales)],
                      seed * 1_000_000 + i) for i in range(episodes)]
 
 
@@ -72,6 +76,8 @@ def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wal
         rng = np.random.default_rng(case.seed)
         theta = rng.uniform(ctrl.layout.lower, ctrl.layout.upper)
         ep = run_episode(ScbfEnv(noisy), ctrl, theta, seed=case.seed)
+        if ep.layout_seed is not None:
+            record["obstacles"] = len(ep.obstacles)
         solve_ms = [s.solve_ms for s in ep.stats]
         finite = bool(np.all(np.isfinite(ep.poses)) and np.all(np.isfinite(ep.inputs)))
         record.update(ok=True, steps=len(ep.stats), nan=not finite, collided=ep.metrics["collided"],
@@ -108,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=1000, help="episodes in all (default 1000)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--suite", choices=tuple(SUITES), default="paper",
+                        help="paper: the two paper scenarios; layouts: the generated-layout scenarios")
     parser.add_argument("--episode-steps", type=int, help="shorten the episodes (default: the scenarios')")
     parser.add_argument("--out", default="runs/soak", help="output folder (default runs/soak)")
     parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
@@ -124,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             if line.strip():
                 r = json.loads(line)
                 done[r["index"]] = r
-    todo = [c for c in cases(a.episodes, a.seed) if c.index not in done]
+    todo = [c for c in cases(a.episodes, a.seed, a.suite) if c.index not in done]
     from tqdm.auto import tqdm
     started = time.perf_counter()
     records = list(done.values())
@@ -147,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                 for future in cf.as_completed(futures):
                     keep(future.result())
     summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
-    summary.update(seed=a.seed, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
+    summary.update(seed=a.seed, suite=a.suite, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
     from .files import write_json
     write_json(out / "soak.json", summary)
     print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))

@@ -288,18 +288,20 @@ def test_every_controller_satisfies_the_protocol_and_runs_an_episode():
 
 
 def test_parameter_vector_packs_and_unpacks(planner):
-    """p = [x0, x_ref, u_ref, theta]: unpacking inverts packing, for NumPy and for CasADi symbols."""
+    """p = [x0, x_ref, u_ref, obstacles, theta]: unpacking inverts packing, for NumPy and CasADi symbols."""
     ocp = planner.ocp
     N = planner.horizon
     rng = np.random.default_rng(0)
     x0, x_ref, u_ref, theta = rng.normal(size=3), rng.normal(size=(N + 1, 3)), rng.normal(size=(N, 2)), planner.theta0
-    p = ocp.pack_parameters(x0, x_ref, u_ref, theta)
+    obstacles = rng.normal(size=(ocp.n_obs, 6))
+    p = ocp.pack_parameters(x0, x_ref, u_ref, obstacles, theta)
     assert p.size == ocp.p.numel()
-    for packed, unpacked in zip((x0, x_ref, u_ref, theta), ocp.unpack_parameters(p), strict=True):
+    for packed, unpacked in zip((x0, x_ref, u_ref, obstacles, theta), ocp.unpack_parameters(p), strict=True):
         np.testing.assert_array_equal(packed, unpacked)
     symbolic = ocp.unpack_parameters(ocp.p)
     f = ca.Function("unpack", [ocp.p], list(symbolic))
-    x0_s, x_ref_s, u_ref_s, theta_s = (np.array(v) for v in f(p))
+    x0_s, x_ref_s, u_ref_s, obstacles_s, theta_s = (np.array(v) for v in f(p))
     np.testing.assert_array_equal(x_ref_s.T, x_ref)
     np.testing.assert_array_equal(u_ref_s.T, u_ref)
+    np.testing.assert_array_equal(obstacles_s.T, obstacles)
     np.testing.assert_array_equal(theta_s.ravel(), theta)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from scbf_mujoco.control.controller import solver_health
-from scbf_mujoco.control.mpc import StochasticCbfMpc
+from scbf_mujoco.control.mpc import StochasticCbfMpc, fixed_obstacles, obstacle_slots
 from scbf_mujoco.rollout import run_episode
 from scbf_mujoco.scenario import ScenarioError
 from scbf_mujoco.sim.env import ScbfEnv
@@ -49,10 +49,22 @@ def planner():
 
 
 @pytest.fixture(scope="module")
-def hang_inputs():
+def hang_inputs(planner):
+    """The captured solve, its parameter vector brought to today's layout: it was captured when
+    the obstacles were constants of the NLP, so their slots (path planning's two fixed obstacles,
+    which do not move) go in between u_ref and theta."""
     if not HANG.is_file():
         pytest.skip(f"{HANG} is not here (it lives in the steering repo's shared/)")
-    return np.load(HANG)
+    d = dict(np.load(HANG))
+    ocp, n_theta = planner.ocp, planner.layout.size
+    old = d["p"]
+    if old.size != ocp.p.numel():
+        N = planner.horizon
+        x0, x_ref = old[:3], old[3:3 + 3 * (N + 1)].reshape(N + 1, 3)
+        u_ref = old[3 + 3 * (N + 1):old.size - n_theta].reshape(N, 2)
+        slots = obstacle_slots(fixed_obstacles(planner.scenario, float(d["t"])), x0, ocp.n_obs, keep_order=True)
+        d["p"] = ocp.pack_parameters(x0, x_ref, u_ref, slots, old[old.size - n_theta:])
+    return d
 
 
 def test_a_solve_that_never_returns_is_cut_off(planner, hang_inputs):

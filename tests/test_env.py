@@ -1,5 +1,7 @@
 """The MuJoCo environment against the physics it claims: kinematics, noise, contacts, video."""
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -16,7 +18,9 @@ IDS = ["scbf_mujoco/Tracking-v0", "scbf_mujoco/PathPlanning-v0"]
 
 def open_field(**kwargs) -> ScbfEnv:
     """The tracking world without obstacles, for measurements over long drives."""
-    return ScbfEnv(load("tracking").replace(obstacles=()), episode_steps=10**6, **kwargs)
+    sc = load("tracking")
+    no_obstacles = sc.replace(obstacles=(), controller=dataclasses.replace(sc.controller, max_obstacles=0))
+    return ScbfEnv(no_obstacles, episode_steps=10**6, **kwargs)
 
 
 def rk4_unicycle(x, u, duration, h=0.001):

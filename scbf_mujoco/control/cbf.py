@@ -48,17 +48,20 @@ def kappa_prime(h, coeffs):
     return sum((2 * j + 1) * coeffs[j] * h ** (2 * j) for j in range(_count(coeffs)))
 
 
-def cbf(x_k, x_next, center: Sequence, radius, coeffs):
-    """CBF^theta(h_a(x_k)) = h_a(x_{k+1}) - h_a(x_k) + kappa_theta(h_a(x_k)), eq. (7a)."""
+def cbf(x_k, x_next, center: Sequence, radius, coeffs, center_next: Sequence | None = None):
+    """CBF^theta(h_a(x_k)) = h_a(x_{k+1}) - h_a(x_k) + kappa_theta(h_a(x_k)), eq. (7a); a moving
+    obstacle is at ``center`` at step k and at ``center_next`` at k+1 (default: static)."""
+    center_next = center if center_next is None else center_next
     h_k = safety(x_k, center, radius)
-    return safety(x_next, center, radius) - h_k + kappa(h_k, coeffs)
+    return safety(x_next, center_next, radius) - h_k + kappa(h_k, coeffs)
 
 
-def cbf_gradient(x_k, x_next, center: Sequence, radius, coeffs):
+def cbf_gradient(x_k, x_next, center: Sequence, radius, coeffs, center_next: Sequence | None = None):
     """C_i of eq. (20): dh/dx at x_{k+1} - dh/dx at x_k + kappa'(h(x_k)) dh/dx at x_k."""
+    center_next = center if center_next is None else center_next
     h_k = safety(x_k, center, radius)
     grad_k = safety_gradient(x_k, center)
-    return safety_gradient(x_next, center) - grad_k + kappa_prime(h_k, coeffs) * grad_k
+    return safety_gradient(x_next, center_next) - grad_k + kappa_prime(h_k, coeffs) * grad_k
 
 
 def variance_floor() -> float:

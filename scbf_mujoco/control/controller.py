@@ -1,6 +1,7 @@
 """What every controller of the benchmark offers its callers (rollouts, learning, reports).
 
-A controller maps the measured pose and the time to an input, ``act(x, t, theta)``, and
+A controller maps the measured pose, the time and the obstacles of the step to an input,
+``act(x, t, theta, obstacles)``, and
 says how it got it (:class:`SolveStats` of the last call). The stochastic CBF-MPC, the
 straightforward reference formulation and the baselines all satisfy :class:`Controller`;
 callers never ask which one they hold. A controller whose policy can be differentiated
@@ -90,10 +91,13 @@ class Controller(Protocol):
     def reset(self) -> None:
         """Forget everything of the previous episode."""
 
-    def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
-        """The input u (2,) at pose x (3,) and time t (s), inside the input bounds."""
+    def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,
+            obstacles: np.ndarray | None = None) -> np.ndarray:
+        """The input u (2,) at pose x (3,) and time t (s), inside the input bounds, among the obstacles
+        of the step, (n, 5) rows [cx, cy, vx, vy, believed radius] (default: the scenario's fixed ones)."""
 
-    def believed_circles(self, theta: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
+    def believed_circles(self, theta: np.ndarray | None = None,
+                         obstacles: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
         """(cx, cy, radius the controller keeps clear of, footprint included) per obstacle, for drawing."""
 
     def close(self) -> None:

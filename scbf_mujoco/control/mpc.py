@@ -6,7 +6,9 @@ IPOPT solves the same NLP from the same guess; when both fail the controller
 applies the next input of its previous plan (the shifted previous plan) or,
 with no plan, the pre-stabilising feedback, and says so in its stats.
 
-The controller sees only the measured pose ``x = [x, y, psi]`` and the time.
+The controller sees only the measured pose ``x = [x, y, psi]``, the time and, where the
+layout is not fixed, the obstacles of the current step as a tracker reports them
+(:func:`obstacle_slots`: the nearest ``max_obstacles`` fill the NLP's slots).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from . import codegen
 from .bounded import CLOCKS, Attempt, BoundedSolver
 from .controller import ControllerSpec, SolveStats
 from .dynamics import NU, NX
-from .ocp import build_ocp, vech_to_matrix
+from .ocp import NO, build_ocp, vech_to_matrix
 from .sensitivity import PolicySensitivity, SensitivityStats
 from .theta import ThetaLayout
 
@@ -64,6 +66,35 @@ FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second 
 # Kept back for the fallback: after forking a new solver process the parent pays for copying memory on write.
 RESERVE_MS = 20.0
 NAMES = ("x", "y", "psi")
+PERCEIVED_FIELDS = ("cx", "cy", "vx", "vy", "believed_radius")   # an obstacle as the controller is told it
+PAD_DISTANCE = 10.0     # m: where an unused slot's (inactive) obstacle is put, away from the robot
+
+
+def fixed_obstacles(scenario: Scenario, t: float) -> np.ndarray:
+    """The scenario's fixed obstacles at time t, as the controller is told them (n, 5)."""
+    return np.array([(*o.center_at(t), *o.velocity, o.believed_radius) for o in scenario.obstacles],
+                    dtype=float).reshape(-1, len(PERCEIVED_FIELDS))
+
+
+def obstacle_slots(perceived: np.ndarray, pose: np.ndarray, slots: int, keep_order: bool = False) -> np.ndarray:
+    """The NLP's obstacle parameters (slots, 6) from the obstacles of the step (n, 5).
+
+    With more obstacles than slots, the ``slots`` nearest ones are taken, nearest meaning the
+    smallest ``||c - p|| - believed radius`` at the current pose (ties: the lower index); they
+    keep their order in ``perceived``. Unused slots are inactive, centred PAD_DISTANCE m ahead
+    in x of the robot. ``keep_order`` (per-obstacle theta) requires exactly ``slots`` obstacles."""
+    perceived = np.asarray(perceived, dtype=float).reshape(-1, len(PERCEIVED_FIELDS))
+    n = len(perceived)
+    if keep_order and n != slots:
+        raise ValueError(f"per-obstacle theta needs exactly {slots} obstacles, got {n}")
+    if n > slots:
+        gaps = np.hypot(perceived[:, 0] - pose[0], perceived[:, 1] - pose[1]) - perceived[:, 4]
+        perceived = perceived[np.sort(np.argsort(gaps, kind="stable")[:slots])]
+    out = np.zeros((slots, NO))
+    out[:, 0], out[:, 1], out[:, 4] = pose[0] + PAD_DISTANCE, pose[1], 0.1
+    out[:len(perceived), :5] = perceived
+    out[:len(perceived), 5] = 1.0
+    return out
 
 
 class StochasticCbfMpc:
@@ -133,7 +164,7 @@ class StochasticCbfMpc:
             opts.pop("expand")
             nlpsols[first] = ca.nlpsol(f"scbf_{first}", first, library, opts)
         self.layout: ThetaLayout = self.ocp.layout
-        p_start = self.parameters(np.array(self.scenario.x0), 0.0, self.theta0)
+        p_start = self.parameters(np.array(self.scenario.x0), 0.0, self.theta0, self._default_obstacles(0.0))
         warm_up = (np.asarray(self.ocp.initial_guess(p_start)).ravel(), p_start)
         self.ocp.outputs(*warm_up)                 # first calls are slow; not inside a deadline
         self.solvers: dict[str, BoundedSolver] = {
@@ -192,14 +223,20 @@ class StochasticCbfMpc:
             s.close()
 
     # ------------------------------------------------------------------ solving
-    def parameters(self, x: np.ndarray, t: float, theta: np.ndarray) -> np.ndarray:
-        """The NLP parameter vector for pose x at time t (heading unwrapped to the reference)."""
+    def _default_obstacles(self, t: float) -> np.ndarray:
+        return fixed_obstacles(self.scenario, t)
+
+    def parameters(self, x: np.ndarray, t: float, theta: np.ndarray, obstacles: np.ndarray | None = None) -> np.ndarray:
+        """The NLP parameter vector for pose x at time t (heading unwrapped to the reference) among
+        the obstacles of the step (n, 5) (:func:`obstacle_slots`; default the fixed ones at t)."""
+        obstacles = self._default_obstacles(t) if obstacles is None else obstacles
         N, Ts = self.horizon, self.scenario.Ts
         times = t + Ts * np.arange(N + 1)
         x_ref, u_ref = reference(self.scenario, times)
         x = np.asarray(x, dtype=float).reshape(NX).copy()
         x[2] += 2 * np.pi * np.round((x_ref[0, 2] - x[2]) / (2 * np.pi))
-        return self.ocp.pack_parameters(x, x_ref, u_ref[:N], theta)
+        slots = obstacle_slots(obstacles, x, self.ocp.n_obs, keep_order=not self.layout.shared)
+        return self.ocp.pack_parameters(x, x_ref, u_ref[:N], slots, theta)
 
     def _warm_start(self, p: np.ndarray) -> np.ndarray:
         """The previous solution shifted by one stage, or a rollout of the nominal model."""
@@ -213,6 +250,22 @@ class StochasticCbfMpc:
         shifted[ci[:-1].ravel()] = w[ci[1:].ravel()]
         shifted[si[0]] = np.asarray(self.ocp.initial_guess(p)).ravel()[si[0]]   # x_0 and Sigma_hat
         return shifted
+
+    def _checked_obstacles(self, obstacles: np.ndarray | None, t: float) -> np.ndarray:
+        if obstacles is None:
+            return self._default_obstacles(t)
+        perceived = np.asarray(obstacles, dtype=float)
+        if perceived.ndim != 2 or perceived.shape[1] != len(PERCEIVED_FIELDS):
+            raise ValueError(f"obstacles must have shape (n, {len(PERCEIVED_FIELDS)}) = "
+                             f"[{', '.join(PERCEIVED_FIELDS)}] per row, got shape {perceived.shape}")
+        if not np.all(np.isfinite(perceived)):
+            raise ValueError("obstacles must be finite")
+        if np.any(perceived[:, 4] <= 0):
+            raise ValueError("every obstacle's believed radius must be > 0")
+        if not self.layout.shared and len(perceived) != self.ocp.n_obs:
+            raise ValueError(f"this controller's theta is per obstacle of a fixed layout of {self.ocp.n_obs} "
+                             f"obstacles, got {len(perceived)} (theta_sharing = \"shared\" takes any layout)")
+        return perceived
 
     def _checked(self, x: np.ndarray, t: float, theta: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray]:
         """The inputs of a solve, or ValueError naming the bad entry (before any solver runs)."""
@@ -229,7 +282,7 @@ class StochasticCbfMpc:
         return pose, float(t), theta
 
     def solve(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,
-              warm_start: np.ndarray | None = None) -> Solution:
+              warm_start: np.ndarray | None = None, obstacles: np.ndarray | None = None) -> Solution:
         """Solve (21) at pose x, time t within the deadline; never raises on solver failure.
 
         Args:
@@ -238,6 +291,8 @@ class StochasticCbfMpc:
             theta: the parameters (default theta0); checked against their bounds.
             warm_start: initial guess of the decision variables (default: the shifted
                 previous solution, or a rollout of the nominal model).
+            obstacles: the obstacles of this step, (n, 5) rows [cx, cy, vx, vy, believed
+                radius] (centre now, m/s); default the scenario's fixed obstacles.
 
         Returns:
             The :class:`Solution`; ``stats`` says which solver gave it, or that the
@@ -250,15 +305,15 @@ class StochasticCbfMpc:
         collecting = gc.isenabled()
         gc.disable()               # a collection inside the deadline cost a soak a 57 ms overrun
         try:
-            return self._solve(start, x, t, theta, warm_start)
+            return self._solve(start, x, t, theta, warm_start, obstacles)
         finally:
             if collecting:
                 gc.enable()
 
     def _solve(self, start: float, x: np.ndarray, t: float, theta: np.ndarray | None,
-               warm_start: np.ndarray | None) -> Solution:
+               warm_start: np.ndarray | None, obstacles: np.ndarray | None) -> Solution:
         x, t, theta = self._checked(x, t, theta)
-        p = self.parameters(x, t, theta)
+        p = self.parameters(x, t, theta, self._checked_obstacles(obstacles, t))
         guess = self._warm_start(p) if warm_start is None else np.asarray(warm_start, dtype=float).ravel()
         budget_s = (self.deadline_ms - RESERVE_MS) / 1000
         attempts: list[Attempt] = []
@@ -292,7 +347,7 @@ class StochasticCbfMpc:
             return self._fallback(p, start, iterations, status, summary)
         w = result.x
         poses, inputs, sigmas, slacks = (np.asarray(a) for a in self.ocp.outputs(w, p))
-        slacks = slacks.reshape(self.horizon, self.ocp.n_obs)
+        slacks = slacks.reshape(self.horizon, self.ocp.n_slack)
         solve_ms = 1000 * (time.perf_counter() - start)
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver=result.solver,
                            fallback=result.solver != self._order[0], success=True,
@@ -313,7 +368,7 @@ class StochasticCbfMpc:
             w = np.asarray(self.ocp.initial_guess(p)).ravel()
             poses, inputs, sigmas, slacks = (np.asarray(a) for a in self.ocp.outputs(w, p))
             covariances = vech_to_matrix(sigmas)
-            slacks = slacks.reshape(self.horizon, self.ocp.n_obs)
+            slacks = slacks.reshape(self.horizon, self.ocp.n_slack)
         inputs = np.clip(np.nan_to_num(inputs, nan=0.0), low, high)
         solve_ms = 1000 * (time.perf_counter() - start)
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver="previous_plan",
@@ -322,13 +377,15 @@ class StochasticCbfMpc:
         return Solution(poses=poses, inputs=inputs, covariances=covariances, slacks=slacks, stats=stats,
                         w=w, lam_g=np.zeros(self.ocp.g.numel()), p=p, g=np.full(self.ocp.g.numel(), np.nan))
 
-    def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
+    def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,
+            obstacles: np.ndarray | None = None) -> np.ndarray:
         """pi_theta(x): the first applied input of the plan at pose x, time t, within the deadline.
 
         Args:
             x: measured pose [x, y, psi], shape (3,).
             t: time (s) since the episode's start.
             theta: the parameters (default theta0).
+            obstacles: the obstacles of this step (n, 5), see :meth:`solve`.
 
         Returns:
             u_0 = u_bar_0 + K_theta e_0 (eq. 21b), shape (2,), inside the input bounds.
@@ -337,7 +394,7 @@ class StochasticCbfMpc:
         Raises:
             ValueError: a non-finite or misshaped pose, time or theta.
         """
-        solution = self.solve(x, t, theta)
+        solution = self.solve(x, t, theta, obstacles=obstacles)
         self.last_solution = solution
         self.history.append(solution.stats)
         return solution.inputs[0].copy()
@@ -362,7 +419,8 @@ class StochasticCbfMpc:
             return np.zeros_like(jac), False
         return jac, True
 
-    def policy_jacobian(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
+    def policy_jacobian(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,
+                        obstacles: np.ndarray | None = None) -> np.ndarray:
         """d pi_theta(x) / d theta by the implicit function theorem on the KKT conditions (34).
 
         Solves the NLP at (x, t, theta) like :meth:`act` (warm-started, without changing the
@@ -378,13 +436,17 @@ class StochasticCbfMpc:
             (failed solve, weakly active constraint) ``last_sensitivity.ok`` is False and the
             entries are NaN.
         """
-        solution = self.solve(x, t, theta)
+        solution = self.solve(x, t, theta, obstacles=obstacles)
         jac, ok = self.policy_jacobian_of(solution)
         return jac if ok else np.full_like(jac, np.nan)
 
-    def believed_circles(self, theta: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
-        """(cx, cy, believed radius + footprint) per obstacle, for drawing."""
+    def believed_circles(self, theta: np.ndarray | None = None,
+                         obstacles: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
+        """(cx, cy, believed radius + footprint) per obstacle (default: the fixed ones at t = 0), for drawing."""
         theta = self.theta0 if theta is None else theta
-        radii = theta[self.layout.index("radius")]
-        return tuple((o.center[0], o.center[1], float(r) + self.footprint)
-                     for o, r in zip(self.scenario.obstacles, radii))
+        perceived = self._default_obstacles(0.0) if obstacles is None else np.asarray(obstacles, float).reshape(-1, 5)
+        if not len(perceived):
+            return ()
+        radius = theta[self.layout.index("radius")]
+        radii = radius[0] * perceived[:, 4] + radius[1] if self.layout.shared else radius
+        return tuple((float(c[0]), float(c[1]), float(r) + self.footprint) for c, r in zip(perceived, radii))

@@ -2,7 +2,7 @@
 
 Decision variables, ordered stage by stage as FATROP wants them:
 ``s_0, w_0, s_1, w_1, ..., s_N`` with the stage state ``s_k = [x_k (3), vech(Sigma_k) (6)]``
-and the stage control ``w_k = [u_bar_k (2), delta_k (n_obs)]``. Every constraint
+and the stage control ``w_k = [u_bar_k (2), delta_k (n_slack)]``. Every constraint
 involves one stage only: the CBF (7a) uses ``x_{k+1} = f(x_k, u_k)`` written out
 in terms of stage k, and ``C_i`` of (20) likewise.
 
@@ -14,8 +14,20 @@ reference heading, so the single time-invariant K of (23) is the right gain
 along a whole (curved) path; in world coordinates it would be right for one
 heading only. The input bounds (21e) hold for the applied input.
 
-Parameters ``p = [x0 (3), x_ref (3 (N+1)), u_ref (2 N), theta]``: theta last, so
-its sensitivities are the trailing columns.
+Parameters ``p = [x0 (3), x_ref (3 (N+1)), u_ref (2 N), obstacles (6 M), theta]``: theta
+last, so its sensitivities are the trailing columns. The obstacles are run-time parameters,
+``M = max_obstacles`` slots of ``[cx, cy, vx, vy, r, active]`` (centre now, velocity,
+the radius the controller is given, 1 for a used slot): one compiled NLP serves every layout.
+The CBF of stage k uses the centre predicted for stage k, ``c + k Ts v`` (a constant-velocity
+obstacle). An unused slot (active = 0) has the constant row ``1 >= 0`` in place of (21d): never
+active, zero derivatives, and its slack sits at its bound with multiplier p^i (strictly
+complementary), so neither the solve nor the sensitivity (34) sees it.
+
+Slacks of (21d), (21f): one per obstacle and stage with per-obstacle theta (the paper's
+p^i delta^i); with shared theta one per stage, common to all the slots' rows (an exact
+L-infinity penalty: it covers the largest violation), so that the stage control stays
+``[u_bar, delta]`` (3 entries) however many slots there are: the Riccati recursion's cost
+grows with the cube of the stage size.
 """
 
 from __future__ import annotations
@@ -32,6 +44,8 @@ from .dynamics import NU, NX, disturbed_step, lqr_gain, reference_frame_linearis
 from .theta import ThetaLayout, layout
 
 NS = NX + 6          # stage state: pose + the 6 entries of the symmetric Sigma
+OBSTACLE_FIELDS = ("cx", "cy", "vx", "vy", "radius", "active")
+NO = len(OBSTACLE_FIELDS)
 TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
 
@@ -65,18 +79,29 @@ class Theta:
     Lambda: ca.SX
     d_bar: ca.SX
     M: ca.SX
-    kappa: list
-    radius: ca.SX
+    kappa: list                  # per obstacle slot (shared theta: the same symbols in every slot)
+    radius: ca.SX                # per_obstacle: the believed radii; shared: [scale, margin]
+    shared: bool
+
+    def believed_radius(self, slot: int, given):
+        """The radius the CBF of a slot uses (h_a of eq. 7), from the radius the slot is given."""
+        if self.shared:
+            return self.radius[0] * given + self.radius[1]
+        return self.radius[slot]
 
 
 def split_theta(theta: ca.SX, lay: ThetaLayout, n_obs: int) -> Theta:
     part = {g: theta[lay.index(g).tolist()] for g in ("Q", "R", "P", "K_hat", "Lambda", "d_bar", "M")}
     kappa_idx = lay.index("kappa")
-    p_terms = len(kappa_idx) // max(n_obs, 1)
-    kappa = [theta[kappa_idx[o * p_terms:(o + 1) * p_terms].tolist()] for o in range(n_obs)]
+    if lay.shared:
+        kappa = [theta[kappa_idx.tolist()]] * n_obs
+    else:
+        p_terms = len(kappa_idx) // max(n_obs, 1)
+        kappa = [theta[kappa_idx[o * p_terms:(o + 1) * p_terms].tolist()] for o in range(n_obs)]
     radius = theta[lay.index("radius").tolist()] if n_obs else ca.SX(0, 1)
     return Theta(Q=part["Q"], R=part["R"], P=part["P"], K_hat=ca.reshape(part["K_hat"], 3, 2).T,
-                 Lambda=part["Lambda"], d_bar=part["d_bar"], M=part["M"], kappa=kappa, radius=radius)
+                 Lambda=part["Lambda"], d_bar=part["d_bar"], M=part["M"], kappa=kappa, radius=radius,
+                 shared=lay.shared)
 
 
 @dataclass(frozen=True)
@@ -96,28 +121,32 @@ class Ocp:
     lbg: np.ndarray
     ubg: np.ndarray
     equality: np.ndarray        # which rows of g are equalities
-    n_obs: int
+    n_obs: int                  # obstacle slots, M
+    n_slack: int                # slacks per stage: M (per-obstacle theta) or 1 (shared)
     state_index: np.ndarray     # (N+1, NS) positions of s_k in w
-    control_index: np.ndarray   # (N, NU + n_obs) positions of w_k in w
+    control_index: np.ndarray   # (N, NU + n_slack) positions of w_k in w
     theta_offset: int           # theta = p[theta_offset:]
     outputs: ca.Function        # (w, p) -> poses (N+1,3), applied inputs (N,2), vech Sigma (N+1,6), slacks
     initial_guess: ca.Function  # p -> w from a closed-loop rollout of the nominal model
 
-    def pack_parameters(self, x0: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """p = [x0, x_ref (N+1 poses), u_ref (N inputs), theta], the inverse of :meth:`unpack_parameters`."""
-        return np.concatenate([x0, x_ref.reshape(-1), u_ref.reshape(-1), theta])
+    def pack_parameters(self, x0: np.ndarray, x_ref: np.ndarray, u_ref: np.ndarray, obstacles: np.ndarray,
+                        theta: np.ndarray) -> np.ndarray:
+        """p = [x0, x_ref (N+1 poses), u_ref (N inputs), obstacle slots (M, 6), theta], the inverse of
+        :meth:`unpack_parameters`."""
+        return np.concatenate([x0, x_ref.reshape(-1), u_ref.reshape(-1), obstacles.reshape(-1), theta])
 
     def unpack_parameters(self, p):
-        """(x0 (3,), x_ref (3, N+1), u_ref (2, N), theta) of a parameter vector, NumPy or CasADi.
+        """(x0 (3,), x_ref, u_ref, obstacle slots, theta) of a parameter vector, NumPy or CasADi.
 
         NumPy parts come back in the layout :meth:`pack_parameters` takes them: x_ref (N+1, 3),
-        u_ref (N, 2)."""
-        N = self.horizon
+        u_ref (N, 2), obstacles (M, 6); CasADi ones transposed (one column per stage or slot)."""
+        N, M = self.horizon, self.n_obs
         end_x, end_u = NX + NX * (N + 1), NX + NX * (N + 1) + NU * N
-        x0, x_ref, u_ref, theta = p[:NX], p[NX:end_x], p[end_x:end_u], p[self.theta_offset:]
+        x0, x_ref, u_ref = p[:NX], p[NX:end_x], p[end_x:end_u]
+        obstacles, theta = p[end_u:self.theta_offset], p[self.theta_offset:]
         if isinstance(p, np.ndarray):
-            return x0, x_ref.reshape(N + 1, NX), u_ref.reshape(N, NU), theta
-        return x0, ca.reshape(x_ref, NX, N + 1), ca.reshape(u_ref, NU, N), theta
+            return x0, x_ref.reshape(N + 1, NX), u_ref.reshape(N, NU), obstacles.reshape(M, NO), theta
+        return (x0, ca.reshape(x_ref, NX, N + 1), ca.reshape(u_ref, NU, N), ca.reshape(obstacles, NO, M), theta)
 
 
 @dataclass(frozen=True)
@@ -125,7 +154,7 @@ class StageFunctions:
     """One stage of (21) as SX functions of their own symbols: the NLP calls them per stage, so
     generated code holds each stage derivative once, not N times."""
 
-    stage: ca.Function        # (x, vech Sigma, u_bar, delta, x_ref, theta) -> x+, vech Sigma+, u, CBF rows
+    stage: ca.Function        # (x, vech Sigma, u_bar, delta, x_ref, obstacles, t_k, theta) -> x+, Sigma+, u, CBF rows
     stage_first: ca.Function  # the same with Sigma = 0
     stage_cost: ca.Function   # (x, vech Sigma, u_bar, delta, x_ref, u_ref, theta, k) -> gamma^k (L + phi + p delta)
     terminal: ca.Function     # (x, x_ref, theta) -> T_theta
@@ -135,7 +164,7 @@ def build_ocp(scenario: Scenario, horizon: int, backoff: str, footprint: float) 
     """Formulate (21) for a scenario.
 
     Args:
-        scenario: the task, obstacles (believed radii in theta) and controller settings.
+        scenario: the task and controller settings (``max_obstacles`` slots, theta's layout).
         horizon: N.
         backoff: "cantelli" (13) or "gaussian" (19).
         footprint: the robot's footprint radius (m), added to every believed radius.
@@ -156,20 +185,19 @@ def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footpri
                     beta: float) -> StageFunctions:
     """The stage functions of (21b)-(21d), (22), (25), (26) with the pre-stabilising gain K (23)."""
     Ts = scenario.Ts
-    n_obs = len(scenario.obstacles)
+    n_obs = scenario.controller.max_obstacles
     cc = scenario.controller
-    centers = [o.center for o in scenario.obstacles]
     slack_penalty = cc.slack_penalty
     gamma = cc.gamma
     theta = ca.SX.sym("theta", lay.size)
     th = split_theta(theta, lay, n_obs)
     K_theta = ca.DM(K) + th.K_hat
-    safe_radius = th.radius + footprint                  # believed obstacle radius + robot footprint
     Lambda = ca.diag(th.Lambda)
 
     xs, Ss = ca.SX.sym("x", NX), ca.SX.sym("S", 6)
-    ubar, delta = ca.SX.sym("ubar", NU), ca.SX.sym("delta", n_obs)
+    ubar, delta = ca.SX.sym("ubar", NU), ca.SX.sym("delta", slack_count(n_obs, lay))
     xr = ca.SX.sym("xr", NX)
+    obs, t_k = ca.SX.sym("obstacles", NO, n_obs), ca.SX.sym("t_k")
     err = reference_error(xs, xr)
     u_applied = ubar + K_theta @ err
     x_next = disturbed_step(xs, u_applied, th.d_bar, Ts)                    # eq. (21b)
@@ -180,15 +208,20 @@ def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footpri
     Sigma_next = A_cl @ Sigma @ A_cl.T + G @ Lambda @ G.T                  # eq. (21c)
     cbf_rows = []
     for i in range(n_obs):
-        value = cbf.cbf(xs, x_next, centers[i], safe_radius[i], th.kappa[i])           # eq. (7a)
-        C = cbf.cbf_gradient(xs, x_next, centers[i], safe_radius[i], th.kappa[i])      # eq. (20)
-        cbf_rows.append(value + delta[i] - cbf.stochastic_margin(C, Sigma, beta))      # eq. (21d) >= 0
-    stage = ca.Function("stage", [xs, Ss, ubar, delta, xr, theta],
+        center, velocity, active = obs[0:2, i], obs[2:4, i], obs[5, i]
+        c_k, c_next = center + t_k * velocity, center + (t_k + Ts) * velocity         # predicted centres
+        safe_radius = th.believed_radius(i, obs[4, i]) + footprint                  # + robot footprint
+        value = cbf.cbf(xs, x_next, c_k, safe_radius, th.kappa[i], c_next)          # eq. (7a)
+        C = cbf.cbf_gradient(xs, x_next, c_k, safe_radius, th.kappa[i], c_next)     # eq. (20)
+        slack = delta[0] if lay.shared else delta[i]
+        row = value + slack - cbf.stochastic_margin(C, Sigma, beta)                  # eq. (21d) >= 0
+        cbf_rows.append(active * row + (1 - active))
+    stage = ca.Function("stage", [xs, Ss, ubar, delta, xr, obs, t_k, theta],
                         [x_next, vech(Sigma_next), u_applied, ca.vertcat(*cbf_rows)])
     # With Sigma_hat = 0 (the paper's choice) the first stage takes the constant, which keeps its
     # (zero) back-off away from the square root's floor, where the curvature would be ~1e15.
-    stage_first = ca.Function("stage_first", [xs, ubar, delta, xr, theta],
-                              stage(xs, ca.DM.zeros(6), ubar, delta, xr, theta))
+    stage_first = ca.Function("stage_first", [xs, ubar, delta, xr, obs, t_k, theta],
+                              stage(xs, ca.DM.zeros(6), ubar, delta, xr, obs, t_k, theta))
     # Stage cost gamma^k (L_theta + phi_theta + p^T delta), eq. (21a), (25), (26).
     ur, k_sym = ca.SX.sym("ur", NU), ca.SX.sym("k")
     du = u_applied - ur
@@ -204,10 +237,16 @@ def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footpri
     return StageFunctions(stage=stage, stage_first=stage_first, stage_cost=stage_cost, terminal=terminal)
 
 
+def slack_count(n_obs: int, lay: ThetaLayout) -> int:
+    """Slacks per stage (module doc)."""
+    return min(n_obs, 1) if lay.shared else n_obs
+
+
 def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta: float, footprint: float,
               stages: StageFunctions) -> Ocp:
     """The NLP (21) over N stages: decision variables, cost, constraints and their bounds."""
-    n_obs = len(scenario.obstacles)
+    n_obs = scenario.controller.max_obstacles
+    n_slack = slack_count(n_obs, lay)
     cc = scenario.controller
     gamma = cc.gamma
     u_lo, u_hi = np.array(scenario.inputs.low), np.array(scenario.inputs.high)
@@ -216,6 +255,7 @@ def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta:
     x0 = sym.sym("x0", NX)
     x_ref = sym.sym("x_ref", NX, N + 1)
     u_ref = sym.sym("u_ref", NU, N)
+    obstacles = sym.sym("obstacles", NO, n_obs)
     theta_p = sym.sym("theta", lay.size)
     K_theta_p = ca.DM(K) + split_theta(theta_p, lay, n_obs).K_hat
 
@@ -243,13 +283,13 @@ def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta:
     state_index.append(idx)
     constrain(s - ca.vertcat(x0, ca.DM(sigma_hat_vech)), 0.0, 0.0)          # x_0 = x, Sigma_0 = Sigma_hat
     for k in range(N):
-        wk, idx = new(f"w{k}", NU + n_obs)
+        wk, idx = new(f"w{k}", NU + n_slack)
         control_index.append(idx)
         xk, Sk, ubk, dk = s[:NX], s[NX:], wk[:NU], wk[NU:]
         if k == 0 and not sigma_hat_vech.any():
-            xn, Sn, uk, cbf_k = stage_first(xk, ubk, dk, x_ref[:, k], theta_p)
+            xn, Sn, uk, cbf_k = stage_first(xk, ubk, dk, x_ref[:, k], obstacles, k * scenario.Ts, theta_p)
         else:
-            xn, Sn, uk, cbf_k = stage(xk, Sk, ubk, dk, x_ref[:, k], theta_p)
+            xn, Sn, uk, cbf_k = stage(xk, Sk, ubk, dk, x_ref[:, k], obstacles, k * scenario.Ts, theta_p)
         cost += stage_cost(xk, Sk, ubk, dk, x_ref[:, k], u_ref[:, k], theta_p, k)               # eq. (21a)
         s_next, idx = new(f"s{k + 1}", NS)
         state_index.append(idx)
@@ -263,16 +303,16 @@ def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta:
 
     w = ca.vertcat(*w_parts)
     g = ca.vertcat(*g_parts)
-    p = ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref), theta_p)
+    p = ca.vertcat(x0, ca.vec(x_ref), ca.vec(u_ref), ca.vec(obstacles), theta_p)
     state_index = np.array(state_index)
     control_index = np.array(control_index)
     lbg, ubg = np.array(lbg, float), np.array(ubg, float)
 
     outputs = _outputs_function(w, p, x_ref, K_theta_p, state_index, control_index)
-    initial_guess = _initial_guess_function(p, x0, x_ref, u_ref, theta_p, K_theta_p, sigma_hat_vech, stage, N, n_obs,
-                                            u_lo, u_hi)
+    initial_guess = _initial_guess_function(p, x0, x_ref, u_ref, obstacles, theta_p, K_theta_p, sigma_hat_vech,
+                                            stage, N, n_slack, u_lo, u_hi, scenario.Ts)
     return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, layout=lay, K=K, w=w, p=p, f=cost,
-               g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, n_obs=n_obs, state_index=state_index,
+               g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, n_obs=n_obs, n_slack=n_slack, state_index=state_index,
                control_index=control_index, theta_offset=p.numel() - lay.size, outputs=outputs,
                initial_guess=initial_guess)
 
@@ -290,16 +330,20 @@ def _outputs_function(w, p, x_ref, K_theta_p, state_index: np.ndarray, control_i
                        ["w", "p"], ["poses", "inputs", "sigmas", "slacks"]).expand()
 
 
-def _initial_guess_function(p, x0, x_ref, u_ref, theta_p, K_theta_p, sigma_hat_vech: np.ndarray, stage: ca.Function,
-                            N: int, n_obs: int, u_lo: np.ndarray, u_hi: np.ndarray) -> ca.Function:
+def _initial_guess_function(p, x0, x_ref, u_ref, obstacles, theta_p, K_theta_p, sigma_hat_vech: np.ndarray,
+                            stage: ca.Function, N: int, n_slack: int, u_lo: np.ndarray, u_hi: np.ndarray,
+                            Ts: float) -> ca.Function:
     """p -> w: the pre-stabilised nominal model driven by u_ref, slacks at what makes (21d) hold."""
     guess, s = [], ca.vertcat(x0, ca.DM(sigma_hat_vech))
     for k in range(N):
         xk, Sk = s[:NX], s[NX:]
         err_k = reference_error(xk, x_ref[:, k])
         ubar_k = ca.fmin(ca.fmax(u_ref[:, k] + K_theta_p @ err_k, u_lo), u_hi) - K_theta_p @ err_k
-        xn, Sn, _, cbf_k = stage(xk, Sk, ubar_k, ca.DM.zeros(n_obs), x_ref[:, k], theta_p)
-        delta_k = ca.fmax(-cbf_k, 0) + 1e-3 if n_obs else ca.MX.zeros(0)
+        xn, Sn, _, cbf_k = stage(xk, Sk, ubar_k, ca.DM.zeros(n_slack), x_ref[:, k], obstacles, k * Ts, theta_p)
+        shortfall = ca.fmax(-cbf_k, 0)
+        if n_slack == 1 and cbf_k.numel() > 1:
+            shortfall = ca.mmax(shortfall)
+        delta_k = shortfall + 1e-3 if n_slack else ca.MX.zeros(0)
         guess += [s, ubar_k, delta_k]
         s = ca.vertcat(xn, Sn)
     guess.append(s)

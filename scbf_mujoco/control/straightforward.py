@@ -28,9 +28,9 @@ class StraightforwardMpc:
         sc, N, ocp = ref.scenario, ref.horizon, ref.ocp
         n_obs = ocp.n_obs
         opti = ca.Opti()
-        X, U, D = opti.variable(3, N + 1), opti.variable(2, N), opti.variable(n_obs, N)
+        X, U, D = opti.variable(3, N + 1), opti.variable(2, N), opti.variable(ocp.n_slack, N)
         P = opti.parameter(ocp.p.numel())
-        x0, x_ref, u_ref, theta_p = ocp.unpack_parameters(P)
+        x0, x_ref, u_ref, obstacles, theta_p = ocp.unpack_parameters(P)
         th = split_theta(theta_p, ocp.layout, n_obs)
         K_theta = ca.DM(ocp.K) + th.K_hat
         # Jacobians (22) of one step, as a function of its own symbols (Opti's variables are slices).
@@ -51,14 +51,18 @@ class StraightforwardMpc:
             opti.subject_to(X[:, k + 1] == xn)
             A = jac_x(xk, uk, th.d_bar) + jac_u(xk, uk, th.d_bar) @ K_theta @ err_jac(xk, x_ref[:, k])   # closed loop
             G = jac_d(xk, uk, th.d_bar)
-            for i, o in enumerate(sc.obstacles):
-                r = th.radius[i] + ref.footprint
-                value = cbf.cbf(xk, xn, o.center, r, th.kappa[i])
+            for i in range(n_obs):
+                slot = obstacles[:, i]                              # [cx, cy, vx, vy, r, active], ocp.py
+                c_k, c_next = slot[0:2] + k * sc.Ts * slot[2:4], slot[0:2] + (k + 1) * sc.Ts * slot[2:4]
+                r = th.believed_radius(i, slot[4]) + ref.footprint
+                value = cbf.cbf(xk, xn, c_k, r, th.kappa[i], c_next)
                 if k == 0:
                     margin = 0
                 else:
-                    margin = cbf.stochastic_margin(cbf.cbf_gradient(xk, xn, o.center, r, th.kappa[i]), Sigma, ocp.beta)
-                opti.subject_to(value + D[i, k] >= margin)
+                    margin = cbf.stochastic_margin(cbf.cbf_gradient(xk, xn, c_k, r, th.kappa[i], c_next), Sigma,
+                                                   ocp.beta)
+                slack = D[0, k] if ocp.layout.shared else D[i, k]
+                opti.subject_to(slot[5] * (value + slack - margin) + (1 - slot[5]) >= 0)
             opti.subject_to(opti.bounded(np.array(sc.inputs.low), uk, np.array(sc.inputs.high)))
             du = uk - u_ref[:, k]
             T = reference_rotation(x_ref[2, k])
@@ -95,16 +99,18 @@ class StraightforwardMpc:
         self.previous = None
         self._last_stats = self._last_plan = None
 
-    def believed_circles(self, theta: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
-        return self.ref.believed_circles(theta)
+    def believed_circles(self, theta: np.ndarray | None = None,
+                         obstacles: np.ndarray | None = None) -> tuple[tuple[float, float, float], ...]:
+        return self.ref.believed_circles(theta, obstacles)
 
     def close(self) -> None:
         self.ref.close()
 
-    def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None) -> np.ndarray:
+    def act(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,
+            obstacles: np.ndarray | None = None) -> np.ndarray:
         """u_0 of (21) solved by IPOPT; ``last_stats`` says whether it converged and how long it took."""
         theta = self.theta0 if theta is None else np.asarray(theta, dtype=float)
-        p = self.ref.parameters(x, t, theta)
+        p = self.ref.parameters(x, t, theta, self.ref._checked_obstacles(obstacles, t))
         self.opti.set_value(self.P, p)
         if self.previous is not None:
             X, U, D = self.previous

@@ -12,6 +12,14 @@ with the cost modification M of (26) and the believed radii that gives the group
   M (3)       diagonal of the uncertainty-cost matrix     (eq. 26; init 0)
   kappa (n_obs x p) class-K coefficients per obstacle     (eq. 7b-8; 0 < theta <= 1)
   radius (n_obs) believed obstacle radii                  (h_a of eq. 7)
+
+That is ``theta_sharing = "per_obstacle"``, the paper's, for a fixed layout. With
+``theta_sharing = "shared"`` (generated layouts: obstacle i of one episode is not obstacle i
+of the next) one set serves every obstacle, whatever the layout:
+
+  kappa (p)   class-K coefficients of every obstacle's CBF
+  radius (2)  radius_scale, radius_margin: the CBF keeps clear of
+              radius_scale * (the believed radius the controller is given) + radius_margin
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ class ThetaLayout:
     lower: np.ndarray
     upper: np.ndarray
     initial: np.ndarray
+    shared: bool = False        # one kappa and radius correction for all obstacles (module doc)
 
     @property
     def size(self) -> int:
@@ -105,7 +114,8 @@ class ThetaLayout:
 def layout(scenario: Scenario) -> ThetaLayout:
     """The theta layout of a scenario's controller, with the paper's initial values."""
     c = scenario.controller
-    n_obs = len(scenario.obstacles)
+    shared = c.theta_sharing == "shared"
+    n_obs = c.max_obstacles
     entries: list[tuple[str, str, float, float, float]] = []
 
     def add(group, name, init, lo, hi):
@@ -127,13 +137,21 @@ def layout(scenario: Scenario) -> ThetaLayout:
         add("d_bar", f"d_bar_{i + 1}", 0.0, -0.5, 0.5)
     for axis in ("x", "y", "psi"):
         add("M", f"M_{axis}", 0.0, 0.0, 10.0)
-    for o in range(n_obs):
-        for j, k in enumerate(c.kappa):
-            add("kappa", f"kappa_{o}_{2 * j + 1}", k, 1e-3, 1.0)
-    for o, obstacle in enumerate(scenario.obstacles):
-        add("radius", f"radius_{o}", obstacle.believed_radius, 0.01, 3.0)
+    if shared:
+        if n_obs:
+            for j, k in enumerate(c.kappa):
+                add("kappa", f"kappa_{2 * j + 1}", k, 1e-3, 1.0)
+            add("radius", "radius_scale", 1.0, 0.5, 2.0)
+            add("radius", "radius_margin", 0.0, -0.1, 0.5)
+    else:
+        for o in range(n_obs):
+            for j, k in enumerate(c.kappa):
+                add("kappa", f"kappa_{o}_{2 * j + 1}", k, 1e-3, 1.0)
+        for o, obstacle in enumerate(scenario.obstacles):
+            add("radius", f"radius_{o}", obstacle.believed_radius, 0.01, 3.0)
     groups, names, init, lo, hi = zip(*entries)
-    return ThetaLayout(names=names, groups=groups, lower=np.array(lo), upper=np.array(hi), initial=np.array(init))
+    return ThetaLayout(names=names, groups=groups, lower=np.array(lo), upper=np.array(hi), initial=np.array(init),
+                       shared=shared)
 
 
 def save_json(path: str | Path, layout_: ThetaLayout, theta: np.ndarray, extra: dict | None = None) -> Path:

@@ -8,22 +8,33 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..rollout import Episode
-from ..scenario import Scenario
+from ..scenario import Obstacle, Scenario
 from ..sim.geometry import reference_error, wrap_angle
 from ..sim.reference import reference
 from .errors import LearningError
 
+NEAREST_FEATURES = 2      # generated layouts: d, d^2 of this many nearest obstacles
+FAR = 10.0                # m: the distance of an obstacle that is not there (fewer than NEAREST_FEATURES)
 
-def value_features(scenario: Scenario, pose: np.ndarray, t: float) -> np.ndarray:
+
+def value_features(scenario: Scenario, pose: np.ndarray, t: float,
+                   obstacles: tuple[Obstacle, ...] | None = None) -> np.ndarray:
     """Upsilon(x) of eq. (31): [1, e, the quadratic monomials of e, per obstacle d and d^2,
     tau, tau^2], with e the pose error in the reference frame at time t (for a goal: to the
-    goal), d the distance to the obstacle's centre (no radius: the learner does not know
-    the true ones) and tau = t / episode length (the tracking task is time-varying)."""
+    goal), d the distance to the obstacle's centre at t (no radius: the learner does not know
+    the true ones) and tau = t / episode length (the tracking task is time-varying).
+
+    ``obstacles`` (default the scenario's fixed ones) are the episode's. A fixed layout has a
+    feature pair per obstacle in its order; a generated one, whose obstacle i means nothing
+    from one episode to the next, the pair of each of the NEAREST_FEATURES nearest (sorted)."""
     x_ref = reference(scenario, np.array([t]))[0][0]
     e = reference_error(pose, x_ref)
     e[2] = wrap_angle(e[2])
     quad = np.array([e[i] * e[j] for i in range(3) for j in range(i, 3)])
-    dists = [np.hypot(pose[0] - o.center[0], pose[1] - o.center[1]) for o in scenario.obstacles]
+    obstacles = scenario.obstacles if obstacles is None else obstacles
+    dists = [float(np.hypot(pose[0] - c[0], pose[1] - c[1])) for c in (o.center_at(t) for o in obstacles)]
+    if scenario.layout is not None:
+        dists = (sorted(dists) + [FAR] * NEAREST_FEATURES)[:NEAREST_FEATURES]
     obstacle = np.array([f for d in dists for f in (d, d * d)])
     tau = t / (scenario.Ts * scenario.episode_steps)
     return np.concatenate([[1.0], e, quad, obstacle, [tau, tau * tau]])
@@ -63,8 +74,8 @@ def batch_from_episodes(scenario: Scenario, episodes: list[Episode], exploration
                     ends[-1] = True
                 continue
             t = k * scenario.Ts
-            feats.append(value_features(scenario, ep.poses[k], t))
-            nxt.append(value_features(scenario, ep.poses[k + 1], t + scenario.Ts))
+            feats.append(value_features(scenario, ep.poses[k], t, ep.obstacles))
+            nxt.append(value_features(scenario, ep.poses[k + 1], t + scenario.Ts, ep.obstacles))
             costs.append(ep.costs[k])
             J = whiten[:, None] * ep.jacobians[k]                              # d pi~ / d theta
             psi.append(J.T @ (whiten * (ep.inputs[k] - ep.policy_inputs[k])))

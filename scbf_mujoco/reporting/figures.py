@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..rollout import Episode
-from ..scenario import Scenario
+from ..scenario import Obstacle, Scenario
 from ..sim.reference import path_points
 
 NOMINAL_COLOUR, LEARNED_COLOUR = "tab:blue", "c"
@@ -21,14 +21,20 @@ def _axes_equal(ax, scenario: Scenario) -> None:
     ax.grid(alpha=0.3)
 
 
-def _draw_world(ax, scenario: Scenario, footprint: float, believed: dict[str, tuple]) -> None:
+def _draw_world(ax, scenario: Scenario, footprint: float, believed: dict[str, tuple],
+                obstacles: Sequence[Obstacle] | None = None, duration: float = 0.0) -> None:
+    """Obstacles (default the scenario's fixed ones; a moving one at t = 0, faded, with its track
+    over ``duration`` s), believed circles, the goal or the reference."""
     import matplotlib.patches as patches
 
-    for i, o in enumerate(scenario.obstacles):
-        ax.add_patch(patches.Circle(o.center, o.radius, color="tab:red", alpha=0.35,
-                                    label="true obstacle" if i == 0 else None))
+    for i, o in enumerate(scenario.obstacles if obstacles is None else obstacles):
+        ax.add_patch(patches.Circle(o.center, o.radius, color="tab:orange" if o.moving else "tab:red",
+                                    alpha=0.2 if o.moving else 0.35, label="true obstacle" if i == 0 else None))
         ax.add_patch(patches.Circle(o.center, o.radius + footprint, fill=False, color="tab:red", ls="-", lw=1,
                                     label="true safe boundary" if i == 0 else None))
+        if o.moving:
+            end = o.center_at(duration)
+            ax.annotate("", xy=end, xytext=o.center, arrowprops={"arrowstyle": "->", "color": "tab:orange"})
     for label, (circles, style) in believed.items():
         for i, (cx, cy, r) in enumerate(circles):
             ax.add_patch(patches.Circle((cx, cy), r, fill=False, color="tab:green", ls=style, lw=1.5,
@@ -152,6 +158,43 @@ def seeds_figure(path: Path, metrics: dict) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     ax.set_title(f"{metrics['scenario']}: learning from {len(metrics['per_seed'])} seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def layouts_figure(path: Path, scenario: Scenario, footprint: float, nominal: Sequence[Episode],
+                   learned: Sequence[Episode] | None, panels: int = 6) -> Path:
+    """A grid of held-out generated layouts, each with its nominal and learned closed-loop path
+    (episode i of both on the same seed, hence the same layout)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(panels, len(nominal))
+    cols = min(3, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.0 * rows + 0.6), squeeze=False)
+    duration = scenario.Ts * scenario.episode_steps
+    for i in range(rows * cols):
+        ax = axes[i // cols, i % cols]
+        if i >= n:
+            ax.axis("off")
+            continue
+        ep = nominal[i]
+        _draw_world(ax, scenario, footprint, {}, obstacles=ep.obstacles, duration=duration)
+        ax.plot(ep.poses[:, 0], ep.poses[:, 1], color=NOMINAL_COLOUR, lw=1.2,
+                label=f"nominal{' (unsafe)' if ep.metrics['collided'] else ''}")
+        if learned is not None:
+            lp = learned[i].poses
+            ax.plot(lp[:, 0], lp[:, 1], color=LEARNED_COLOUR, lw=1.4,
+                    label=f"learned{' (unsafe)' if learned[i].metrics['collided'] else ''}")
+        ax.plot(*scenario.x0[:2], "ko", ms=3)
+        _axes_equal(ax, scenario)
+        ax.set_title(f"layout seed {ep.layout_seed}", fontsize=8)
+        ax.legend(fontsize=6, loc="lower right")
+    fig.suptitle(f"{scenario.name}: held-out layouts, never seen while learning")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

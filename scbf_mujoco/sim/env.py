@@ -19,29 +19,45 @@ contacts and the robot's inertia rather than by teleporting the pose. The wheel
 speeds follow from differential-drive inverse kinematics with the wheel radius
 and track width read from the model; the velocity servos' torque limits and the
 wheel/floor friction (slip) decide what the robot really does.
+
+Obstacles. A scenario with fixed ``[[obstacles]]`` keeps one world. One with a ``[layout]``
+gets the layout of the episode's seed at every ``reset(seed=...)``
+(:func:`scbf_mujoco.layout.episode_obstacles`): the world is compiled again from MjSpec
+(a few milliseconds, see the README), and the renderer follows. A moving obstacle is a
+mocap body set at every physics step to ``center + velocity t``. ``info["obstacles"]`` (reset
+and step) is what the controller is told of them at that time, rows ``[cx, cy, vx, vy,
+believed radius]``; ``env.obstacles`` the true ones of the episode.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from typing import Any, TypedDict
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ..scenario import Scenario, load, parse, to_dict
+from ..layout import episode_obstacles
+from ..scenario import Obstacle, Scenario, load, parse, to_dict
 from .geometry import quat_of_yaw, wrap_angle, yaw_of
 from .reference import reference
 from .render import Overlay, SceneRenderer
 from .world import World, build_world
 
 
-def obstacle_arrays(scenario: Scenario, footprint: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centres (n, 2) and true safety radii r_i + r_robot (n,) of a scenario's obstacles."""
-    centers = np.array([o.center for o in scenario.obstacles], dtype=float).reshape(-1, 2)
-    radii = np.array([o.radius for o in scenario.obstacles], dtype=float) + footprint
+def obstacle_arrays(obstacles: tuple[Obstacle, ...], footprint: float, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Centres at time t (n, 2) and true safety radii r_i + r_robot (n,) of obstacles."""
+    centers = np.array([o.center_at(t) for o in obstacles], dtype=float).reshape(-1, 2)
+    radii = np.array([o.radius for o in obstacles], dtype=float) + footprint
     return centers, radii
+
+
+def perceived_obstacles(obstacles: tuple[Obstacle, ...], t: float) -> np.ndarray:
+    """What the controller is told at time t: rows [cx, cy, vx, vy, believed radius] (n, 5)."""
+    return np.array([(*o.center_at(t), *o.velocity, o.believed_radius) for o in obstacles],
+                    dtype=float).reshape(-1, 5)
 
 
 def true_safety(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarray) -> np.ndarray:
@@ -72,6 +88,7 @@ class StepInfo(TypedDict):
     unsafe: float               # 1.0 when the robot touched or entered an obstacle during the step
     collision: bool             # a robot-obstacle contact in MuJoCo's contact list
     h_true: np.ndarray          # the real CBFs ||p - c_i||^2 - (r_i + r_robot)^2, per obstacle
+    obstacles: np.ndarray       # what the controller is told: [cx, cy, vx, vy, believed radius] at t
     min_clearance: float        # m, smallest gap over the step's physics sub-steps
     disturbance: np.ndarray     # [d1, d2] drawn, eq. (37)
     applied_input: np.ndarray   # [v_a, omega_a] commanded to the wheels
@@ -102,29 +119,45 @@ class ScbfEnv(gym.Env):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.scenario.Ts}
-        self.world: World = build_world(self.scenario)
-        self.model = self.world.model
-        self.data = mujoco.MjData(self.model)
+        self._renderer: SceneRenderer | None = None
+        self._use_world(build_world(self.scenario))
+        self.layout_seed: int | None = None     # the seed of the current generated layout
+        self.rebuild_ms: list[float] = []       # MjSpec recompiles of generated layouts
         self.substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
         self.footprint = self.world.geometry.footprint_radius
-        self._centers, self._safe_radii = obstacle_arrays(self.scenario, self.footprint)
-        # per physics sub-step, in plain floats and lookup tables (50 sub-steps per control step)
-        self._obstacle_circles = [(float(c[0]), float(c[1]), float(r)) for c, r in zip(self._centers, self._safe_radii)]
-        self._is_obstacle = np.zeros(self.model.ngeom, dtype=bool)
-        self._is_obstacle[self.world.obstacle_geoms] = True
-        self._is_robot = np.zeros(self.model.ngeom, dtype=bool)
-        self._is_robot[self.world.robot_geoms] = True
-        self._actuators = np.array(self.world.actuators)
-        self._root = self.world.root_qpos
         self._wheel_step = (self.scenario.physics.wheel_accel * self.model.opt.timestep
                             / self.world.geometry.wheel_radius)
         low, high = self.scenario.inputs.low, self.scenario.inputs.high
         self.action_space = gym.spaces.Box(np.array(low), np.array(high), dtype=np.float64)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float64)
         self._width, self._height = width, height
-        self._renderer: SceneRenderer | None = None
         self.overlay: Overlay = Overlay()
         self.step_count = 0
+
+    def _use_world(self, world: World) -> None:
+        """Switch to a compiled world (a new layout); the renderer is rebuilt at the next frame."""
+        self.world = world
+        self.model = world.model
+        self.data = mujoco.MjData(self.model)
+        footprint = world.geometry.footprint_radius
+        # per physics sub-step, in plain floats and lookup tables (50 sub-steps per control step)
+        self._obstacle_circles = [(o.center[0], o.center[1], o.velocity[0], o.velocity[1], o.radius + footprint)
+                                  for o in world.obstacles]
+        self._moving = [(m, o) for m, o in zip(world.mocap_ids, world.obstacles) if m >= 0]
+        self._is_obstacle = np.zeros(self.model.ngeom, dtype=bool)
+        self._is_obstacle[world.obstacle_geoms] = True
+        self._is_robot = np.zeros(self.model.ngeom, dtype=bool)
+        self._is_robot[world.robot_geoms] = True
+        self._actuators = np.array(world.actuators)
+        self._root = world.root_qpos
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    @property
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        """The true obstacles of the current episode (centres at t = 0)."""
+        return self.world.obstacles
 
     # ------------------------------------------------------------------ state
     def pose(self) -> np.ndarray:
@@ -147,28 +180,44 @@ class ScbfEnv(gym.Env):
         return bool(np.any(touching & (self.data.contact.dist[:ncon] <= 0.0)))
 
     def _clearance(self) -> float:
-        """Smallest gap (m) between the robot's footprint and any obstacle at the current pose
-        (inf without obstacles); plain floats, as it runs at every physics sub-step."""
-        x, y = self.data.qpos[self._root], self.data.qpos[self._root + 1]
+        """Smallest gap (m) between the robot's footprint and any obstacle at the current pose and
+        time (inf without obstacles); plain floats, as it runs at every physics sub-step."""
+        x, y, t = self.data.qpos[self._root], self.data.qpos[self._root + 1], self.data.time
         gap = math.inf
-        for cx, cy, r in self._obstacle_circles:
-            dx, dy = x - cx, y - cy
+        for cx, cy, vx, vy, r in self._obstacle_circles:
+            dx, dy = x - cx - vx * t, y - cy - vy * t
             gap = min(gap, math.sqrt(dx * dx + dy * dy) - r)
         return gap
 
+    def _place_moving(self) -> None:
+        """Mocap obstacles to their positions at the current physics time."""
+        t = self.data.time
+        for m, o in self._moving:
+            self.data.mocap_pos[m, :2] = o.center_at(t)
+
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """A new episode: noise stream (and, for a generated layout, the obstacles) from ``seed``;
+        ``options={"x0": [x, y, psi]}`` moves the start. ``info``: ``t``, ``obstacles``
+        (as :class:`StepInfo`) and ``layout_seed``."""
         super().reset(seed=seed)
+        if self.scenario.layout is not None and (seed is not None or self.layout_seed is None):
+            started = time.perf_counter()
+            self._use_world(build_world(self.scenario, obstacles=episode_obstacles(self.scenario, seed)))
+            self.rebuild_ms.append(1000 * (time.perf_counter() - started))
+            self.layout_seed = seed
         mujoco.mj_resetData(self.model, self.data)
         if options and "x0" in options:
             x, y, psi = np.asarray(options["x0"], dtype=float)
             q = self.data.qpos[self.world.root_qpos:self.world.root_qpos + 7]
             q[:2] = x, y
             q[3:7] = quat_of_yaw(psi)
+        self._place_moving()
         mujoco.mj_forward(self.model, self.data)
         self.step_count = 0
         self.overlay = Overlay()
-        return self.pose(), {"t": 0.0}
+        return self.pose(), {"t": 0.0, "obstacles": perceived_obstacles(self.obstacles, 0.0),
+                             "layout_seed": self.layout_seed}
 
     def wheel_speeds(self, v: float, omega: float) -> np.ndarray:
         """Differential-drive inverse kinematics: (v, omega) -> (left, right) wheel rad/s."""
@@ -216,19 +265,26 @@ class ScbfEnv(gym.Env):
         min_gap = np.inf
         for _ in range(self.substeps):
             self._drive(target)
+            if self._moving:
+                self._place_moving()
             mujoco.mj_step(self.model, self.data)
             collision = collision or self._touching_obstacle()
             min_gap = min(min_gap, self._clearance())
         self.step_count += 1
 
         pose = self.pose()
-        h_true = true_safety(pose, self._centers, self._safe_radii)
+        if self._moving:
+            self._place_moving()
+            mujoco.mj_kinematics(self.model, self.data)    # the frame shows them where they are now
+        centers, safe_radii = obstacle_arrays(self.obstacles, self.footprint, self.time)
+        h_true = true_safety(pose, centers, safe_radii)
         unsafe = collision or min_gap <= 0.0
         info: StepInfo = {
             "t": self.time,
             "unsafe": 1.0 if unsafe else 0.0,
             "collision": collision,
             "h_true": h_true,
+            "obstacles": perceived_obstacles(self.obstacles, self.time),
             "min_clearance": float(min_gap),
             "disturbance": np.array([d1, d2]),
             "applied_input": applied,

@@ -41,6 +41,8 @@ def _top_camera(scenario: Scenario, aspect: float) -> mujoco.MjvCamera:
     points = [scenario.x0[:2], *path_points(scenario, 50)]
     for o in scenario.obstacles:
         points += [np.add(o.center, (o.radius, o.radius)), np.subtract(o.center, (o.radius, o.radius))]
+    if scenario.layout is not None:            # every layout of the scenario in the same view
+        points += [np.asarray(corner) for corner in scenario.layout.region]
     points = np.asarray(points)
     lo, hi = points.min(axis=0) - 0.6, points.max(axis=0) + 0.6
     cam = mujoco.MjvCamera()

@@ -1,5 +1,8 @@
 """Build the MuJoCo world of a scenario: the robot of ``models/diffdrive.xml`` (shipped as
-``scbf_mujoco.models``) plus the scenario's cylinder obstacles, friction and time step (via MjSpec)."""
+``scbf_mujoco.models``) plus an episode's cylinder obstacles, friction and time step (via MjSpec).
+
+A static obstacle is a world geom; a moving one a geom of a mocap body, which the env moves
+along its constant velocity at every physics step (contacts follow it)."""
 
 from __future__ import annotations
 
@@ -10,7 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ..scenario import Scenario, ScenarioError, check_geometry
+from ..scenario import Obstacle, Scenario, ScenarioError, check_geometry
 from .geometry import quat_of_yaw
 
 ROBOT_MODEL = "diffdrive.xml"
@@ -38,6 +41,8 @@ class World:
     actuators: tuple[int, int]
     robot_geoms: np.ndarray
     obstacle_geoms: np.ndarray
+    obstacles: tuple[Obstacle, ...]          # of this world, in the order of obstacle_geoms
+    mocap_ids: tuple[int, ...]               # per obstacle: its mocap index, -1 for a static one
 
 
 def _robot_geometry(spec: mujoco.MjSpec) -> RobotGeometry:
@@ -64,8 +69,11 @@ def robot_geometry(scenario: Scenario, model_path: str | Path | None = None) -> 
     return geometry
 
 
-def build_world(scenario: Scenario, model_path: str | Path | None = None) -> World:
-    """Compile the scenario's world; obstacles are static cylinders with real collision geometry."""
+def build_world(scenario: Scenario, model_path: str | Path | None = None,
+                obstacles: tuple[Obstacle, ...] | None = None) -> World:
+    """Compile the world of a scenario with ``obstacles`` (default: its fixed ones): cylinders with
+    real collision geometry, static or mocap-driven."""
+    obstacles = scenario.obstacles if obstacles is None else tuple(obstacles)
     spec = robot_spec(model_path)
     spec.option.timestep = scenario.physics.timestep
     if scenario.robot_radius is not None:
@@ -80,15 +88,23 @@ def build_world(scenario: Scenario, model_path: str | Path | None = None) -> Wor
         spec.geom(name).friction = [friction, 0.005, 0.0001]
     spec.geom("floor").friction = [friction, 0.005, 0.0001]
     geometry = _robot_geometry(spec)
-    check_geometry(scenario, geometry.footprint_radius)
+    check_geometry(scenario, geometry.footprint_radius, obstacles)
 
-    for i, obstacle in enumerate(scenario.obstacles):
-        geom = spec.worldbody.add_geom()
+    for i, obstacle in enumerate(obstacles):
+        position = [obstacle.center[0], obstacle.center[1], obstacle.height / 2]
+        if obstacle.moving:
+            body = spec.worldbody.add_body()
+            body.name = f"{OBSTACLE_PREFIX}body_{i}"
+            body.mocap = True
+            body.pos = position
+            geom = body.add_geom()
+        else:
+            geom = spec.worldbody.add_geom()
+            geom.pos = position
         geom.name = f"{OBSTACLE_PREFIX}{i}"
         geom.type = mujoco.mjtGeom.mjGEOM_CYLINDER
         geom.size = [obstacle.radius, obstacle.height / 2, 0.0]
-        geom.pos = [obstacle.center[0], obstacle.center[1], obstacle.height / 2]
-        geom.rgba = [0.85, 0.2, 0.15, 1.0]
+        geom.rgba = [0.85, 0.45, 0.1, 1.0] if obstacle.moving else [0.85, 0.2, 0.15, 1.0]
 
     model = spec.compile()
     x0, y0, psi0 = scenario.x0
@@ -98,9 +114,9 @@ def build_world(scenario: Scenario, model_path: str | Path | None = None) -> Wor
                                                           *quat_of_yaw(psi0)]
     robot_bodies = {chassis_body, model.body("left_wheel").id, model.body("right_wheel").id}
     robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in robot_bodies])
-    obstacle_geoms = np.array([model.geom(f"{OBSTACLE_PREFIX}{i}").id for i in range(len(scenario.obstacles))],
-                              dtype=int)
+    obstacle_geoms = np.array([model.geom(f"{OBSTACLE_PREFIX}{i}").id for i in range(len(obstacles))], dtype=int)
+    mocap_ids = tuple(int(model.body_mocapid[model.geom_bodyid[g]]) for g in obstacle_geoms)
     return World(model=model, geometry=geometry, root_qpos=int(joint.qposadr[0]),
                  chassis_body=chassis_body,
                  actuators=(model.actuator("left_wheel").id, model.actuator("right_wheel").id),
-                 robot_geoms=robot_geoms, obstacle_geoms=obstacle_geoms)
+                 robot_geoms=robot_geoms, obstacle_geoms=obstacle_geoms, obstacles=obstacles, mocap_ids=mocap_ids)
