@@ -167,15 +167,22 @@ def seeds_figure(path: Path, metrics: dict) -> Path:
 def layouts_figure(path: Path, scenario: Scenario, footprint: float, nominal: Sequence[Episode],
                    learned: Sequence[Episode] | None, panels: int = 6) -> Path:
     """A grid of held-out generated layouts, each with its nominal and learned closed-loop path
-    (episode i of both on the same seed, hence the same layout)."""
+    (episode i of both on the same seed, hence the same layout), on common axes."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     n = min(panels, len(nominal))
-    cols = min(3, n)
+    cols = min(2, n)
     rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.0 * rows + 0.6), squeeze=False)
+    points = [scenario.x0[:2], *path_points(scenario, 50)]
+    if scenario.layout is not None:
+        points += [np.asarray(c) for c in scenario.layout.region]
+    points = np.asarray(points)
+    lo, hi = points.min(axis=0) - 0.6, points.max(axis=0) + 0.6
+    width = 6.5
+    height = width * (hi[1] - lo[1]) / (hi[0] - lo[0]) + 0.5
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows + 0.8), squeeze=False)
     duration = scenario.Ts * scenario.episode_steps
     for i in range(rows * cols):
         ax = axes[i // cols, i % cols]
@@ -184,18 +191,21 @@ def layouts_figure(path: Path, scenario: Scenario, footprint: float, nominal: Se
             continue
         ep = nominal[i]
         _draw_world(ax, scenario, footprint, {}, obstacles=ep.obstacles, duration=duration)
-        ax.plot(ep.poses[:, 0], ep.poses[:, 1], color=NOMINAL_COLOUR, lw=1.2,
-                label=f"nominal{' (unsafe)' if ep.metrics['collided'] else ''}")
+        ax.plot(ep.poses[:, 0], ep.poses[:, 1], color=NOMINAL_COLOUR, lw=1.2, label="nominal")
+        verdict = f"nominal {'unsafe' if ep.metrics['collided'] else 'safe'}"
         if learned is not None:
             lp = learned[i].poses
-            ax.plot(lp[:, 0], lp[:, 1], color=LEARNED_COLOUR, lw=1.4,
-                    label=f"learned{' (unsafe)' if learned[i].metrics['collided'] else ''}")
+            ax.plot(lp[:, 0], lp[:, 1], color=LEARNED_COLOUR, lw=1.6, label="learned")
+            verdict += f", learned {'unsafe' if learned[i].metrics['collided'] else 'safe'}"
         ax.plot(*scenario.x0[:2], "ko", ms=3)
         _axes_equal(ax, scenario)
-        ax.set_title(f"layout seed {ep.layout_seed}", fontsize=8)
-        ax.legend(fontsize=6, loc="lower right")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_title(f"layout seed {ep.layout_seed}: {verdict}", fontsize=9)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8, frameon=False)
     fig.suptitle(f"{scenario.name}: held-out layouts, never seen while learning")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

@@ -37,12 +37,21 @@ class Overlay:
     trail: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
-def _top_camera(scenario: Scenario, aspect: float) -> mujoco.MjvCamera:
+def _top_camera(scenario: Scenario, aspect: float, obstacles=None) -> mujoco.MjvCamera:
+    """A top-down view of the start, the path and the obstacles (a moving one over the whole
+    episode, clipped to 2 m around the rest, where it comes from far)."""
     points = [scenario.x0[:2], *path_points(scenario, 50)]
-    for o in scenario.obstacles:
-        points += [np.add(o.center, (o.radius, o.radius)), np.subtract(o.center, (o.radius, o.radius))]
+    if scenario.task.kind == "tracking":
+        points.append(scenario.task.waypoints[-1])
     if scenario.layout is not None:            # every layout of the scenario in the same view
         points += [np.asarray(corner) for corner in scenario.layout.region]
+    core = np.asarray(points)
+    core_lo, core_hi = core.min(axis=0) - 2.0, core.max(axis=0) + 2.0
+    duration = scenario.Ts * scenario.episode_steps
+    for o in scenario.obstacles if obstacles is None else obstacles:
+        for c in (o.center, o.center_at(duration)) if o.moving else (o.center,):
+            c = np.clip(c, core_lo, core_hi)
+            points += [c + o.radius, c - o.radius]
     points = np.asarray(points)
     lo, hi = points.min(axis=0) - 0.6, points.max(axis=0) + 0.6
     cam = mujoco.MjvCamera()
@@ -67,7 +76,7 @@ class SceneRenderer:
                 "EGL (Debian: libegl1) or OSMesa (Debian: libosmesa6) and set MUJOCO_GL=egl or MUJOCO_GL=osmesa."
             ) from None
         self.scenario = scenario
-        self.camera = _top_camera(scenario, width / height)
+        self.camera = _top_camera(scenario, width / height, world.obstacles)
         self.reference = path_points(scenario)
 
     def _add(self, geom_type: int, size, pos, mat=None, rgba=(1, 1, 1, 1)) -> mujoco.MjvGeom | None:
