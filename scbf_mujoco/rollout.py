@@ -50,6 +50,7 @@ class Episode:
     jacobian_ok: np.ndarray | None = None        # (T,) whether each derivative is defined
     frames: list[np.ndarray] = field(default_factory=list)
     obstacles: tuple[Obstacle, ...] = ()          # the true layout of the episode (centres at t = 0)
+    predicted_next: np.ndarray | None = None      # (T, 3) the plan's x_1 at each step (NaN: no plan)
     layout_seed: int | None = None                # the seed it was generated from (None: fixed layout)
     # per transition, ms: act (the solve), d pi / d theta, env.step (physics), the whole transition
     timings_ms: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
@@ -115,12 +116,15 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
     scenario = env.scenario
     n = steps or scenario.episode_steps
     poses, inputs, policy_inputs, costs, infos, stats, jacs, jac_ok, frames = [pose], [], [], [], [], [], [], [], []
+    predicted_next = []
     timings = []
     for k in range(n):
         started = time.perf_counter()
         t = k * scenario.Ts
         u_policy = controller.act(pose, t, theta, perceived)
         solved = time.perf_counter()
+        plan = controller.last_plan
+        predicted_next.append(plan[1] if plan is not None and len(plan) > 1 else np.full(3, np.nan))
         if sensitivities:
             jac, ok = controller.last_policy_jacobian()
             jacs.append(jac)
@@ -128,7 +132,6 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
         differentiated = time.perf_counter()
         u = explore(u_policy, k) if explore is not None else u_policy
         if render:
-            plan = controller.last_plan
             predicted = np.empty((0, 2)) if plan is None else plan[:, :2]
             env.set_overlay(Overlay(believed=controller.believed_circles(theta, perceived), predicted=predicted,
                                     trail=np.asarray(poses)[:, :2]))
@@ -156,4 +159,5 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
                    jacobians=np.array(jacs) if sensitivities else None,
                    jacobian_ok=np.array(jac_ok) if sensitivities else None, frames=frames,
                    obstacles=env.obstacles, layout_seed=reset_info.get("layout_seed"),
+                   predicted_next=np.array(predicted_next).reshape(-1, 3),
                    timings_ms=1000 * np.array(timings).reshape(-1, 4))

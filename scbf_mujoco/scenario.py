@@ -156,6 +156,16 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class BaselinesConfig:
+    """Settings of the benchmark's baseline controllers (:mod:`scbf_mujoco.benchmark`). Both
+    default to the linear coefficient kappa[0] of the scenario's class-K polynomial (8), so a
+    baseline differs from the paper's controller by its safety mechanism only."""
+
+    cbf_gamma: float = 0.3     # "cbf": h(x+) - h(x) + gamma h(x) >= 0 at every stage
+    qp_gamma: float = 0.3      # "cbf-qp": the same decay in the one-step safety filter
+
+
+@dataclass(frozen=True)
 class LearningConfig:
     """Settings of the DPG learner (section IV) and its RL cost L(x, u) of eq. (27)."""
 
@@ -194,6 +204,7 @@ class Scenario:
     physics: Physics = field(default_factory=Physics)
     inputs: InputBounds = field(default_factory=InputBounds)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     source: str = "<memory>"
 
@@ -485,12 +496,16 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     layout = _parse_layout(top.sub("layout")) if top.has("layout") else None
     controller = _parse_controller(top.sub("controller"), Ts, len(obstacles), layout)
     learning = _parse_learning(top.sub("learning"))
+    br = top.sub("baselines")
+    baselines = BaselinesConfig(cbf_gamma=br.number("cbf_gamma", controller.kappa[0], gt=0.0, le=1.0),
+                                qp_gamma=br.number("qp_gamma", controller.kappa[0], gt=0.0, le=1.0))
+    br.finish()
     top.finish()
 
     scenario = Scenario(name=name, description=description, Ts=Ts, episode_steps=episode_steps,
                         x0=(x0[0], x0[1], x0[2]), epsilon=epsilon, task=task, obstacles=obstacles,
                         robot_radius=robot_radius, layout=layout, noise=noise, physics=physics, inputs=inputs,
-                        controller=controller, learning=learning, source=source)
+                        controller=controller, baselines=baselines, learning=learning, source=source)
     check_geometry(scenario, footprint=robot_radius or 0.0)
     return scenario
 

@@ -121,11 +121,14 @@ class StochasticCbfMpc:
             runs unbounded, and ``deadline_missed`` compares the call's wall time.
         isolate: run the solvers in child processes, so that they can be cut off
             (default: where ``fork`` exists; otherwise the deadline cannot be enforced).
+        safety: "scbf" (the paper's), or the deterministic baselines "cbf" and "distance"
+            with everything else the same (:func:`scbf_mujoco.control.ocp.build_ocp`).
     """
 
     def __init__(self, scenario: str | Scenario, backoff: str | None = None, horizon: int | None = None,
                  solver: str = "fatrop", tol: float = 1e-6, compiled: bool | None = None,
-                 deadline_ms: float | None = None, isolate: bool | None = None, deadline_clock: str | None = None):
+                 deadline_ms: float | None = None, isolate: bool | None = None, deadline_clock: str | None = None,
+                 safety: str = "scbf"):
         self.scenario = load(scenario)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -140,9 +143,10 @@ class StochasticCbfMpc:
         self.spec = ControllerSpec(type(self), self.scenario, (
             ("backoff", self.backoff), ("horizon", self.horizon), ("solver", solver), ("tol", tol),
             ("compiled", compiled), ("deadline_ms", self.deadline_ms), ("isolate", isolate),
-            ("deadline_clock", self.deadline_clock)))
+            ("deadline_clock", self.deadline_clock), ("safety", safety)))
+        self.safety = safety
         self.footprint = robot_geometry(self.scenario).footprint_radius
-        self.ocp = build_ocp(self.scenario, self.horizon, self.backoff, self.footprint)
+        self.ocp = build_ocp(self.scenario, self.horizon, self.backoff, self.footprint, safety)
         nlp = {"x": self.ocp.w, "p": self.ocp.p, "f": self.ocp.f, "g": self.ocp.g}
         order = [solver] + [s for s in SOLVERS if s != solver]
         self.compiled = codegen.enabled() if compiled is None else bool(compiled)

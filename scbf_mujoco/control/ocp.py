@@ -44,6 +44,7 @@ from .dynamics import NU, NX, disturbed_step, lqr_gain, reference_frame_linearis
 from .theta import ThetaLayout, layout
 
 NS = NX + 6          # stage state: pose + the 6 entries of the symmetric Sigma
+SAFETY_KINDS = ("scbf", "cbf", "distance")   # the paper's; the benchmark's two deterministic baselines
 OBSTACLE_FIELDS = ("cx", "cy", "vx", "vy", "radius", "active")
 NO = len(OBSTACLE_FIELDS)
 TRIU = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
@@ -61,7 +62,9 @@ def vech(S) -> ca.SX:
 def vech_to_matrix(v: np.ndarray) -> np.ndarray:
     """Numeric version of :func:`sym_from_vech`; works on (..., 6) arrays."""
     v = np.asarray(v)
-    out = np.empty(v.shape[:-1] + (3, 3))
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    if v.shape[-1] == 0:            # a deterministic controller carries no covariance
+        return out
     for n, (i, j) in enumerate(TRIU):
         out[..., i, j] = v[..., n]
         out[..., j, i] = v[..., n]
@@ -121,9 +124,10 @@ class Ocp:
     lbg: np.ndarray
     ubg: np.ndarray
     equality: np.ndarray        # which rows of g are equalities
+    safety: str                 # SAFETY_KINDS: the paper's (21d) or a deterministic baseline
     n_obs: int                  # obstacle slots, M
     n_slack: int                # slacks per stage: M (per-obstacle theta) or 1 (shared)
-    state_index: np.ndarray     # (N+1, NS) positions of s_k in w
+    state_index: np.ndarray     # (N+1, NS) positions of s_k in w (NX without a covariance)
     control_index: np.ndarray   # (N, NU + n_slack) positions of w_k in w
     theta_offset: int           # theta = p[theta_offset:]
     outputs: ca.Function        # (w, p) -> poses (N+1,3), applied inputs (N,2), vech Sigma (N+1,6), slacks
@@ -160,7 +164,7 @@ class StageFunctions:
     terminal: ca.Function     # (x, x_ref, theta) -> T_theta
 
 
-def build_ocp(scenario: Scenario, horizon: int, backoff: str, footprint: float) -> Ocp:
+def build_ocp(scenario: Scenario, horizon: int, backoff: str, footprint: float, safety: str = "scbf") -> Ocp:
     """Formulate (21) for a scenario.
 
     Args:
@@ -168,22 +172,30 @@ def build_ocp(scenario: Scenario, horizon: int, backoff: str, footprint: float) 
         horizon: N.
         backoff: "cantelli" (13) or "gaussian" (19).
         footprint: the robot's footprint radius (m), added to every believed radius.
+        safety: "scbf", the paper's (21d); or a deterministic baseline with the same cost,
+            horizon, feedback and bounds but no covariance in the stage state: "cbf", the
+            discrete CBF with the linear class-K function ``baselines.cbf_gamma h`` (Zeng et
+            al. 2021), or "distance", ``h(x_{k+1}) >= 0`` at every stage (MPC-DC).
 
     Returns:
         The :class:`Ocp`: an MX graph of calls to the per-stage SX functions (solvers expand it).
     """
+    if safety not in SAFETY_KINDS:
+        raise ValueError(f"safety must be one of {', '.join(SAFETY_KINDS)}, got {safety!r}")
     lay = layout(scenario)
     beta = cbf.backoff(scenario.epsilon, backoff)
     cc = scenario.controller
     A_r, B_r = reference_frame_linearisation(scenario.Ts, cc.lqr_speed)
     K, _ = lqr_gain(A_r, B_r, np.diag(cc.lqr_Q), np.diag(cc.lqr_R))       # eq. (23)-(24)
-    stages = stage_functions(scenario, lay, K, footprint, beta)
-    return _assemble(scenario, horizon, lay, K, beta, footprint, stages)
+    stages = stage_functions(scenario, lay, K, footprint, beta, safety)
+    return _assemble(scenario, horizon, lay, K, beta, footprint, stages, safety)
 
 
 def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footprint: float,
-                    beta: float) -> StageFunctions:
-    """The stage functions of (21b)-(21d), (22), (25), (26) with the pre-stabilising gain K (23)."""
+                    beta: float, safety: str = "scbf") -> StageFunctions:
+    """The stage functions of (21b)-(21d), (22), (25), (26) with the pre-stabilising gain K (23)
+    (``safety``: see :func:`build_ocp`)."""
+    stochastic = safety == "scbf"
     Ts = scenario.Ts
     n_obs = scenario.controller.max_obstacles
     cc = scenario.controller
@@ -194,7 +206,7 @@ def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footpri
     K_theta = ca.DM(K) + th.K_hat
     Lambda = ca.diag(th.Lambda)
 
-    xs, Ss = ca.SX.sym("x", NX), ca.SX.sym("S", 6)
+    xs, Ss = ca.SX.sym("x", NX), ca.SX.sym("S", 6 if stochastic else 0)
     ubar, delta = ca.SX.sym("ubar", NU), ca.SX.sym("delta", slack_count(n_obs, lay))
     xr = ca.SX.sym("xr", NX)
     obs, t_k = ca.SX.sym("obstacles", NO, n_obs), ca.SX.sym("t_k")
@@ -204,24 +216,30 @@ def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footpri
     A_cl = ca.jacobian(x_next, xs)                                          # eq. (22), feedback included
     dsym = ca.SX.sym("d", 3)
     G = ca.substitute(ca.jacobian(disturbed_step(xs, u_applied, dsym, Ts), dsym), dsym, th.d_bar)
-    Sigma = sym_from_vech(Ss)
+    Sigma = sym_from_vech(Ss) if stochastic else ca.SX.zeros(3, 3)
     Sigma_next = A_cl @ Sigma @ A_cl.T + G @ Lambda @ G.T                  # eq. (21c)
+    gamma_cbf = scenario.baselines.cbf_gamma
     cbf_rows = []
     for i in range(n_obs):
         center, velocity, active = obs[0:2, i], obs[2:4, i], obs[5, i]
         c_k, c_next = center + t_k * velocity, center + (t_k + Ts) * velocity         # predicted centres
         safe_radius = th.believed_radius(i, obs[4, i]) + footprint                  # + robot footprint
-        value = cbf.cbf(xs, x_next, c_k, safe_radius, th.kappa[i], c_next)          # eq. (7a)
-        C = cbf.cbf_gradient(xs, x_next, c_k, safe_radius, th.kappa[i], c_next)     # eq. (20)
         slack = delta[0] if lay.shared else delta[i]
-        row = value + slack - cbf.stochastic_margin(C, Sigma, beta)                  # eq. (21d) >= 0
+        if safety == "distance":
+            row = cbf.safety(x_next, c_next, safe_radius) + slack                   # h(x_{k+1}) >= 0
+        elif safety == "cbf":
+            row = cbf.cbf(xs, x_next, c_k, safe_radius, [gamma_cbf], c_next) + slack  # (7a), linear class-K
+        else:
+            value = cbf.cbf(xs, x_next, c_k, safe_radius, th.kappa[i], c_next)      # eq. (7a)
+            C = cbf.cbf_gradient(xs, x_next, c_k, safe_radius, th.kappa[i], c_next)  # eq. (20)
+            row = value + slack - cbf.stochastic_margin(C, Sigma, beta)              # eq. (21d) >= 0
         cbf_rows.append(active * row + (1 - active))
     stage = ca.Function("stage", [xs, Ss, ubar, delta, xr, obs, t_k, theta],
-                        [x_next, vech(Sigma_next), u_applied, ca.vertcat(*cbf_rows)])
+                        [x_next, vech(Sigma_next) if stochastic else ca.SX(0, 1), u_applied, ca.vertcat(*cbf_rows)])
     # With Sigma_hat = 0 (the paper's choice) the first stage takes the constant, which keeps its
     # (zero) back-off away from the square root's floor, where the curvature would be ~1e15.
     stage_first = ca.Function("stage_first", [xs, ubar, delta, xr, obs, t_k, theta],
-                              stage(xs, ca.DM.zeros(6), ubar, delta, xr, obs, t_k, theta))
+                              stage(xs, ca.DM.zeros(Ss.numel()), ubar, delta, xr, obs, t_k, theta))
     # Stage cost gamma^k (L_theta + phi_theta + p^T delta), eq. (21a), (25), (26).
     ur, k_sym = ca.SX.sym("ur", NU), ca.SX.sym("k")
     du = u_applied - ur
@@ -243,7 +261,7 @@ def slack_count(n_obs: int, lay: ThetaLayout) -> int:
 
 
 def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta: float, footprint: float,
-              stages: StageFunctions) -> Ocp:
+              stages: StageFunctions, safety: str = "scbf") -> Ocp:
     """The NLP (21) over N stages: decision variables, cost, constraints and their bounds."""
     n_obs = scenario.controller.max_obstacles
     n_slack = slack_count(n_obs, lay)
@@ -278,8 +296,9 @@ def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta:
         ubg.extend(np.broadcast_to(hi, (expr.numel(),)))
 
     sigma_hat = np.diag(cc.sigma_hat)                                        # Sigma_hat (diagonal), eq. (21c)
-    sigma_hat_vech = np.array([sigma_hat[i, j] for i, j in TRIU])
-    s, idx = new("s0", NS)
+    sigma_hat_vech = np.array([sigma_hat[i, j] for i, j in TRIU]) if safety == "scbf" else np.zeros(0)
+    n_state = NX + sigma_hat_vech.size
+    s, idx = new("s0", n_state)
     state_index.append(idx)
     constrain(s - ca.vertcat(x0, ca.DM(sigma_hat_vech)), 0.0, 0.0)          # x_0 = x, Sigma_0 = Sigma_hat
     for k in range(N):
@@ -291,7 +310,7 @@ def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta:
         else:
             xn, Sn, uk, cbf_k = stage(xk, Sk, ubk, dk, x_ref[:, k], obstacles, k * scenario.Ts, theta_p)
         cost += stage_cost(xk, Sk, ubk, dk, x_ref[:, k], u_ref[:, k], theta_p, k)               # eq. (21a)
-        s_next, idx = new(f"s{k + 1}", NS)
+        s_next, idx = new(f"s{k + 1}", n_state)
         state_index.append(idx)
         constrain(s_next - ca.vertcat(xn, Sn), 0.0, 0.0)                    # eq. (21b), (21c)
         constrain(uk, u_lo, u_hi)                                            # eq. (21e)
@@ -312,7 +331,8 @@ def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta:
     initial_guess = _initial_guess_function(p, x0, x_ref, u_ref, obstacles, theta_p, K_theta_p, sigma_hat_vech,
                                             stage, N, n_slack, u_lo, u_hi, scenario.Ts)
     return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, layout=lay, K=K, w=w, p=p, f=cost,
-               g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, n_obs=n_obs, n_slack=n_slack, state_index=state_index,
+               g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, safety=safety, n_obs=n_obs, n_slack=n_slack,
+               state_index=state_index,
                control_index=control_index, theta_offset=p.numel() - lay.size, outputs=outputs,
                initial_guess=initial_guess)
 

@@ -1,0 +1,384 @@
+"""The benchmark: ``python -m scbf_mujoco.benchmark``.
+
+Runs a grid of (scenario, controller) cells on the same held-out seeds and writes, into
+``--out``:
+
+- ``cells/<scenario>/<controller>.json``: one file per cell, written atomically when the cell
+  is done; a rerun with the same ``--out`` skips the cells already there (an interrupted
+  benchmark resumes);
+- ``benchmark.json``: every number; ``benchmark.md``: a leaderboard per scenario;
+- ``figures/pareto.png``: failure rate against tracking error (time to goal for goal tasks);
+- with ``--calibration``: the calibration of epsilon (:mod:`scbf_mujoco.calibration`),
+  ``figures/calibration.png`` and its table in ``benchmark.md``.
+
+Controllers (:data:`CONTROLLERS`), all built from the same scenario (horizon, cost weights,
+input bounds, pre-stabilising gain), so that only the safety mechanism differs:
+``distance`` (MPC with ``h(x_{k+1}) >= 0`` at every stage), ``cbf`` (deterministic discrete
+CBF-MPC, linear class-K ``baselines.cbf_gamma h``), ``scbf-cantelli`` and ``scbf-gaussian``
+(the paper's, with the scenario's theta), ``scbf-learned`` (theta learned from each of the
+learning seeds; the row is the mean and spread over seeds) and ``cbf-qp`` (a one-step
+CBF-QP filter over the LQR tracking law).
+
+Seeds: cell episodes use the evaluation seeds of ``--seed`` (``10**9 + 10_000 seed + i``,
+:mod:`scbf_mujoco.evaluation`), never used in learning; a generated layout comes from its
+episode's seed, so every controller meets the same layouts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+SCBF = ("scbf-cantelli", "scbf-gaussian")
+CONTROLLERS = ("distance", "cbf", *SCBF, "scbf-learned", "cbf-qp")
+PAPER_SCENARIOS = ("tracking", "path_planning")
+CVAR_TAIL = 0.1     # the worst 10% of the tracking error
+
+
+def build_controller(name: str, scenario):
+    """The controller of a benchmark row, built from ``scenario``."""
+    from .control.cbf_qp import CbfQp
+    from .control.mpc import StochasticCbfMpc
+
+    if name == "distance":
+        return StochasticCbfMpc(scenario, safety="distance")
+    if name == "cbf":
+        return StochasticCbfMpc(scenario, safety="cbf")
+    if name in SCBF:
+        return StochasticCbfMpc(scenario, backoff=name.split("-")[1])
+    if name == "scbf-learned":
+        return StochasticCbfMpc(scenario)
+    if name == "cbf-qp":
+        return CbfQp(scenario)
+    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+
+
+def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
+    """A comma list of names (``all`` for every choice; ``scbf`` for both back-offs)."""
+    if text == "all":
+        return list(choices)
+    names: list[str] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        expanded = list(SCBF) if part == "scbf" and what == "controller" else [part]
+        for name in expanded:
+            if name not in choices:
+                raise ValueError(f"unknown {what} {name!r}; choose from {', '.join(choices)} or all")
+            if name not in names:
+                names.append(name)
+    if not names:
+        raise ValueError(f"no {what} given")
+    return names
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def goal_metrics(scenario, episode) -> tuple[bool, float]:
+    """Whether the robot reached the goal (within its tolerance) and when (s; NaN if never)."""
+    goal = np.asarray(scenario.task.goal)
+    distance = np.linalg.norm(episode.poses[1:, :2] - goal, axis=1)
+    reached = np.flatnonzero(distance <= scenario.task.goal_tolerance)
+    return (reached.size > 0, float((reached[0] + 1) * scenario.Ts) if reached.size else float("nan"))
+
+
+def tracking_errors(scenario, episode) -> np.ndarray:
+    """Per-step position error to the reference (m)."""
+    from .sim.reference import reference
+
+    times = scenario.Ts * np.arange(1, len(episode.poses))
+    x_ref = reference(scenario, times)[0]
+    return np.linalg.norm(episode.poses[1:, :2] - x_ref[:, :2], axis=1)
+
+
+def cell_metrics(scenario, episodes: list) -> dict:
+    """The leaderboard's figures over one cell's episodes (module doc of the benchmark)."""
+    from .control.controller import solver_health
+    from .evaluation import wilson_interval
+
+    n = len(episodes)
+    failed = sum(ep.metrics["collided"] for ep in episodes)
+    solve_ms = np.array([s.solve_ms for ep in episodes for s in ep.stats])
+    health = solver_health(s for ep in episodes for s in ep.stats)
+    row = {
+        "episodes": n,
+        "failure_rate": failed / n, "failure_rate_ci95": list(wilson_interval(failed, n)),
+        "unsafe_steps_per_episode": float(np.mean([ep.metrics["unsafe_steps"] for ep in episodes])),
+        "closed_loop_cost": float(np.mean([ep.metrics["closed_loop_cost"] for ep in episodes])),
+        "solve_ms_median": float(np.median(solve_ms)), "solve_ms_p95": float(np.percentile(solve_ms, 95)),
+        "fallbacks": health["first_choice_failed"], "failed_solves": health["previous_plan"],
+        "solver_health": health,
+        "layout_seeds": [ep.layout_seed for ep in episodes] if episodes and episodes[0].layout_seed is not None
+        else None,
+    }
+    if scenario.task.kind == "goal":
+        reached = [goal_metrics(scenario, ep) for ep in episodes]
+        successes = sum(ok for ok, _ in reached)
+        times = [t for ok, t in reached if ok]
+        row.update(success_rate=successes / n, success_rate_ci95=list(wilson_interval(successes, n)),
+                   time_to_goal=float(np.mean(times)) if times else float("nan"),
+                   final_distance=float(np.mean([ep.metrics["tracking_rmse"] for ep in episodes])))
+    else:
+        errors = np.concatenate([tracking_errors(scenario, ep) for ep in episodes])
+        tail = np.sort(errors)[-max(1, int(math.ceil(CVAR_TAIL * errors.size))):]
+        row.update(tracking_rmse=float(np.mean([ep.metrics["tracking_rmse"] for ep in episodes])),
+                   tracking_error_cvar10=float(tail.mean()))
+    return row
+
+
+def over_seeds(rows: list[dict]) -> dict:
+    """A learned controller's row: the mean of every figure over its learning seeds, the
+    standard deviation next to it (``<key>_std``), and the per-seed rows."""
+    out: dict = {"learning_seeds": [r["learning_seed"] for r in rows], "per_seed": rows}
+    for key, value in rows[0].items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "learning_seed":
+            values = np.array([r[key] for r in rows], dtype=float)
+            out[key] = float(np.mean(values))
+            out[f"{key}_std"] = float(np.std(values))
+    out["episodes"] = int(sum(r["episodes"] for r in rows))
+    return out
+
+
+# ----------------------------------------------------------------------------- cells
+
+
+def cell_path(out: Path, scenario: str, controller: str) -> Path:
+    return out / "cells" / scenario / f"{controller}.json"
+
+
+def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, theta: np.ndarray | None = None,
+             backend: str | None = None) -> dict:
+    """One cell: the controller on every seed; its metrics."""
+    from .evaluation import evaluate
+    from .runner import make_runner
+    from .sim.env import ScbfEnv
+
+    started = time.perf_counter()
+    controller = build_controller(controller_name, scenario)
+    env = ScbfEnv(scenario)
+    try:
+        with make_runner(controller, env, backend=backend, workers=workers) as runner:
+            _, episodes = evaluate(runner, controller.theta0 if theta is None else theta, seeds)
+    finally:
+        controller.close()
+    row = cell_metrics(scenario, episodes)
+    row["wall_s"] = time.perf_counter() - started
+    return row
+
+
+def learned_thetas(scenario, learned_dir: Path | None, seeds: list[int], out: Path, workers: int, log) -> dict:
+    """theta per learning seed: read from a ``run --seeds`` folder (``seed-<s>/theta.json``), or
+    learned now by the same protocol into ``out/learned/<scenario>/`` (resumable)."""
+    from .control.theta import layout, load_json
+
+    folder = learned_dir if learned_dir is not None else out / "learned" / scenario.name
+    missing = [s for s in seeds if not (folder / f"seed-{s}" / "theta.json").is_file()]
+    if missing:
+        if learned_dir is not None:
+            raise FileNotFoundError(f"{learned_dir}: no seed-{missing[0]}/theta.json (learning seeds {seeds})")
+        from .evaluation import evaluation_seeds
+        from .protocol import run_protocol
+
+        log(f"learning {scenario.name} from seeds {', '.join(map(str, seeds))} (the 5-seed protocol) into {folder}")
+        run_protocol(scenario, seeds, scenario.learning.rl_steps, evaluation_seeds(0, 1), folder, workers, log)
+    lay = layout(scenario)
+    return {s: load_json(folder / f"seed-{s}" / "theta.json", lay) for s in seeds}
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def _fmt_rate(row: dict, key: str) -> str:
+    lo, hi = row[f"{key}_ci95"] if f"{key}_ci95" in row else (None, None)
+    text = f"{100 * row[key]:.0f}%"
+    if f"{key}_std" in row:
+        text += f" ± {100 * row[f'{key}_std']:.0f}%"
+    elif lo is not None:
+        text += f" ({100 * lo:.0f}-{100 * hi:.0f}%)"
+    return text
+
+
+def _fmt(row: dict, key: str, digits: int = 3) -> str:
+    value = row.get(key, float("nan"))
+    text = "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+    if f"{key}_std" in row and text != "-":
+        text += f" ± {row[f'{key}_std']:.{digits}f}"
+    return text
+
+
+def leaderboard(results: dict, scenarios: dict) -> str:
+    """benchmark.md: a table per scenario, controllers as rows."""
+    lines = ["# Leaderboard", "",
+             "Failure: episodes with any contact or h_true < 0 (Wilson 95% interval; for `scbf-learned` the mean "
+             "± std over learning seeds). CVaR: mean of the worst 10% of per-step tracking errors. Solve ms: "
+             "per control step. Fallbacks: steps where the first-choice solver failed; failed: steps where no "
+             "solver converged (the shifted previous plan was applied).", ""]
+    for name, cells in results.items():
+        sc = scenarios[name]
+        goal = sc.task.kind == "goal"
+        lines += [f"## {name}", "", sc.description, ""]
+        task_cols = ["success", "time to goal (s)"] if goal else ["tracking RMSE (m)", "CVaR10 error (m)"]
+        header = ["controller", "failure", "unsafe steps/ep", *task_cols, "RL cost", "solve ms median", "p95",
+                  "fallbacks", "failed", "episodes"]
+        lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+        for controller, row in cells.items():
+            task = ([_fmt_rate(row, "success_rate"), _fmt(row, "time_to_goal", 1)] if goal
+                    else [_fmt(row, "tracking_rmse"), _fmt(row, "tracking_error_cvar10")])
+            cells_text = [controller, _fmt_rate(row, "failure_rate"), _fmt(row, "unsafe_steps_per_episode", 1),
+                          *task, _fmt(row, "closed_loop_cost", 1), _fmt(row, "solve_ms_median", 2),
+                          _fmt(row, "solve_ms_p95", 2), _fmt(row, "fallbacks", 0), _fmt(row, "failed_solves", 0),
+                          str(row["episodes"])]
+            lines.append("| " + " | ".join(cells_text) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
+    """Failure rate against tracking RMSE (time to goal for goal tasks), a point per controller."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(results)
+    fig, axes = plt.subplots(1, n, figsize=(4.8 * n, 3.8), squeeze=False)
+    markers = dict(zip(CONTROLLERS, "osD^vP"))
+    for ax, (name, cells) in zip(axes[0], results.items()):
+        goal = scenarios[name].task.kind == "goal"
+        key = "time_to_goal" if goal else "tracking_rmse"
+        for controller, row in cells.items():
+            x = row.get(key, float("nan"))
+            y = 100 * row["failure_rate"]
+            xerr = row.get(f"{key}_std")
+            yerr = 100 * row["failure_rate_std"] if "failure_rate_std" in row else None
+            ax.errorbar([x], [y], xerr=None if xerr is None else [xerr], yerr=None if yerr is None else [yerr],
+                        marker=markers.get(controller, "o"), ls="none", ms=8, capsize=3, label=controller)
+        ax.set_xlabel("time to goal (s, successful episodes)" if goal else "tracking RMSE (m)")
+        ax.set_ylabel("failure rate (%)")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from .runner import usable_cores
+    from .scenario import available
+
+    parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS),
+                        help="comma list of scenario names or all (default: the paper's two)")
+    parser.add_argument("--controllers", default="all", help=f"comma list of {', '.join(CONTROLLERS)} or all")
+    parser.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell (default 50)")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
+    parser.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
+    parser.add_argument("--learned", action="append", default=[], metavar="SCENARIO=DIR",
+                        help="scbf-learned: a `run --seeds` folder of that scenario (default: learn now)")
+    parser.add_argument("--learning-seeds", default="1-5", help="learning seeds of scbf-learned (default 1-5)")
+    parser.add_argument("--calibration", action="store_true", help="also calibrate epsilon (calibration.py)")
+    parser.add_argument("--calibration-episodes", type=int, default=50, help="episodes per (eps, back-off) cell")
+    parser.add_argument("-q", "--quiet", action="store_true")
+    a = parser.parse_args(argv)
+    from .protocol import parse_seeds
+
+    try:
+        scenario_names = parse_names(a.scenarios, available(), "scenario")
+        controller_names = parse_names(a.controllers, CONTROLLERS, "controller")
+        learning_seeds = parse_seeds(a.learning_seeds)
+        learned_dirs = {}
+        for item in a.learned:
+            name, sep, folder = item.partition("=")
+            if not sep or not Path(folder).is_dir():
+                raise ValueError(f"--learned {item!r}: give SCENARIO=DIR with an existing folder")
+            learned_dirs[name] = Path(folder)
+    except ValueError as err:
+        parser.error(str(err))
+    if a.episodes < 1 or a.workers < 1 or a.calibration_episodes < 1:
+        parser.error("--episodes, --workers and --calibration-episodes must be >= 1")
+    return run(scenario_names, controller_names, a.episodes, a.seed, Path(a.out), a.workers, learning_seeds,
+               learned_dirs, a.calibration, a.calibration_episodes, a.quiet)
+
+
+def run(scenario_names: list[str], controller_names: list[str], episodes: int, seed: int, out: Path, workers: int,
+        learning_seeds: list[int], learned_dirs: dict, calibration: bool, calibration_episodes: int,
+        quiet: bool = False) -> int:
+    from tqdm.auto import tqdm
+
+    from .evaluation import evaluation_seeds
+    from .files import write_atomic, write_json
+    from .scenario import load
+
+    def log(message: str) -> None:
+        if not quiet:
+            tqdm.write(message, file=sys.stderr)
+
+    started = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = evaluation_seeds(seed, episodes)
+    scenarios = {name: load(name) for name in scenario_names}
+    grid = [(s, c) for s in scenario_names for c in controller_names]
+    results: dict = {s: {} for s in scenario_names}
+    with tqdm(total=len(grid), desc="benchmark", unit="cell", disable=quiet) as bar:
+        for scenario_name, controller in grid:
+            sc = scenarios[scenario_name]
+            path = cell_path(out, scenario_name, controller)
+            if path.is_file():
+                results[scenario_name][controller] = json.loads(path.read_text())
+                bar.update(1)
+                continue
+            bar.set_postfix_str(f"{scenario_name} / {controller}")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            if controller == "scbf-learned":
+                thetas = learned_thetas(sc, learned_dirs.get(scenario_name), learning_seeds, out, workers, log)
+                rows = []
+                for s, theta in thetas.items():
+                    seed_path = path.with_name(f"{controller}-seed-{s}.json")
+                    if seed_path.is_file():
+                        row = json.loads(seed_path.read_text())
+                    else:
+                        row = {**run_cell(sc, controller, seeds, workers, theta), "learning_seed": s}
+                        write_json(seed_path, row)
+                    rows.append(row)
+                row = over_seeds(rows)
+            else:
+                row = run_cell(sc, controller, seeds, workers)
+            write_json(path, row)
+            results[scenario_name][controller] = row
+            log(f"{scenario_name} / {controller}: failure {100 * row['failure_rate']:.0f}%, "
+                f"solve median {row['solve_ms_median']:.2f} ms, {row.get('wall_s', 0):.0f} s")
+            bar.update(1)
+    report: dict = {"scenarios": scenario_names, "controllers": controller_names, "episodes": episodes,
+                    "evaluation_seeds": [seeds[0], seeds[-1]], "learning_seeds": learning_seeds, "cells": results}
+    markdown = leaderboard(results, scenarios)
+    (out / "figures").mkdir(exist_ok=True)
+    pareto_figure(out / "figures" / "pareto.png", results, scenarios)
+    if calibration:
+        from .calibration import calibrate, calibration_figure, calibration_table
+
+        table = calibrate(out, calibration_episodes, seed, workers, log)
+        report["calibration"] = table
+        calibration_figure(out / "figures" / "calibration.png", table)
+        markdown += "\n" + calibration_table(table)
+    report["wall_s"] = time.perf_counter() - started
+    write_json(out / "benchmark.json", report)
+    write_atomic(out / "benchmark.md", markdown)
+    if not quiet:
+        print(markdown, file=sys.stderr)
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

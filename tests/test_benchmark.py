@@ -1,0 +1,159 @@
+"""The benchmark's baselines against the paper's controller where they must agree, the CBF-QP
+filter against the physics, the calibration's bookkeeping, and a CI-sized benchmark run."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from scbf_mujoco import benchmark
+from scbf_mujoco.calibration import calibration_cell, stage0_values
+from scbf_mujoco.control import cbf
+from scbf_mujoco.control.cbf_qp import CbfQp
+from scbf_mujoco.control.controller import Controller
+from scbf_mujoco.control.mpc import StochasticCbfMpc
+from scbf_mujoco.control.theta import layout, save_json
+from scbf_mujoco.rollout import run_episode
+from scbf_mujoco.scenario import load, parse, to_dict
+from scbf_mujoco.sim.env import ScbfEnv
+
+SLOW_OK = {"compiled": False, "deadline_ms": 5000.0, "isolate": False}   # solutions, not timing
+
+
+def linear_kappa_scenario(gamma: float = 0.6):
+    """Path planning with a linear class-K function kappa(h) = gamma h (p = 1 in eq. 8)."""
+    data = to_dict(load("path_planning"))
+    data["controller"]["kappa"] = [gamma]
+    data["baselines"] = {"cbf_gamma": gamma, "qp_gamma": gamma}
+    return parse(data, source="path_planning (linear kappa)")
+
+
+@pytest.mark.parametrize("name", ["distance", "cbf", "cbf-qp"])
+def test_each_baseline_runs_a_closed_loop_episode(name):
+    sc = load("path_planning")
+    controller = benchmark.build_controller(name, sc) if name == "cbf-qp" else StochasticCbfMpc(
+        sc, safety=name, **SLOW_OK)
+    assert isinstance(controller, Controller)
+    ep = run_episode(ScbfEnv(sc), controller, seed=5, steps=40)
+    assert np.all(np.isfinite(ep.poses)) and np.all(np.isfinite(ep.inputs))
+    assert all(s.success for s in ep.stats)
+    low, high = np.array(sc.inputs.low), np.array(sc.inputs.high)
+    assert np.all(ep.policy_inputs >= low - 1e-6) and np.all(ep.policy_inputs <= high + 1e-6)   # solver tol
+
+
+def test_scbf_without_noise_and_with_linear_kappa_plans_as_cbf(monkeypatch):
+    """Zero process noise (Lambda = 0, Sigma_hat = 0: Sigma stays 0, so the back-off is only the
+    square root's floor) and kappa(h) = gamma h: the stochastic CBF-MPC is the deterministic one.
+    The floor (1e-10 m^4, a 1.5e-5 m^2 tightening) moves the plan by up to 3e-3 near an
+    obstacle; it is lowered to 1e-18 here, which leaves 2e-5 (the solvers' tolerance, 1e-6, amplified)."""
+    monkeypatch.setattr(cbf, "variance_floor", lambda: 1e-18)
+    sc = linear_kappa_scenario(0.6)
+    scbf = StochasticCbfMpc(sc, **SLOW_OK)
+    det = StochasticCbfMpc(sc, safety="cbf", **SLOW_OK)
+    lam = scbf.layout.index("Lambda")
+    lower = scbf.layout.lower.copy()
+    lower[lam] = 0.0
+    scbf.layout = dataclasses.replace(scbf.layout, lower=lower)       # allow Lambda = 0 for this check
+    theta = scbf.theta0
+    theta[lam] = 0.0
+    floor_margin = scbf.ocp.beta * np.sqrt(cbf.variance_floor())
+    assert floor_margin < 2e-9
+    env = ScbfEnv(sc)
+    pose, _ = env.reset(seed=1)
+    for k in range(40):
+        u = det.act(pose, k * sc.Ts)
+        u_scbf = scbf.act(pose, k * sc.Ts, theta)
+        np.testing.assert_allclose(u_scbf, u, atol=1e-4)     # both solved to tol 1e-6
+        np.testing.assert_allclose(scbf.last_plan, det.last_plan, atol=1e-4)
+        assert np.abs(scbf.last_solution.covariances).max() < 1e-12
+        pose, *_ = env.step(u)
+
+
+def test_cbf_with_gamma_one_is_the_distance_constraint():
+    """h(x+) - h(x) + 1 h(x) = h(x+): the CBF-MPC with gamma = 1 is MPC-DC."""
+    sc = linear_kappa_scenario(1.0)
+    det = StochasticCbfMpc(sc, safety="cbf", **SLOW_OK)
+    dist = StochasticCbfMpc(sc, safety="distance", **SLOW_OK)
+    env = ScbfEnv(sc)
+    pose, _ = env.reset(seed=2)
+    for k in range(30):
+        u = dist.act(pose, k * sc.Ts)
+        np.testing.assert_allclose(det.act(pose, k * sc.Ts), u, atol=1e-6)
+        pose, *_ = env.step(u)
+
+
+def test_cbf_qp_keeps_h_nonnegative_on_a_noise_free_approach():
+    # the obstacle sits on the straight line to the goal: the filter must brake in front of it
+    data = to_dict(load("path_planning"))
+    data["obstacles"] = [{"center": [2.0, 0.0], "radius": 0.4, "believed_radius": 0.4, "height": 0.3,
+                          "velocity": [0.0, 0.0]}]
+    data["controller"]["max_obstacles"] = 1
+    data["noise"]["enabled"] = False
+    sc = parse(data, source="head-on")
+    qp = CbfQp(sc)
+    ep = run_episode(ScbfEnv(sc), qp, seed=0, steps=80)
+    h = np.array([info["h_true"][0] for info in ep.infos])
+    assert h.min() >= 0.0, "the CBF-QP filter let the robot into the safe set's complement"
+    assert np.linalg.norm(ep.poses[-1, :2] - (2.0, 0.0)) < 0.4 + 0.15 + 0.1, "it got close (it is not idle)"
+    assert all(s.success for s in ep.stats)
+    nominal = qp.nominal_input(np.array([0.0, 0.0, 0.0]), 0.0)
+    assert nominal[0] > 0.5                                            # the LQR law alone would drive on
+
+
+def test_calibration_values_are_the_cbf_condition_at_the_realised_poses():
+    ctrl = StochasticCbfMpc("path_planning", **SLOW_OK)
+    ep = run_episode(ScbfEnv("path_planning"), ctrl, seed=3, steps=30)
+    realised, planned = stage0_values(ctrl, ep)
+    theta = ctrl.theta0
+    k1, k3 = theta[ctrl.layout.index("kappa")][:2]
+    o = ctrl.scenario.obstacles[0]
+    r = theta[ctrl.layout.index("radius")][0] + ctrl.footprint
+
+    def h(p):
+        return (p[0] - o.center[0]) ** 2 + (p[1] - o.center[1]) ** 2 - r ** 2
+
+    for k in (0, 10, 29):
+        hk = h(ep.poses[k])
+        assert realised[k, 0] == pytest.approx(h(ep.poses[k + 1]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
+        assert planned[k, 0] == pytest.approx(h(ep.predicted_next[k]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
+
+
+def test_a_calibration_cell_counts_what_it_saw():
+    row = calibration_cell(0.3, "gaussian", [10**9 + 7], workers=1)
+    assert row["episodes"] == 1 and row["pairs"] == 120 * 2
+    assert 0.0 <= row["violation_all"] <= 1.0
+    assert row["active_pairs"] <= row["pairs"]
+    assert row["failure_rate"] in (0.0, 1.0)
+
+
+def test_ci_sized_benchmark_writes_a_leaderboard_and_resumes(tmp_path):
+    lay = layout(load("tracking"))
+    theta = lay.initial.copy()
+    theta[lay.index("radius")] = 0.36                        # a "learned" theta: radii nearer the truth
+    (tmp_path / "learned" / "seed-1").mkdir(parents=True)
+    save_json(tmp_path / "learned" / "seed-1" / "theta.json", lay, theta)
+    out = tmp_path / "bench"
+    args = ["--episodes", "2", "--scenarios", "tracking", "--out", str(out), "--workers", "1", "-q",
+            "--learned", f"tracking={tmp_path / 'learned'}", "--learning-seeds", "1"]
+    assert benchmark.main(args) == 0
+    report = json.loads((out / "benchmark.json").read_text())
+    cells = report["cells"]["tracking"]
+    assert list(cells) == list(benchmark.CONTROLLERS)
+    for name, row in cells.items():
+        assert row["episodes"] == 2 and 0.0 <= row["failure_rate"] <= 1.0, name
+        assert np.isfinite(row["tracking_rmse"]) and np.isfinite(row["solve_ms_median"]), name
+    assert cells["scbf-learned"]["learning_seeds"] == [1]
+    assert cells["cbf-qp"]["solve_ms_median"] < cells["scbf-cantelli"]["solve_ms_median"]
+    text = (out / "benchmark.md").read_text()
+    assert "## tracking" in text and all(f"| {name} |" in text for name in benchmark.CONTROLLERS)
+    assert (out / "figures" / "pareto.png").stat().st_size > 10_000
+    stamp = (out / "cells" / "tracking" / "distance.json").stat().st_mtime_ns
+    assert benchmark.main(args) == 0                       # everything done: nothing is run again
+    assert (out / "cells" / "tracking" / "distance.json").stat().st_mtime_ns == stamp
+
+
+def test_benchmark_rejects_unknown_names(capsys):
+    with pytest.raises(SystemExit):
+        benchmark.main(["--controllers", "mpc-magic"])
+    assert "unknown controller 'mpc-magic'" in capsys.readouterr().err
