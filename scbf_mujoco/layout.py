@@ -77,48 +77,49 @@ def generate(cfg: LayoutConfig, scenario: Scenario, seed: int) -> tuple[Obstacle
     def clear_of_ends(center, radius: float) -> bool:
         return all(math.dist(center, e) - radius >= cfg.keep_out for e in ends)
 
+    def place(what: str, candidate) -> Obstacle:
+        """Draw ``candidate()`` (an obstacle, or None for a rejected draw) until one is accepted."""
+        nonlocal tries
+        while True:
+            tries += 1
+            if tries > cfg.max_tries:
+                raise fail(what)
+            obstacle = candidate()
+            if obstacle is not None:
+                return obstacle
+
+    def static_candidate() -> Obstacle | None:
+        radius = float(rng.uniform(*cfg.radius))
+        if cfg.reference_offset[1] > 0:
+            point, direction = _point_at(path, float(rng.uniform(0.0, 1.0)))
+            side = 1.0 if rng.uniform() < 0.5 else -1.0
+            offset = float(rng.uniform(*cfg.reference_offset))
+            center = point + side * offset * np.array([-direction[1], direction[0]])
+        else:
+            center = np.array([rng.uniform(x_lo, x_hi), rng.uniform(y_lo, y_hi)])
+        inside = x_lo <= center[0] <= x_hi and y_lo <= center[1] <= y_hi
+        if (not inside or not clear_of_ends(center, radius)
+                or any(math.dist(center, o.center) - radius - o.radius < cfg.min_gap for o in placed)):
+            return None
+        return Obstacle(center=(float(center[0]), float(center[1])), radius=radius, believed_radius=believed(radius))
+
+    def moving_candidate() -> Obstacle | None:
+        radius = float(rng.uniform(*cfg.moving_radius))
+        speed = float(rng.uniform(*cfg.speed))
+        crossing, direction = _point_at(path, float(rng.uniform(*cfg.crossing_fraction)))
+        side = 1.0 if rng.uniform() < 0.5 else -1.0
+        heading = side * np.array([-direction[1], direction[0]])       # across the path
+        start = crossing - heading * speed * float(rng.uniform(*cfg.crossing_time))
+        if not clear_of_ends(start, radius):
+            return None
+        return Obstacle(center=(float(start[0]), float(start[1])), radius=radius, believed_radius=believed(radius),
+                        velocity=(float(heading[0] * speed), float(heading[1] * speed)))
+
     generated: list[Obstacle] = []
     for n in range(int(rng.integers(cfg.count[0], cfg.count[1] + 1))):
-        while True:
-            tries += 1
-            if tries > cfg.max_tries:
-                raise fail(f"static obstacle {n + 1}")
-            radius = float(rng.uniform(*cfg.radius))
-            if cfg.reference_offset[1] > 0:
-                point, direction = _point_at(path, float(rng.uniform(0.0, 1.0)))
-                side = 1.0 if rng.uniform() < 0.5 else -1.0
-                offset = float(rng.uniform(*cfg.reference_offset))
-                center = point + side * offset * np.array([-direction[1], direction[0]])
-            else:
-                center = np.array([rng.uniform(x_lo, x_hi), rng.uniform(y_lo, y_hi)])
-            if not (x_lo <= center[0] <= x_hi and y_lo <= center[1] <= y_hi):
-                continue
-            if not clear_of_ends(center, radius):
-                continue
-            if any(math.dist(center, o.center) - radius - o.radius < cfg.min_gap for o in placed):
-                continue
-            obstacle = Obstacle(center=(float(center[0]), float(center[1])), radius=radius,
-                                believed_radius=believed(radius))
-            placed.append(obstacle)
-            generated.append(obstacle)
-            break
-
+        obstacle = place(f"static obstacle {n + 1}", static_candidate)
+        placed.append(obstacle)
+        generated.append(obstacle)
     for n in range(int(rng.integers(cfg.moving[0], cfg.moving[1] + 1))):
-        while True:
-            tries += 1
-            if tries > cfg.max_tries:
-                raise fail(f"moving obstacle {n + 1}")
-            radius = float(rng.uniform(*cfg.moving_radius))
-            speed = float(rng.uniform(*cfg.speed))
-            crossing, direction = _point_at(path, float(rng.uniform(*cfg.crossing_fraction)))
-            side = 1.0 if rng.uniform() < 0.5 else -1.0
-            heading = side * np.array([-direction[1], direction[0]])       # across the path
-            start = crossing - heading * speed * float(rng.uniform(*cfg.crossing_time))
-            if not clear_of_ends(start, radius):
-                continue
-            obstacle = Obstacle(center=(float(start[0]), float(start[1])), radius=radius,
-                                believed_radius=believed(radius),
-                                velocity=(float(heading[0] * speed), float(heading[1] * speed)))
-            generated.append(obstacle)
-            break
+        generated.append(place(f"moving obstacle {n + 1}", moving_candidate))
     return tuple(generated)

@@ -273,3 +273,15 @@ def test_a_suite_episode_records_its_layout():
     assert len(ep.obstacles) > ctrl.ocp.n_obs                # more trees than slots: the nearest are used
     assert all(s.success for s in ep.stats)
     assert np.all(np.isfinite(ep.poses))
+
+
+def test_shared_theta_has_one_set_for_all_obstacles_and_round_trips_through_json(tmp_path):
+    from scbf_mujoco.control.theta import layout, load_json, save_json
+
+    sc = load("forest_dense")
+    lay = layout(sc)
+    assert lay.shared and lay.names[-4:] == ("kappa_1", "kappa_3", "radius_scale", "radius_margin")
+    assert lay.size == layout(load("crossing")).size, "the layout of theta does not depend on the obstacles"
+    theta = lay.project(lay.initial + 0.01)
+    save_json(tmp_path / "theta.json", lay, theta)
+    np.testing.assert_array_equal(load_json(tmp_path / "theta.json", lay), theta)
