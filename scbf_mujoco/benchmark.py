@@ -251,6 +251,10 @@ def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
     for ax, (name, cells) in zip(axes[0], results.items()):
         goal = scenarios[name].task.kind == "goal"
         key = "time_to_goal" if goal else "tracking_rmse"
+        unplotted = [c for c, row in cells.items() if not np.isfinite(row.get(key, float("nan")))]
+        if unplotted:
+            ax.text(0.02, 0.02, f"not shown (never reached the goal): {', '.join(unplotted)}", transform=ax.transAxes,
+                    fontsize=7)
         for controller, row in cells.items():
             x = row.get(key, float("nan"))
             y = 100 * row["failure_rate"]
