@@ -25,6 +25,15 @@ LAYOUT_STREAM = 0x1A7017
 BELIEVED_RADIUS_FLOOR = 0.01   # m: a noisy belief never becomes a point or negative
 
 
+PERCEIVED_FIELDS = ("cx", "cy", "vx", "vy", "believed_radius")   # an obstacle as the controller is told it
+
+
+def perceived_obstacles(obstacles: tuple[Obstacle, ...], t: float) -> np.ndarray:
+    """What the controller is told of obstacles at time t: rows [cx, cy, vx, vy, believed radius] (n, 5)."""
+    return np.array([(*o.center_at(t), *o.velocity, o.believed_radius) for o in obstacles],
+                    dtype=float).reshape(-1, len(PERCEIVED_FIELDS))
+
+
 def episode_obstacles(scenario: Scenario, seed: int | None) -> tuple[Obstacle, ...]:
     """The obstacles of the episode with noise seed ``seed``: the fixed ones, then the generated."""
     if scenario.layout is None:

@@ -285,3 +285,16 @@ def test_shared_theta_has_one_set_for_all_obstacles_and_round_trips_through_json
     theta = lay.project(lay.initial + 0.01)
     save_json(tmp_path / "theta.json", lay, theta)
     np.testing.assert_array_equal(load_json(tmp_path / "theta.json", lay), theta)
+
+
+def test_bad_obstacle_input_fails_fast_with_a_message(fixed_and_padded):
+    fixed, padded = fixed_and_padded
+    pose = np.array([0.5, 0.0, 0.0])
+    good = np.array([[2.5, 0.35, 0.0, 0.0, 0.28], [4.7, -0.35, 0.0, 0.0, 0.28]])
+    for bad, message in ((good[:, :4], r"shape \(n, 5\)"), (np.where(good == 0.28, np.nan, good), "finite"),
+                         (np.where(good == 0.28, 0.0, good), "believed radius must be > 0")):
+        with pytest.raises(ValueError, match=message):
+            padded.act(pose, 0.0, obstacles=bad)
+    with pytest.raises(ValueError, match="per obstacle of a fixed layout of 2 obstacles, got 1"):
+        fixed.act(pose, 0.0, obstacles=good[:1])
+    np.testing.assert_allclose(padded.act(pose, 0.0, obstacles=good), fixed.act(pose, 0.0), atol=1e-5)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from ..layout import PERCEIVED_FIELDS, perceived_obstacles
 from ..scenario import Scenario, load
 from ..sim.reference import reference
 from ..sim.world import robot_geometry
@@ -66,14 +67,12 @@ FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second 
 # Kept back for the fallback: after forking a new solver process the parent pays for copying memory on write.
 RESERVE_MS = 20.0
 NAMES = ("x", "y", "psi")
-PERCEIVED_FIELDS = ("cx", "cy", "vx", "vy", "believed_radius")   # an obstacle as the controller is told it
 PAD_DISTANCE = 10.0     # m: where an unused slot's (inactive) obstacle is put, away from the robot
 
 
 def fixed_obstacles(scenario: Scenario, t: float) -> np.ndarray:
     """The scenario's fixed obstacles at time t, as the controller is told them (n, 5)."""
-    return np.array([(*o.center_at(t), *o.velocity, o.believed_radius) for o in scenario.obstacles],
-                    dtype=float).reshape(-1, len(PERCEIVED_FIELDS))
+    return perceived_obstacles(scenario.obstacles, t)
 
 
 def obstacle_slots(perceived: np.ndarray, pose: np.ndarray, slots: int, keep_order: bool = False) -> np.ndarray:

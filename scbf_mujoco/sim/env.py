@@ -39,7 +39,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ..layout import episode_obstacles
+from ..layout import episode_obstacles, perceived_obstacles
 from ..scenario import Obstacle, Scenario, load, parse, to_dict
 from .geometry import quat_of_yaw, wrap_angle, yaw_of
 from .reference import reference
@@ -53,11 +53,6 @@ def obstacle_arrays(obstacles: tuple[Obstacle, ...], footprint: float, t: float 
     radii = np.array([o.radius for o in obstacles], dtype=float) + footprint
     return centers, radii
 
-
-def perceived_obstacles(obstacles: tuple[Obstacle, ...], t: float) -> np.ndarray:
-    """What the controller is told at time t: rows [cx, cy, vx, vy, believed radius] (n, 5)."""
-    return np.array([(*o.center_at(t), *o.velocity, o.believed_radius) for o in obstacles],
-                    dtype=float).reshape(-1, 5)
 
 
 def true_safety(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarray) -> np.ndarray:
