@@ -8,8 +8,12 @@ Learning seeds and evaluation seeds are disjoint (:mod:`scbf_mujoco.evaluation`)
 training and held-out layouts.
 
 Placement is rejection sampling: a candidate that breaks a rule (outside the region, too close
-to the start, the goal or another obstacle) is drawn again, at most ``max_tries`` times in all;
-a layout that cannot be completed is a :class:`~scbf_mujoco.scenario.ScenarioError`.
+to the start, the goal or another obstacle) is drawn again, at most ``max_tries`` times in all.
+Obstacles placed early can leave no room for a later one; then the whole layout is drawn again
+(the same stream, continued), up to LAYOUT_RESTARTS times, so a feasible layout rule fails only
+when it is (nearly) infeasible: then a :class:`~scbf_mujoco.scenario.ScenarioError`. The first
+attempt is what a seed gave before restarts existed, so every layout that was placed then is
+unchanged.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from .sim.reference import path_points
 
 LAYOUT_STREAM = 0x1A7017
 BELIEVED_RADIUS_FLOOR = 0.01   # m: a noisy belief never becomes a point or negative
+LAYOUT_RESTARTS = 10          # further attempts at a whole layout after one runs out of tries
 
 
 PERCEIVED_FIELDS = ("cx", "cy", "vx", "vy", "believed_radius")   # an obstacle as the controller is told it
@@ -69,6 +74,17 @@ def _point_at(path: np.ndarray, fraction: float) -> tuple[np.ndarray, np.ndarray
 def generate(cfg: LayoutConfig, scenario: Scenario, seed: int) -> tuple[Obstacle, ...]:
     """The generated obstacles of ``seed`` (static first, then moving), as the module doc says."""
     rng = np.random.default_rng([LAYOUT_STREAM, seed])
+    for attempt in range(LAYOUT_RESTARTS + 1):
+        try:
+            return _attempt(cfg, scenario, seed, rng)
+        except ScenarioError:
+            if attempt == LAYOUT_RESTARTS:
+                raise
+    raise AssertionError("unreachable")
+
+
+def _attempt(cfg: LayoutConfig, scenario: Scenario, seed: int, rng: np.random.Generator) -> tuple[Obstacle, ...]:
+    """One attempt at a whole layout, drawing from ``rng``; ScenarioError when it runs out of tries."""
     path = _path(scenario)
     ends = _endpoints(scenario)
     (x_lo, y_lo), (x_hi, y_hi) = cfg.region
@@ -80,7 +96,8 @@ def generate(cfg: LayoutConfig, scenario: Scenario, seed: int) -> tuple[Obstacle
         return max(cfg.believed_radius_scale * radius + noise, BELIEVED_RADIUS_FLOOR)
 
     def fail(what: str) -> ScenarioError:
-        return ScenarioError(f"{scenario.source}: layout: cannot place {what} in {cfg.max_tries} tries (seed {seed}); "
+        return ScenarioError(f"{scenario.source}: layout: cannot place {what} in {cfg.max_tries} tries "
+                             f"({LAYOUT_RESTARTS + 1} attempts at the layout, seed {seed}); "
                              "widen the region, or lower count, radius, min_gap or keep_out")
 
     def clear_of_ends(center, radius: float) -> bool:

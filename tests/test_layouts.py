@@ -298,3 +298,11 @@ def test_bad_obstacle_input_fails_fast_with_a_message(fixed_and_padded):
     with pytest.raises(ValueError, match="per obstacle of a fixed layout of 2 obstacles, got 1"):
         fixed.act(pose, 0.0, obstacles=good[:1])
     np.testing.assert_allclose(padded.act(pose, 0.0, obstacles=good), fixed.act(pose, 0.0), atol=1e-5)
+
+
+def test_an_unlucky_seed_is_drawn_again_instead_of_failing():
+    """Sidewalk's training seed 4024012 (learning seed 4, RL step 24) boxed its third obstacle in
+    on the first attempt and stopped a learning run; the layout is now drawn again."""
+    sc = load("sidewalk")
+    obstacles = episode_obstacles(sc, 4024012)
+    assert sc.layout.count[0] <= len(obstacles) <= sc.layout.count[1]
