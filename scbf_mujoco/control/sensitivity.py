@@ -18,7 +18,11 @@ perturbation and the derivative is undefined: the result says so.
 
 Only d u_0 / d theta is needed, so the system is solved once in adjoint form
 with two right-hand sides instead of n_theta times, by a sparse QR inside one
-CasADi function (compiled like the NLP when compilation is on).
+CasADi function (compiled like the NLP when compilation is on). The adjoint y
+then meets the right-hand side only as ``y^T [d(grad_w L)/dtheta; D dg/dtheta]``,
+the theta-gradient of the scalar ``y_w^T grad_w L + (D y_g)^T g``: two
+reverse sweeps instead of the (n_w + n_g) x n_theta matrices, which halves the
+work and the generated code.
 """
 
 from __future__ import annotations
@@ -60,24 +64,16 @@ class PolicySensitivity:
     def __init__(self, ocp: Ocp, degenerate_tol: float = 1e-5, compiled: bool = False):
         self.ocp = ocp
         self.degenerate_tol = degenerate_tol
-        w, p, f, g = ocp.w, ocp.p, ocp.f, ocp.g
-        n_g = g.numel()
-        lam = ca.MX.sym("lam", n_g)
-        mask = ca.MX.sym("mask", n_g)
-        lagrangian = f + ca.dot(lam, g)                                      # eq. (33)
-        grad_w = ca.gradient(lagrangian, w)
-        theta_cols = slice(ocp.theta_offset, p.numel())
-        u0 = ocp.outputs(w, p)[1][0, :].T                                    # pi_theta = u_bar_0 + K_theta e_0
-        pieces = ca.Function(
-            "kkt_pieces", [w, lam, p],
-            [ca.jacobian(grad_w, w), ca.jacobian(g, w), ca.jacobian(grad_w, p)[:, theta_cols],
-             ca.jacobian(g, p)[:, theta_cols], ca.jacobian(u0, w), ca.jacobian(u0, p)[:, theta_cols], g],
-        ).expand()
-        H, J, Lwp, gp, Uw, Up, _ = pieces(w, lam, p)
+        matrices, theta_products = _kkt_functions(ocp)
+        n_g = ocp.g.numel()
+        w, lam, p, mask = (ca.MX.sym(n, k) for n, k in (("w", ocp.w.numel()), ("lam", n_g),
+                                                         ("p", ocp.p.numel()), ("mask", n_g)))
+        H, J, Uw, Up = matrices(w, lam, p)
         D = ca.diag(mask)
         kkt = ca.blockcat([[H, J.T @ D], [D @ J, D - ca.MX.eye(n_g)]])
         adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr")   # kkt is symmetric
-        jac = -adjoint.T @ ca.vertcat(Lwp, D @ gp) + Up
+        n_w = ocp.w.numel()
+        jac = Up - theta_products(w, lam, p, adjoint[:n_w, :], ca.repmat(mask, 1, NU) * adjoint[n_w:, :])
         self._jacobian = ca.Function("policy_jacobian", [w, lam, p, mask], [jac])
         if compiled:
             self._jacobian = codegen.compiled_function(self._jacobian)
@@ -108,3 +104,28 @@ class PolicySensitivity:
         stats = SensitivityStats(ok=not reason, reason=reason, active=int(active.sum()), weakly_active=int(weak.sum()),
                                  ms=1000 * (time.perf_counter() - start))
         return jac, stats
+
+
+def _kkt_functions(ocp: Ocp) -> tuple[ca.Function, ca.Function]:
+    """SX functions of the KKT system (34) (common subexpressions merged):
+
+    ``matrices(w, lam, p) -> (H, J, d u_0/dw, d u_0/dtheta)``, H the Hessian of L = f + lam^T g (33),
+    J = dg/dw; ``theta_products(w, lam, p, V_w, V_g)``, row i ``d(V_w[:, i]^T grad_w L + V_g[:, i]^T g)/dtheta``
+    for the NU columns at once (they share one forward sweep).
+    """
+    u0 = ocp.outputs(ocp.w, ocp.p)[1][0, :].T                          # pi_theta = u_bar_0 + K_theta e_0
+    nlp = ca.Function("nlp_fg", [ocp.w, ocp.p], [ocp.f, ocp.g, u0]).expand()
+    n_w, n_g = ocp.w.numel(), ocp.g.numel()
+    w, lam = ca.SX.sym("w", n_w), ca.SX.sym("lam", n_g)
+    head, theta = ca.SX.sym("p", ocp.theta_offset), ca.SX.sym("theta", ocp.layout.size)
+    p = ca.vertcat(head, theta)
+    f, g, u = nlp(w, p)
+    lagrangian = f + ca.dot(lam, g)                                      # eq. (33)
+    H, grad_w = ca.hessian(lagrangian, w)
+    merged = {"cse": True}
+    matrices = ca.Function("kkt_matrices", [w, lam, p], [H, ca.jacobian(g, w), ca.jacobian(u, w),
+                                                         ca.jacobian(u, theta)], merged)
+    v_w, v_g = ca.SX.sym("v_w", n_w, NU), ca.SX.sym("v_g", n_g, NU)
+    products = ca.jacobian(ca.vertcat(*[ca.dot(v_w[:, i], grad_w) + ca.dot(v_g[:, i], g) for i in range(NU)]), theta)
+    theta_products = ca.Function("kkt_theta_products", [w, lam, p, v_w, v_g], [products], merged)
+    return matrices, theta_products
