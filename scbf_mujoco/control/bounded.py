@@ -12,9 +12,11 @@ limit and, past it, kills the child (SIGKILL) and forks a fresh one from its own
 untouched copy of the solver. A crash of the solver (a segfault) is caught the
 same way.
 
-Overhead per solve: two pipe messages and copies of a few thousand doubles, about
-0.05 ms. Where ``fork`` does not exist (Windows) the solver runs in-process and
-cannot be bounded; :attr:`BoundedSolver.bounded` says which.
+Overhead per solve: two pipe messages, with both processes kept on one core during the
+solve (two same-core wake-ups), and copies of a few thousand doubles; the solver reads and
+writes the shared memory directly (CasADi's buffer interface). Where ``fork`` does not
+exist (Windows) the solver runs in-process and cannot be bounded; :attr:`BoundedSolver.bounded`
+says which.
 """
 
 from __future__ import annotations
@@ -76,6 +78,29 @@ def _cpu_getter():
 _current_cpu = _cpu_getter()
 
 
+def _stay_on(cpu: int):
+    """Keep this process on ``cpu`` (where its solver child runs) until the returned function
+    is called, which gives back the cores it had. Both wake-ups of a solve then stay on one
+    core: measured 0.3 ms a solve less, since a wake-up across cores costs ~80 us in this VM
+    against ~14 us on the same core, and the parent otherwise drifts to the other core."""
+    if cpu < 0:
+        return lambda: None
+    try:
+        allowed = os.sched_getaffinity(0)
+        if allowed == {cpu}:
+            return lambda: None
+        os.sched_setaffinity(0, {cpu})
+    except OSError:
+        return lambda: None
+
+    def release() -> None:
+        try:
+            os.sched_setaffinity(0, allowed)
+        except OSError:
+            pass
+    return release
+
+
 def _cpu_clock_of(pid: int) -> int | None:
     """The id of another process's CPU-time clock, for ``time.clock_gettime`` (POSIX), or None."""
     try:
@@ -116,6 +141,33 @@ class _Buffers:
             offset += n
 
 
+class _DirectCall:
+    """An nlpsol evaluated through CasADi's buffer interface: it reads x0 and p from, and writes x,
+    lam_g and g into, NumPy arrays in place (measured: 0.35 ms a solve less than a keyword call,
+    which converts every input and output to and from DM; the same numbers to the last bit)."""
+
+    def __init__(self, solver: ca.Function, arrays: dict[str, np.ndarray], lbg: np.ndarray, ubg: np.ndarray):
+        n_w = solver.size1_in("x0")
+        # nlpsol's defaults for the inputs not given, spelled out: an unset buffer argument reads as 0.
+        self._inputs = {"x0": arrays["x0"], "p": arrays["p"], "lbx": np.full(n_w, -np.inf),
+                        "ubx": np.full(n_w, np.inf), "lbg": np.ascontiguousarray(lbg, float),
+                        "ubg": np.ascontiguousarray(ubg, float), "lam_x0": np.zeros(n_w),
+                        "lam_g0": np.zeros(len(lbg))}
+        self._outputs = {name: arrays[name] for name in ("x", "lam_g", "g")}
+        self._buffer, self._evaluate = solver.buffer()
+        for name, array in self._inputs.items():
+            self._buffer.set_arg(solver.index_in(name), memoryview(array))
+        for name, array in self._outputs.items():
+            self._buffer.set_res(solver.index_out(name), memoryview(array))
+        self.solver = solver
+
+    def __call__(self) -> tuple[bool, str, int]:
+        """Solve; (success, return status, iterations)."""
+        self._evaluate()
+        st = self._buffer.stats()
+        return bool(st.get("success", False)), str(st.get("return_status", "")), int(st.get("iter_count", 0))
+
+
 def _serve(conn, solver: ca.Function, buffers: _Buffers, lbg: np.ndarray, ubg: np.ndarray,
            warm_up: tuple[np.ndarray, np.ndarray] | None, from_main_thread: bool) -> None:
     """The child's loop: one message in, one solve, one message out, until the pipe closes.
@@ -130,9 +182,11 @@ def _serve(conn, solver: ca.Function, buffers: _Buffers, lbg: np.ndarray, ubg: n
     except OSError:
         pass
     a = buffers.arrays
+    solve = _DirectCall(solver, a, lbg, ubg)
     on_cpu = -1
     if warm_up is not None:
-        solver(x0=warm_up[0], p=warm_up[1], lbg=lbg, ubg=ubg)
+        a["x0"][:], a["p"][:] = warm_up
+        solve()
         conn.send_bytes(b"ready")
     while True:
         try:
@@ -148,14 +202,8 @@ def _serve(conn, solver: ca.Function, buffers: _Buffers, lbg: np.ndarray, ubg: n
             except OSError:
                 pass
         started = time.perf_counter()
-        out = solver(x0=a["x0"], p=a["p"], lbg=lbg, ubg=ubg)
-        solver_ms = 1000 * (time.perf_counter() - started)
-        st = solver.stats()
-        a["x"][:] = np.asarray(out["x"]).ravel()
-        a["lam_g"][:] = np.asarray(out["lam_g"]).ravel()
-        a["g"][:] = np.asarray(out["g"]).ravel()
-        conn.send((bool(st.get("success", False)), str(st.get("return_status", "")), int(st.get("iter_count", 0)),
-                   solver_ms))
+        success, status, iterations = solve()
+        conn.send((success, status, iterations, 1000 * (time.perf_counter() - started)))
 
 
 class BoundedSolver:
@@ -183,6 +231,7 @@ class BoundedSolver:
         self._n_p = solver.size1_in("p")
         self._n_g = self.lbg.size
         self._buffers: _Buffers | None = None
+        self._direct: _DirectCall | None = None     # the in-process call (not bounded)
         self._process = None
         self._conn = None
         self._finalizer = None
@@ -290,14 +339,18 @@ class BoundedSolver:
             a = self._buffers.arrays
             a["x0"][:] = x0
             a["p"][:] = p
+            cpu = _current_cpu()
+            released = _stay_on(cpu)
             try:
                 cpu0 = self._child_cpu_s()
-                self._conn.send_bytes(_current_cpu().to_bytes(4, "little", signed=True))
+                self._conn.send_bytes(cpu.to_bytes(4, "little", signed=True))
                 ready = self._wait_reply(time_limit_s, start, clock, cpu0)
                 cpu1 = self._child_cpu_s()
                 reply = self._conn.recv() if ready else None
             except (EOFError, OSError):
                 reply, ready = None, True                 # the child died under the solve
+            finally:
+                released()
         elif self._process.is_alive():
             ready = False                                 # still warming up: out of time
         ms = 1000 * (time.perf_counter() - start)
@@ -328,14 +381,18 @@ class BoundedSolver:
                        x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=cpu_ms)
 
     def _solve_here(self, x0: np.ndarray, p: np.ndarray, start: float) -> Attempt:
-        out = self.solver(x0=x0, p=p, lbg=self.lbg, ubg=self.ubg)
-        st = self.solver.stats()
-        x = np.asarray(out["x"]).ravel()
-        success = bool(st.get("success", False)) and bool(np.all(np.isfinite(x)))
+        if self._direct is None:
+            self._buffers = self._buffers or _Buffers(self._n_w, self._n_p, self._n_g)
+            self._direct = _DirectCall(self.solver, self._buffers.arrays, self.lbg, self.ubg)
+        a = self._buffers.arrays
+        a["x0"][:] = x0
+        a["p"][:] = p
+        success, status, iterations = self._direct()
+        x = a["x"].copy()
+        success = success and bool(np.all(np.isfinite(x)))
         ms = 1000 * (time.perf_counter() - start)
-        return Attempt(self.name, "success" if success else "failed", str(st.get("return_status", "")),
-                       int(st.get("iter_count", 0)), ms,
-                       x=x, lam_g=np.asarray(out["lam_g"]).ravel(), g=np.asarray(out["g"]).ravel(), cpu_ms=ms)
+        return Attempt(self.name, "success" if success else "failed", status, iterations, ms,
+                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=ms)
 
 
 def _kill(process, conn, wait: bool = True) -> None:
