@@ -10,6 +10,7 @@ from helpers import failing
 
 from scbf_mujoco.control import cbf
 from scbf_mujoco.control.dynamics import disturbed_step, lqr_gain, reference_frame_linearisation, rk4, rk4_unicycle
+from scbf_mujoco.control.inplace import InPlace
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import ThetaError, layout, load_json, save_json
 from scbf_mujoco.rollout import run_episode
@@ -231,7 +232,41 @@ def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
     compiled = StochasticCbfMpc("path_planning", horizon=5, compiled=True)
     plain = StochasticCbfMpc("path_planning", horizon=5, compiled=False)
     assert list(tmp_path.glob("nlp_*.so"))
-    np.testing.assert_allclose(compiled.solve(x, 0.0).inputs, plain.solve(x, 0.0).inputs, atol=1e-8)
+    # The compiled callbacks have their common subexpressions merged: the same operations on the
+    # same numbers, so the solve is the interpreted one to the last bit.
+    a, b = compiled.solve(x, 0.0), plain.solve(x, 0.0)
+    assert a.stats.success and b.stats.success
+    np.testing.assert_array_equal(a.w, b.w)
+    np.testing.assert_array_equal(a.lam_g, b.lam_g)
+
+
+def test_in_place_evaluation_equals_a_keyword_call():
+    x, y = ca.SX.sym("x", 3), ca.SX.sym("y", 2)
+    f = ca.Function("f", [x, y], [ca.vertcat(ca.horzcat(x[0] * y[0], ca.sin(x[1])), ca.horzcat(x[2], y[1] ** 2)),
+                                  ca.dot(x, x)], ["x", "y"], ["m", "s"])
+    call = InPlace(f, defaults={"y": 2.0})
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        xv = rng.normal(size=3)
+        out = call(x=xv)
+        m, s = f(xv, np.full(2, 2.0))
+        np.testing.assert_array_equal(call.dense("m"), np.asarray(m))      # column-major nonzeros, reshaped
+        assert out["s"][0] == float(s)
+    with pytest.raises(ValueError, match="contiguous float64 vector of 3"):
+        InPlace(f, arrays={"x": np.zeros(4)})
+
+
+def test_nlp_solve_in_place_equals_a_keyword_call(planner):
+    solver = planner.solvers["fatrop"]
+    x = np.array([0.5, 0.1, 0.0])
+    p = planner.parameters(x, 0.0, planner.theta0)
+    guess = np.asarray(planner.ocp.initial_guess(p)).ravel()
+    attempt = solver.solve(guess, p, 2.0, clock="cpu")
+    out = solver.solver(x0=guess, p=p, lbg=planner.ocp.lbg, ubg=planner.ocp.ubg)
+    assert attempt.success
+    np.testing.assert_array_equal(attempt.x, np.asarray(out["x"]).ravel())
+    np.testing.assert_array_equal(attempt.lam_g, np.asarray(out["lam_g"]).ravel())
+    np.testing.assert_array_equal(attempt.g, np.asarray(out["g"]).ravel())
 
 
 def test_structured_and_straightforward_formulations_agree():

@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 
 from ..scenario import DEADLINE_CLOCKS
+from .inplace import InPlace
 
 CAN_FORK = "fork" in mp.get_all_start_methods()
 CLOCKS = DEADLINE_CLOCKS        # what a limit limits: the solver's CPU time or real time
@@ -142,29 +143,21 @@ class _Buffers:
 
 
 class _DirectCall:
-    """An nlpsol evaluated through CasADi's buffer interface: it reads x0 and p from, and writes x,
-    lam_g and g into, NumPy arrays in place (measured: 0.35 ms a solve less than a keyword call,
-    which converts every input and output to and from DM; the same numbers to the last bit)."""
+    """An nlpsol evaluated in place (:class:`~scbf_mujoco.control.inplace.InPlace`): it reads x0
+    and p from, and writes x, lam_g and g into, the given arrays (measured: 0.35 ms a solve less
+    than a keyword call; the same numbers to the last bit)."""
 
     def __init__(self, solver: ca.Function, arrays: dict[str, np.ndarray], lbg: np.ndarray, ubg: np.ndarray):
-        n_w = solver.size1_in("x0")
-        # nlpsol's defaults for the inputs not given, spelled out: an unset buffer argument reads as 0.
-        self._inputs = {"x0": arrays["x0"], "p": arrays["p"], "lbx": np.full(n_w, -np.inf),
-                        "ubx": np.full(n_w, np.inf), "lbg": np.ascontiguousarray(lbg, float),
-                        "ubg": np.ascontiguousarray(ubg, float), "lam_x0": np.zeros(n_w),
-                        "lam_g0": np.zeros(len(lbg))}
-        self._outputs = {name: arrays[name] for name in ("x", "lam_g", "g")}
-        self._buffer, self._evaluate = solver.buffer()
-        for name, array in self._inputs.items():
-            self._buffer.set_arg(solver.index_in(name), memoryview(array))
-        for name, array in self._outputs.items():
-            self._buffer.set_res(solver.index_out(name), memoryview(array))
-        self.solver = solver
+        # nlpsol's defaults for the inputs not given, spelled out: an unset buffer entry reads as 0.
+        self._call = InPlace(solver, {name: arrays[name] for name in ("x0", "p", "x", "lam_g", "g")},
+                             defaults={"lbx": -np.inf, "ubx": np.inf})
+        self._call.inputs["lbg"][:] = lbg
+        self._call.inputs["ubg"][:] = ubg
 
     def __call__(self) -> tuple[bool, str, int]:
         """Solve; (success, return status, iterations)."""
-        self._evaluate()
-        st = self._buffer.stats()
+        self._call()
+        st = self._call.stats()
         return bool(st.get("success", False)), str(st.get("return_status", "")), int(st.get("iter_count", 0))
 
 

@@ -29,6 +29,7 @@ from . import codegen
 from .bounded import CLOCKS, Attempt, BoundedSolver
 from .controller import ControllerSpec, SolveStats
 from .dynamics import NU, NX
+from .inplace import InPlace
 from .ocp import NO, build_ocp, vech_to_matrix
 from .sensitivity import PolicySensitivity, SensitivityStats
 from .theta import ThetaLayout
@@ -67,6 +68,7 @@ FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second 
 # Kept back for the fallback: after forking a new solver process the parent pays for copying memory on write.
 RESERVE_MS = 20.0
 NAMES = ("x", "y", "psi")
+REFERENCE_CACHE = 4096  # horizons of reference remembered per controller (a few MB at most)
 PAD_DISTANCE = 10.0     # m: where an unused slot's (inactive) obstacle is put, away from the robot
 
 
@@ -167,9 +169,12 @@ class StochasticCbfMpc:
             opts.pop("expand")
             nlpsols[first] = ca.nlpsol(f"scbf_{first}", first, library, opts)
         self.layout: ThetaLayout = self.ocp.layout
+        self._references: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         p_start = self.parameters(np.array(self.scenario.x0), 0.0, self.theta0, self._default_obstacles(0.0))
         warm_up = (np.asarray(self.ocp.initial_guess(p_start)).ravel(), p_start)
-        self.ocp.outputs(*warm_up)                 # first calls are slow; not inside a deadline
+        self._outputs = InPlace(self.ocp.outputs)
+        self._plan(*warm_up)                       # first calls are slow; not inside a deadline
+        self._sigma_hat = warm_up[0][self.ocp.state_index[0][NX:]]    # Sigma_0 = Sigma_hat of (21c)
         self.solvers: dict[str, BoundedSolver] = {
             name: BoundedSolver(name, nlpsols[name], self.ocp.lbg, self.ocp.ubg, isolate=isolate, warm_up=warm_up)
             for name in order}
@@ -233,13 +238,27 @@ class StochasticCbfMpc:
         """The NLP parameter vector for pose x at time t (heading unwrapped to the reference) among
         the obstacles of the step (n, 5) (:func:`obstacle_slots`; default the fixed ones at t)."""
         obstacles = self._default_obstacles(t) if obstacles is None else obstacles
-        N, Ts = self.horizon, self.scenario.Ts
-        times = t + Ts * np.arange(N + 1)
-        x_ref, u_ref = reference(self.scenario, times)
+        x_ref, u_ref = self._reference(t)
         x = np.asarray(x, dtype=float).reshape(NX).copy()
         x[2] += 2 * np.pi * np.round((x_ref[0, 2] - x[2]) / (2 * np.pi))
         slots = obstacle_slots(obstacles, x, self.ocp.n_obs, keep_order=not self.layout.shared)
-        return self.ocp.pack_parameters(x, x_ref, u_ref[:N], slots, theta)
+        return self.ocp.pack_parameters(x, x_ref, u_ref[:self.horizon], slots, theta)
+
+    def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """x_ref (N+1, 3) and u_ref (N+1, 2) over the horizon from t, remembered per t: episodes
+        visit the same times, and recomputing them was a sixth of a step's Python work."""
+        cached = self._references.get(t)
+        if cached is None:
+            if len(self._references) >= REFERENCE_CACHE:
+                self._references.clear()
+            times = t + self.scenario.Ts * np.arange(self.horizon + 1)
+            cached = self._references[t] = reference(self.scenario, times)
+        return cached
+
+    def _plan(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Predicted poses (N+1, 3), applied inputs (N, 2), vech Sigma (N+1, 6), slacks (N, n_slack)."""
+        self._outputs(w=w, p=p)
+        return tuple(self._outputs.dense(name) for name in ("poses", "inputs", "sigmas", "slacks"))
 
     def _warm_start(self, p: np.ndarray) -> np.ndarray:
         """The previous solution shifted by one stage, or a rollout of the nominal model."""
@@ -251,7 +270,7 @@ class StochasticCbfMpc:
         shifted = w.copy()
         shifted[si[:-1].ravel()] = w[si[1:].ravel()]
         shifted[ci[:-1].ravel()] = w[ci[1:].ravel()]
-        shifted[si[0]] = np.asarray(self.ocp.initial_guess(p)).ravel()[si[0]]   # x_0 and Sigma_hat
+        shifted[si[0]] = np.concatenate([p[:NX], self._sigma_hat])             # x_0 and Sigma_hat
         return shifted
 
     def _checked_obstacles(self, obstacles: np.ndarray | None, t: float) -> np.ndarray:
@@ -349,8 +368,7 @@ class StochasticCbfMpc:
         if result is None:
             return self._fallback(p, start, iterations, status, summary)
         w = result.x
-        poses, inputs, sigmas, slacks = (np.asarray(a) for a in self.ocp.outputs(w, p))
-        slacks = slacks.reshape(self.horizon, self.ocp.n_slack)
+        poses, inputs, sigmas, slacks = self._plan(w, p)
         solve_ms = 1000 * (time.perf_counter() - start)
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver=result.solver,
                            fallback=result.solver != self._order[0], success=True,
@@ -369,9 +387,8 @@ class StochasticCbfMpc:
             covariances, slacks, w = prev.covariances, prev.slacks, prev.w
         else:
             w = np.asarray(self.ocp.initial_guess(p)).ravel()
-            poses, inputs, sigmas, slacks = (np.asarray(a) for a in self.ocp.outputs(w, p))
+            poses, inputs, sigmas, slacks = self._plan(w, p)
             covariances = vech_to_matrix(sigmas)
-            slacks = slacks.reshape(self.horizon, self.ocp.n_slack)
         inputs = np.clip(np.nan_to_num(inputs, nan=0.0), low, high)
         solve_ms = 1000 * (time.perf_counter() - start)
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver="previous_plan",
