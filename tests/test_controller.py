@@ -254,6 +254,12 @@ def test_in_place_evaluation_equals_a_keyword_call():
         assert out["s"][0] == float(s)
     with pytest.raises(ValueError, match="contiguous float64 vector of 3"):
         InPlace(f, arrays={"x": np.zeros(4)})
+    # a failed evaluation raises as a keyword call does (the KKT solve of (34) relies on it)
+    A, b = ca.MX.sym("A", 2, 2), ca.MX.sym("b", 2)
+    solve = InPlace(ca.Function("solve", [A, b], [ca.solve(A, b, "qr")], ["A", "b"], ["x"]))
+    np.testing.assert_array_equal(solve(A=np.eye(2).ravel(), b=np.ones(2))["x"], np.ones(2))
+    with pytest.raises(RuntimeError, match="evaluation of solve failed"):
+        solve(A=np.zeros(4), b=np.ones(2))
 
 
 def test_nlp_solve_in_place_equals_a_keyword_call(planner):

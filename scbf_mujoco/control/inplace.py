@@ -42,10 +42,16 @@ class InPlace:
             self._buffer.set_res(i, memoryview(self.outputs[name]))
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
-        """Copy the given inputs in, evaluate; the output arrays (overwritten by the next call)."""
+        """Copy the given inputs in, evaluate; the output arrays (overwritten by the next call).
+
+        Raises:
+            RuntimeError: the evaluation failed (e.g. a singular linear solve), as a keyword call would.
+        """
         for name, value in inputs.items():
             self.inputs[name][:] = np.ravel(value)
         self._evaluate()
+        if self._buffer.ret() != 0:
+            raise RuntimeError(f"evaluation of {self.function.name()} failed (return code {self._buffer.ret()})")
         return self.outputs
 
     def dense(self, name: str) -> np.ndarray:

@@ -35,6 +35,7 @@ import numpy as np
 
 from . import codegen
 from .dynamics import NU
+from .inplace import InPlace
 from .ocp import Ocp
 
 
@@ -74,9 +75,11 @@ class PolicySensitivity:
         adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr")   # kkt is symmetric
         n_w = ocp.w.numel()
         jac = Up - theta_products(w, lam, p, adjoint[:n_w, :], ca.repmat(mask, 1, NU) * adjoint[n_w:, :])
-        self._jacobian = ca.Function("policy_jacobian", [w, lam, p, mask], [jac])
+        self._jacobian = ca.Function("policy_jacobian", [w, lam, p, mask], [jac],
+                                     ["w", "lam", "p", "mask"], ["jacobian"])
         if compiled:
             self._jacobian = codegen.compiled_function(self._jacobian)
+        self._call = InPlace(self._jacobian)
         self.n_theta = ocp.layout.size
 
     def jacobian(self, w: np.ndarray, lam_g: np.ndarray, p: np.ndarray,
@@ -93,7 +96,8 @@ class PolicySensitivity:
         mask = (eq | active).astype(float)
         reason = ""
         try:
-            jac = np.asarray(self._jacobian(w, lam, p, mask))
+            self._call(w=w, lam=lam, p=p, mask=mask)
+            jac = self._call.dense("jacobian")
         except RuntimeError:                    # the QR found the KKT matrix singular (LICQ fails)
             jac = np.full((NU, self.n_theta), np.nan)
             reason = "singular KKT matrix: the active constraints are linearly dependent"
