@@ -126,35 +126,41 @@ def transition_breakdown(scenario: str = "tracking", seed: int = 0, steps: int |
     return row
 
 
-def throughput(scenario: str = "tracking", workers: int = 2, seed: int = 0) -> dict:
-    """Episodes per second of one RL step's batch (with sensitivities) and of an evaluation
-    batch of the same size, serial against ``workers`` processes, side by side; the pool is
-    started (and its solvers loaded) before the clock starts, as it is once per run."""
+def throughput(scenario: str = "tracking", workers: int = 2, seed: int = 0,
+               backends: tuple[str, ...] = ("process",)) -> dict:
+    """Wall time of one RL step's batch (with sensitivities) and of an evaluation batch of the
+    same size, serial against ``workers`` workers of each backend ("process", "ray": a local
+    Ray with ``workers`` CPUs), side by side on the same episodes; each pool is started (and
+    its solvers loaded) before the clock starts, as it is once per run."""
     from .learning import exploring_jobs
-    from .runner import EpisodeJob, ProcessRunner, SerialRunner
+    from .runner import EpisodeJob, SerialRunner, make_runner
 
     controller = StochasticCbfMpc(load(scenario))
     sc = controller.scenario
     learning_jobs = exploring_jobs(sc, controller.theta0, step=0, seed=seed)
     evaluation_jobs = [EpisodeJob(seed=10**9 + i, theta=controller.theta0) for i in range(len(learning_jobs))]
+    batches = (("learning", learning_jobs), ("evaluation", evaluation_jobs))
     serial = SerialRunner(ScbfEnv(sc), controller)
     serial.run(learning_jobs[:1])
-    out = {}
-    with ProcessRunner(controller.spec, workers) as pool:
+    out = {"workers": workers}
+    serial_s = {}
+    for name, jobs in batches:
         started = time.perf_counter()
-        pool.run(learning_jobs[:workers])                  # start the workers, load the solvers
-        out["pool_start_s"] = time.perf_counter() - started
-        for name, jobs in (("learning", learning_jobs), ("evaluation", evaluation_jobs)):
+        serial.run(jobs)
+        serial_s[name] = time.perf_counter() - started
+    for backend in backends:
+        with make_runner(controller, backend=backend, workers=workers) as pool:
             started = time.perf_counter()
-            serial.run(jobs)
-            serial_s = time.perf_counter() - started
-            started = time.perf_counter()
-            pool.run(jobs)
-            pool_s = time.perf_counter() - started
-            out[name] = {"episodes": len(jobs), "serial_s": serial_s, "process_s": pool_s,
-                         "speedup": serial_s / pool_s}
+            pool.run(learning_jobs[:workers])                  # start the workers, load the solvers
+            row = {"pool_start_s": time.perf_counter() - started}
+            for name, jobs in batches:
+                started = time.perf_counter()
+                pool.run(jobs)
+                pool_s = time.perf_counter() - started
+                row[name] = {"episodes": len(jobs), "serial_s": serial_s[name], "pool_s": pool_s,
+                             "speedup": serial_s[name] / pool_s}
+        out[backend] = row
     controller.close()
-    out["workers"] = workers
     return out
 
 
@@ -169,6 +175,8 @@ def main(argv=None) -> int:
                         help="processes of the throughput comparison (default 2; 1 skips it)")
     parser.add_argument("--slots", type=int, default=6,
                         help="obstacle slots of the padded-controller comparison (default 6; 0 skips it)")
+    parser.add_argument("--ray", action="store_true",
+                        help="also measure the throughput on a local Ray with the same worker count (needs .[ray])")
     parser.add_argument("--json", help="also write every figure to this file")
     args = parser.parse_args(argv)
     if args.workers < 1:
@@ -202,14 +210,17 @@ def main(argv=None) -> int:
         print(f"  ratio of medians {pad['ratio_median']:.2f}x; "
               f"largest input difference {pad['max_input_difference']:.2e}")
     if args.workers > 1:
-        tp = throughput(args.scenario, args.workers, args.seed)
+        backends = ("process", "ray") if args.ray else ("process",)
+        tp = throughput(args.scenario, args.workers, args.seed, backends)
         report["throughput"] = tp
-        print(f"\nthroughput, {tp['workers']} worker processes against serial "
-              f"(pool started in {tp['pool_start_s']:.1f} s):")
-        for name in ("learning", "evaluation"):
-            r = tp[name]
-            print(f"  {name:11} {r['episodes']} episodes: serial {r['serial_s']:.1f} s, "
-                  f"process {r['process_s']:.1f} s, {r['speedup']:.2f}x")
+        print(f"\nthroughput, {tp['workers']} workers against serial, same episodes:")
+        for backend in backends:
+            row = tp[backend]
+            print(f"  {backend} (pool started in {row['pool_start_s']:.1f} s)")
+            for name in ("learning", "evaluation"):
+                r = row[name]
+                print(f"    {name:11} {r['episodes']} episodes: serial {r['serial_s']:.1f} s, "
+                      f"{backend} {r['pool_s']:.1f} s, {r['speedup']:.2f}x")
     if args.json:
         from .files import write_json
         write_json(args.json, report)
