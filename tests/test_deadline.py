@@ -5,6 +5,7 @@ instead of stalling the suite."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from pathlib import Path
@@ -292,3 +293,19 @@ def test_a_failed_solve_does_not_spoil_the_next_one():
     after = within(10, fatrop.solve, guess, p, 1.0, clock="cpu")
     assert after.success, after.status
     ctrl.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="needs sched_getaffinity")
+def test_a_bounded_solve_gives_back_the_cores_it_pinned_to(planner):
+    from scbf_mujoco.control.bounded import _stay_on
+
+    before = os.sched_getaffinity(0)
+    cpu = sorted(before)[0]
+    release = _stay_on(cpu)
+    assert os.sched_getaffinity(0) == {cpu}
+    release()
+    assert os.sched_getaffinity(0) == before
+    planner.reset()
+    within(30, planner.act, np.array([0.5, 0.0, 0.0]), 0.0)
+    assert planner.last_stats.attempts                 # a solver was asked (answered or cut off)
+    assert os.sched_getaffinity(0) == before           # the solve pinned the parent and let it go
