@@ -77,6 +77,33 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def worker_cores(workers: int) -> list[int | None]:
+    """The core of each of ``workers`` worker processes: one usable core each, when there are
+    enough of them; else None for all (the scheduler spreads an oversubscribed pool better).
+
+    Why: the bounded solver keeps a process on its solver child's core during each solve
+    (same-core wake-ups, 0.6 ms a serial transition less); workers free to move could then
+    put two solves on one core. Measured (200-episode wall-clock soak, 2 workers, solves that
+    FATROP finished in time): per-solve pinning with free workers 1,820 and 1,840; workers on
+    a core each 1,833-1,943 (4 runs); no pinning at all 1,817-1,977 (4 runs)."""
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return [None] * workers
+    if workers > len(cores):
+        return [None] * workers
+    return cores[:workers]
+
+
+def stay_on_core(core: int | None) -> None:
+    """Keep this process (and the processes it forks later) on ``core``; None: leave it free."""
+    if core is not None:
+        try:
+            os.sched_setaffinity(0, {core})
+        except (AttributeError, OSError):
+            pass
+
+
 def play(env: ScbfEnv, controller: Controller, job: EpisodeJob) -> Episode:
     """Run ``job`` with this env and controller."""
     import copy
@@ -127,8 +154,11 @@ class SerialRunner(EpisodeRunner):
 # ----------------------------------------------------------------------------- processes
 
 
-def _worker_main(spec: ControllerSpec, conn: Connection) -> None:
-    """A worker process: build the controller and env once, then play the jobs it is sent."""
+def _worker_main(spec: ControllerSpec, conn: Connection, core: int | None = None) -> None:
+    """A worker process: build the controller and env once, then play the jobs it is sent.
+
+    With ``core`` it stays on that core, and so do its solver processes (forked from it)."""
+    stay_on_core(core)
     try:
         controller = spec.build()
         env = ScbfEnv(controller.scenario)
@@ -153,10 +183,11 @@ def _worker_main(spec: ControllerSpec, conn: Connection) -> None:
 
 
 class _Worker:
-    def __init__(self, ctx: Any, spec: ControllerSpec):
+    def __init__(self, ctx: Any, spec: ControllerSpec, core: int | None = None):
+        self.core = core
         self.conn, child = ctx.Pipe()
         # not a daemon: its controller runs its solvers in child processes of its own
-        self.process = ctx.Process(target=_worker_main, args=(spec, child), daemon=False)
+        self.process = ctx.Process(target=_worker_main, args=(spec, child, core), daemon=False)
         self.process.start()
         child.close()
         self.job: int | None = None          # index of the job it is playing
@@ -179,7 +210,11 @@ class ProcessRunner(EpisodeRunner):
 
     Workers are spawned (not forked: a fork would copy the caller's solver processes and
     threads) when first needed and live until :meth:`close`. A worker that dies is
-    replaced and its job played again; ``restarts`` counts the replacements."""
+    replaced and its job played again; ``restarts`` counts the replacements.
+
+    With no more workers than usable cores, each worker and its solver processes stay on a
+    core of their own (:func:`worker_cores`): a solve then never shares a core with another
+    worker's, and its two wake-ups stay on one core."""
 
     backend = "process"
 
@@ -196,8 +231,9 @@ class ProcessRunner(EpisodeRunner):
         _LIVE.add(self)
 
     def _start(self) -> None:
+        cores = worker_cores(self.workers)
         while len(self._pool) < self.workers:
-            self._pool.append(_Worker(self._ctx, self.spec))
+            self._pool.append(_Worker(self._ctx, self.spec, cores[len(self._pool)]))
 
     @property
     def worker_pids(self) -> list[int]:
@@ -258,7 +294,7 @@ class ProcessRunner(EpisodeRunner):
             queue.append(worker.job)
         worker.process.join(timeout=1)
         worker.conn.close()
-        self._pool[self._pool.index(worker)] = _Worker(self._ctx, self.spec)
+        self._pool[self._pool.index(worker)] = _Worker(self._ctx, self.spec, worker.core)
         self.restarts += 1
 
     def close(self) -> None:

@@ -51,6 +51,12 @@ def cases(episodes: int, seed: int, suite: str = "paper") -> list[SoakCase]:
 _CONTROLLERS: dict = {}
 
 
+def _take_core(cores) -> None:
+    """Pool initializer: this worker stays on the next core of the queue."""
+    from .runner import stay_on_core
+    stay_on_core(cores.get())
+
+
 def _controller(name: str, clock: str):
     """One controller per scenario and worker process (building one takes seconds)."""
     from .control.mpc import StochasticCbfMpc
@@ -150,7 +156,14 @@ def main(argv: list[str] | None = None) -> int:
                 keep(run_case(case, a.episode_steps, a.clock))
         else:
             import multiprocessing as mp
-            with cf.ProcessPoolExecutor(a.workers, mp_context=mp.get_context("spawn")) as pool:
+
+            from .runner import worker_cores
+            ctx = mp.get_context("spawn")
+            cores = ctx.Queue()
+            for core in worker_cores(a.workers):              # a core each, as the episode runner's workers
+                cores.put(core)
+            with cf.ProcessPoolExecutor(a.workers, mp_context=ctx, initializer=_take_core,
+                                        initargs=(cores,)) as pool:
                 futures = [pool.submit(run_case, c, a.episode_steps, a.clock) for c in todo]
                 for future in cf.as_completed(futures):
                     keep(future.result())

@@ -13,7 +13,7 @@ import pytest
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.evaluation import evaluate
 from scbf_mujoco.learning import exploring_jobs, learn
-from scbf_mujoco.runner import EpisodeJob, ProcessRunner, RunnerError, SerialRunner, make_runner
+from scbf_mujoco.runner import EpisodeJob, ProcessRunner, RunnerError, SerialRunner, make_runner, worker_cores
 from scbf_mujoco.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 
@@ -83,6 +83,17 @@ def test_a_killed_worker_costs_only_its_episode(controller):
         assert killed and runner.restarts == 1
         same_episodes(expected, episodes)
         same_episodes(expected[:2], runner.run(jobs[:2]))        # the pool works on after the restart
+        if hasattr(os, "sched_getaffinity") and None not in worker_cores(2):
+            # each worker on a core of its own, the replaced one on the core of the one it replaced
+            assert [os.sched_getaffinity(pid) for pid in runner.worker_pids] == [{c} for c in worker_cores(2)]
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="needs sched_getaffinity")
+def test_workers_get_a_core_each_unless_there_are_too_many():
+    usable = sorted(os.sched_getaffinity(0))
+    assert worker_cores(len(usable)) == usable
+    assert worker_cores(1) == usable[:1]
+    assert worker_cores(len(usable) + 1) == [None] * (len(usable) + 1)
 
 
 def test_an_episode_that_raises_is_reported_not_retried(controller):

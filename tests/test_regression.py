@@ -1,0 +1,58 @@
+"""What the controller does, against a recording made with the code before the speed work
+(commit 200cf08, ``tests/data/closed_loop_200cf08.npz``).
+
+Faster solves and sensitivities must not change the closed loop: exploring episodes of both
+paper scenarios, with d pi / d theta at every step, are played again and compared with the
+recording. The deadline is one that no solve reaches, so that the comparison is of the
+numerics and not of which solves a slower or faster solver finishes in time.
+
+Record again (only on purpose, from the code to be trusted):
+``SCBF_MUJOCO_COMPILE=0 python tests/test_regression.py OUT.npz``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from scbf_mujoco.control.mpc import StochasticCbfMpc
+from scbf_mujoco.rollout import run_episode
+from scbf_mujoco.sim.env import ScbfEnv
+
+RECORDING = Path(__file__).parent / "data" / "closed_loop_200cf08.npz"
+CASES = (("tracking", 0, 150), ("path_planning", 1, 80))     # scenario, noise seed, steps
+NO_DEADLINE_MS = 5000.0
+
+
+def play_cases() -> dict[str, np.ndarray]:
+    """Poses, policy inputs and d pi / d theta (0 where undefined) of each case's episode."""
+    out = {}
+    for name, seed, steps in CASES:
+        controller = StochasticCbfMpc(name, compiled=False, deadline_ms=NO_DEADLINE_MS)
+        noise = np.random.default_rng(seed).normal(0.0, [0.05, 0.3], size=(steps, 2))
+        episode = run_episode(ScbfEnv(name), controller, seed=seed, sensitivities=True, steps=steps,
+                              explore=lambda u, k: u + noise[k])
+        controller.close()
+        out[f"{name}_poses"] = episode.poses
+        out[f"{name}_inputs"] = episode.policy_inputs
+        out[f"{name}_jacobians"] = np.where(episode.jacobian_ok[:, None, None], episode.jacobians, 0.0)
+        out[f"{name}_solvers"] = np.array([s.solver for s in episode.stats])
+    return out
+
+
+def test_closed_loop_and_sensitivities_match_the_recording():
+    recorded = np.load(RECORDING)
+    played = play_cases()
+    for name, _, _ in CASES:
+        np.testing.assert_array_equal(played[f"{name}_solvers"], recorded[f"{name}_solvers"])
+        np.testing.assert_allclose(played[f"{name}_poses"], recorded[f"{name}_poses"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(played[f"{name}_inputs"], recorded[f"{name}_inputs"], rtol=0, atol=1e-6)
+        jac, ref = played[f"{name}_jacobians"], recorded[f"{name}_jacobians"]
+        scale = np.maximum(np.abs(ref).max(axis=(1, 2), keepdims=True), 1.0)     # each step's largest entry
+        assert np.all(np.abs(jac - ref) <= 1e-6 * scale), np.max(np.abs(jac - ref) / scale)
+
+
+if __name__ == "__main__":
+    np.savez_compressed(sys.argv[1], **play_cases())
