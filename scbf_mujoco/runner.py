@@ -325,7 +325,10 @@ class RayRunner(EpisodeRunner):
         self.spec, self.workers, self.address = spec, int(workers), address
         actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=-1)(_RayEpisodeActor)
         self._ray = ray
-        self._actors = [actor.remote(spec) for _ in range(self.workers)]
+        # On the local Ray started here every actor is on this machine: a core each, as the
+        # process backend's workers (worker_cores); on a cluster the cores are the nodes'.
+        cores = [None] * self.workers if address else worker_cores(self.workers)
+        self._actors = [actor.remote(spec, core) for core in cores]
 
     def run(self, jobs: Sequence[EpisodeJob], on_done: OnDone | None = None) -> list[Episode]:
         ray = self._ray
@@ -356,7 +359,8 @@ class RayRunner(EpisodeRunner):
 
 
 class _RayEpisodeActor:
-    def __init__(self, spec: ControllerSpec):
+    def __init__(self, spec: ControllerSpec, core: int | None = None):
+        stay_on_core(core)
         self.controller = spec.build()
         self.env = ScbfEnv(self.controller.scenario)
 
