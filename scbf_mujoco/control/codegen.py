@@ -76,8 +76,9 @@ def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:
     Each callback is written with its common subexpressions merged (CasADi's ``cse``): the
     same values to the last bit in 16% fewer instructions (the Hessian of the Lagrangian:
     112,145 -> 93,915 at N = 20 with 2 obstacles), which matters because the generated code
-    is straight-line and its solves are bound by fetching it. The oracle and its
-    callbacks must be SX functions (an expanded NLP)."""
+    is straight-line and its solves are bound by fetching it. Build the solver with
+    ``expand`` (SX callbacks): an MX function would be expanded to SX here, with its own,
+    different derivative code."""
     def write(name: str) -> None:
         generator = ca.CodeGenerator(name)
         for function in [solver.oracle()] + [solver.get_function(n) for n in solver.get_function()]:

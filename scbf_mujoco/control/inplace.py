@@ -36,10 +36,12 @@ class InPlace:
                 array = np.full(function.nnz_in(i), defaults.get(name, 0.0))
             self.inputs[name] = _checked(array, function.nnz_in(i), name)
             self._buffer.set_arg(i, memoryview(self.inputs[name]))
+        self._shapes: dict[str, tuple[int, int]] = {}
         for i, name in enumerate(function.name_out()):
             array = arrays.get(name, np.zeros(function.nnz_out(i)))
             self.outputs[name] = _checked(array, function.nnz_out(i), name)
             self._buffer.set_res(i, memoryview(self.outputs[name]))
+            self._shapes[name] = function.size_out(i)
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         """Copy the given inputs in, evaluate; the output arrays (overwritten by the next call).
@@ -56,8 +58,7 @@ class InPlace:
 
     def dense(self, name: str) -> np.ndarray:
         """A copy of output ``name`` in its matrix shape (it must be dense)."""
-        i = self.function.index_out(name)
-        return self.outputs[name].reshape(self.function.size_out(i), order="F").copy()
+        return self.outputs[name].reshape(self._shapes[name], order="F").copy()
 
     def stats(self) -> dict:
         """The function's statistics of the last evaluation (e.g. a solver's return status)."""
