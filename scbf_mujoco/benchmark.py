@@ -8,16 +8,17 @@ Runs a grid of (scenario, controller) cells on the same held-out seeds and write
   benchmark resumes);
 - ``benchmark.json``: every number; ``benchmark.md``: a leaderboard per scenario;
 - ``figures/pareto.png``: failure rate against tracking error (time to goal for goal tasks);
-- with ``--calibration``: the calibration of epsilon (:mod:`scbf_mujoco.calibration`),
-  ``figures/calibration.png`` and its table in ``benchmark.md``.
+- with ``--calibration``: the calibration of epsilon (:mod:`scbf_mujoco.calibration`) for every
+  chance-constrained controller of ``--controllers`` on every scenario of ``--scenarios`` at
+  ``--epsilons``, ``figures/calibration.png`` and its tables in ``benchmark.md``, and the
+  ``calibration`` rows of ``benchmark.json``.
 
-Controllers (:data:`CONTROLLERS`), all built from the same scenario (horizon, cost weights,
-input bounds, pre-stabilising gain), so that only the safety mechanism differs:
-``distance`` (MPC with ``h(x_{k+1}) >= 0`` at every stage), ``cbf`` (deterministic discrete
-CBF-MPC, linear class-K ``baselines.cbf_gamma h``), ``scbf-cantelli`` and ``scbf-gaussian``
-(the paper's, with the scenario's theta), ``scbf-learned`` (theta learned from each of the
-learning seeds; the row is the mean and spread over seeds) and ``cbf-qp`` (a one-step
-CBF-QP filter over the LQR tracking law).
+Controllers: the registry's (:mod:`scbf_mujoco.controllers`; a ``module:function`` factory of
+your own works too), all built from the same scenario (horizon, cost weights, input bounds,
+pre-stabilising gain), so that only the safety mechanism differs, and ``scbf-learned`` (the
+paper's controller with theta learned from each of the learning seeds; the row is the mean
+and spread over seeds). ``scbf-conformal`` is fitted at the scenario's eps where no fit exists
+under ``--out`` (cached in ``calibration/fits/``).
 
 Seeds: cell episodes use the evaluation seeds of ``--seed`` (``10**9 + 10_000 seed + i``,
 :mod:`scbf_mujoco.evaluation`), never used in learning; a generated layout comes from its
@@ -32,43 +33,45 @@ import math
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-SCBF = ("scbf-cantelli", "scbf-gaussian")
-CONTROLLERS = ("distance", "cbf", *SCBF, "scbf-learned", "cbf-qp")
+from .calibration import EPSILONS, FIT_EPISODES
+
+SCBF = ("scbf-cantelli", "scbf-gaussian")      # the paper's back-offs
+LEARNED = "scbf-learned"
 PAPER_SCENARIOS = ("tracking", "path_planning")
 CVAR_TAIL = 0.1     # the worst 10% of the tracking error
 
 
-def build_controller(name: str, scenario):
-    """The controller of a benchmark row, built from ``scenario``."""
-    from .control.cbf_qp import CbfQp
-    from .control.mpc import StochasticCbfMpc
+def controller_names() -> list[str]:
+    """Every row the benchmark knows: the registry's controllers and the learned one."""
+    from .controllers import names
 
-    if name == "distance":
-        return StochasticCbfMpc(scenario, safety="distance")
-    if name == "cbf":
-        return StochasticCbfMpc(scenario, safety="cbf")
-    if name in SCBF:
-        return StochasticCbfMpc(scenario, backoff=name.split("-")[1])
-    if name == "scbf-learned":
-        return StochasticCbfMpc(scenario)
-    if name == "cbf-qp":
-        return CbfQp(scenario)
-    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+    built = names()
+    return [*built[:built.index("scbf-gaussian") + 1], LEARNED, *built[built.index("scbf-gaussian") + 1:]]
+
+
+def build_controller(name: str, scenario, **options):
+    """The controller of a benchmark row, built from ``scenario`` (``scbf-learned``: the paper's
+    controller, to be given a learned theta)."""
+    from .controllers import make
+
+    return make("scbf-cantelli" if name == LEARNED else name, scenario, **options)
 
 
 def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
-    """A comma list of names (``all`` for every choice; ``scbf`` for both back-offs)."""
+    """A comma list of names (``all`` for every choice; ``scbf`` for both paper back-offs;
+    a controller may also be a ``module:function`` factory)."""
     if text == "all":
         return list(choices)
     names: list[str] = []
     for part in (p.strip() for p in text.split(",") if p.strip()):
         expanded = list(SCBF) if part == "scbf" and what == "controller" else [part]
         for name in expanded:
-            if name not in choices:
+            if name not in choices and not (what == "controller" and ":" in name):
                 raise ValueError(f"unknown {what} {name!r}; choose from {', '.join(choices)} or all")
             if name not in names:
                 names.append(name)
@@ -153,14 +156,14 @@ def cell_path(out: Path, scenario: str, controller: str) -> Path:
 
 
 def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, theta: np.ndarray | None = None,
-             backend: str | None = None) -> dict:
+             backend: str | None = None, **options) -> dict:
     """One cell: the controller on every seed; its metrics."""
     from .evaluation import evaluate
     from .runner import make_runner
     from .sim.env import ScbfEnv
 
     started = time.perf_counter()
-    controller = build_controller(controller_name, scenario)
+    controller = build_controller(controller_name, scenario, **options)
     env = ScbfEnv(scenario)
     try:
         with make_runner(controller, env, backend=backend, workers=workers) as runner:
@@ -247,7 +250,7 @@ def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
 
     n = len(results)
     fig, axes = plt.subplots(1, n, figsize=(4.8 * n, 3.8), squeeze=False)
-    markers = dict(zip(CONTROLLERS, "osD^vP"))
+    markers = dict(zip(controller_names(), "osD^vPX*"))
     for ax, (name, cells) in zip(axes[0], results.items()):
         goal = scenarios[name].task.kind == "goal"
         key = "time_to_goal" if goal else "tracking_rmse"
@@ -283,7 +286,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS),
                         help="comma list of scenario names or all (default: the paper's two)")
-    parser.add_argument("--controllers", default="all", help=f"comma list of {', '.join(CONTROLLERS)} or all")
+    parser.add_argument("--controllers", default="all",
+                        help=f"comma list of {', '.join(controller_names())}, module:function, or all")
     parser.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell (default 50)")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
     parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
@@ -292,15 +296,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="scbf-learned: a `run --seeds` folder of that scenario (default: learn now)")
     parser.add_argument("--learning-seeds", default="1-5", help="learning seeds of scbf-learned (default 1-5)")
     parser.add_argument("--calibration", action="store_true", help="also calibrate epsilon (calibration.py)")
-    parser.add_argument("--calibration-episodes", type=int, default=50, help="episodes per (eps, back-off) cell")
+    parser.add_argument("--calibration-only", action="store_true", help="the calibration study alone (no grid)")
+    parser.add_argument("--epsilons", default=",".join(f"{e:g}" for e in EPSILONS),
+                        help="eps of the calibration study (comma list)")
+    parser.add_argument("--calibration-episodes", type=int, default=100,
+                        help="episodes per calibration cell (default 100)")
+    parser.add_argument("--fit-episodes", type=int, default=FIT_EPISODES,
+                        help=f"episodes per round of a conformal fit (default {FIT_EPISODES})")
     parser.add_argument("-q", "--quiet", action="store_true")
     a = parser.parse_args(argv)
     from .protocol import parse_seeds
 
     try:
         scenario_names = parse_names(a.scenarios, available(), "scenario")
-        controller_names = parse_names(a.controllers, CONTROLLERS, "controller")
+        controllers = parse_names(a.controllers, controller_names(), "controller")
         learning_seeds = parse_seeds(a.learning_seeds)
+        epsilons = [float(e) for e in a.epsilons.split(",") if e.strip()]
+        if not epsilons or not all(0 < e < 1 for e in epsilons):
+            raise ValueError(f"--epsilons must be numbers in (0, 1), got {a.epsilons!r}")
         learned_dirs = {}
         for item in a.learned:
             name, sep, folder = item.partition("=")
@@ -309,15 +322,27 @@ def main(argv: Sequence[str] | None = None) -> int:
             learned_dirs[name] = Path(folder)
     except ValueError as err:
         parser.error(str(err))
-    if a.episodes < 1 or a.workers < 1 or a.calibration_episodes < 1:
-        parser.error("--episodes, --workers and --calibration-episodes must be >= 1")
-    return run(scenario_names, controller_names, a.episodes, a.seed, Path(a.out), a.workers, learning_seeds,
-               learned_dirs, a.calibration, a.calibration_episodes, a.quiet)
+    if a.episodes < 1 or a.workers < 1 or a.calibration_episodes < 1 or a.fit_episodes < 1:
+        parser.error("--episodes, --workers, --calibration-episodes and --fit-episodes must be >= 1")
+    calibration = Calibration(epsilons, a.calibration_episodes, a.fit_episodes) \
+        if a.calibration or a.calibration_only else None
+    return run(scenario_names, [] if a.calibration_only else controllers, a.episodes, a.seed, Path(a.out), a.workers,
+               learning_seeds, learned_dirs, calibration, a.quiet,
+               calibration_controllers=controllers)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What the calibration study of a benchmark covers (:mod:`scbf_mujoco.calibration`)."""
+
+    epsilons: tuple[float, ...] | list[float] = EPSILONS
+    episodes: int = 100
+    fit_episodes: int = FIT_EPISODES
 
 
 def run(scenario_names: list[str], controller_names: list[str], episodes: int, seed: int, out: Path, workers: int,
-        learning_seeds: list[int], learned_dirs: dict, calibration: bool, calibration_episodes: int,
-        quiet: bool = False) -> int:
+        learning_seeds: list[int], learned_dirs: dict, calibration: Calibration | None, quiet: bool = False,
+        calibration_controllers: list[str] | None = None) -> int:
     from tqdm.auto import tqdm
 
     from .evaluation import evaluation_seeds
@@ -344,7 +369,13 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
                 continue
             bar.set_postfix_str(f"{scenario_name} / {controller}")
             path.parent.mkdir(parents=True, exist_ok=True)
-            if controller == "scbf-learned":
+            options = {}
+            if controller == "scbf-conformal":
+                from .calibration import cached_fit
+
+                options["beta"] = cached_fit(out, sc, sc.epsilon, calibration.fit_episodes if calibration else
+                                             FIT_EPISODES, workers, log)["beta"]
+            if controller == LEARNED:
                 thetas = learned_thetas(sc, learned_dirs.get(scenario_name), learning_seeds, out, workers, log)
                 rows = []
                 for s, theta in thetas.items():
@@ -357,7 +388,7 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
                     rows.append(row)
                 row = over_seeds(rows)
             else:
-                row = run_cell(sc, controller, seeds, workers)
+                row = run_cell(sc, controller, seeds, workers, **options)
             write_json(path, row)
             results[scenario_name][controller] = row
             log(f"{scenario_name} / {controller}: failure {100 * row['failure_rate']:.0f}%, "
@@ -365,13 +396,22 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
             bar.update(1)
     report: dict = {"scenarios": scenario_names, "controllers": controller_names, "episodes": episodes,
                     "evaluation_seeds": [seeds[0], seeds[-1]], "learning_seeds": learning_seeds, "cells": results}
-    markdown = leaderboard(results, scenarios)
+    markdown = leaderboard(results, scenarios) if grid else ""
     (out / "figures").mkdir(exist_ok=True)
-    pareto_figure(out / "figures" / "pareto.png", results, scenarios)
-    if calibration:
-        from .calibration import calibrate, calibration_figure, calibration_table
+    if grid:
+        pareto_figure(out / "figures" / "pareto.png", results, scenarios)
+    if calibration is not None:
+        from .calibration import calibration_figure, calibration_table, study
+        from .controllers import entry
 
-        table = calibrate(out, calibration_episodes, seed, workers, log)
+        chance = [c for c in (calibration_controllers or controller_names) if c != LEARNED
+                  and entry(c).chance_constrained]
+        if not chance:
+            raise SystemExit("--calibration: none of --controllers promises the chance constraint (12)")
+        total = len(scenario_names) * len(chance) * len(calibration.epsilons)
+        with tqdm(total=total, desc="calibration", unit="cell", disable=quiet) as bar:
+            table = study(out, scenario_names, chance, calibration.epsilons, calibration.episodes, seed, workers,
+                          calibration.fit_episodes, log, on_cell=lambda: bar.update(1))
         report["calibration"] = table
         calibration_figure(out / "figures" / "calibration.png", table)
         markdown += "\n" + calibration_table(table)

@@ -9,7 +9,13 @@ from typing import TypedDict
 
 import numpy as np
 
-from .control.controller import Controller, DifferentiableController, SolveStats, solver_health
+from .control.controller import (
+    ChanceConstrainedController,
+    Controller,
+    DifferentiableController,
+    SolveStats,
+    solver_health,
+)
 from .rl_cost import rl_stage_cost
 from .scenario import Obstacle
 from .sim.env import ScbfEnv
@@ -52,6 +58,9 @@ class Episode:
     obstacles: tuple[Obstacle, ...] = ()          # the true layout of the episode (centres at t = 0)
     predicted_next: np.ndarray | None = None      # (T, 3) the plan's x_1 at each step (NaN: no plan)
     layout_seed: int | None = None                # the seed it was generated from (None: fixed layout)
+    # (T, 5, M) per step, the stage-0 chance constraint (12): planned (7a), realised (7a), its standard
+    # deviation, active, used slot (ChanceConstrainedController.last_chance_record; NaN: nothing promised)
+    chance: np.ndarray | None = None
     # per transition, ms: act (the solve), d pi / d theta, env.step (physics), the whole transition
     timings_ms: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
 
@@ -118,6 +127,7 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
     poses, inputs, policy_inputs, costs, infos, stats, jacs, jac_ok, frames = [pose], [], [], [], [], [], [], [], []
     predicted_next = []
     timings = []
+    chance = [] if isinstance(controller, ChanceConstrainedController) else None
     for k in range(n):
         started = time.perf_counter()
         t = k * scenario.Ts
@@ -140,6 +150,8 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
         stepping = time.perf_counter()
         pose, _, terminated, truncated, info = env.step(u)
         stepped = time.perf_counter()
+        if chance is not None:
+            chance.append(controller.last_chance_record(pose))
         _, u_ref = reference(scenario, np.array([t]))
         costs.append(rl_stage_cost(scenario, pose, u, info["x_ref"], u_ref[0], info))
         poses.append(pose)
@@ -153,11 +165,16 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
             break
     poses = np.array(poses)
     costs = np.array(costs)
+    width = next((c.shape[1] for c in chance or () if c is not None), 0)
+    if width:
+        chance = np.array([np.full((5, width), np.nan) if c is None else c for c in chance])
+    else:
+        chance = None                             # nothing was promised at any step
     metrics = episode_metrics(env, poses, costs, infos, stats, scenario.learning.discount)
     return Episode(poses=poses, inputs=np.array(inputs), policy_inputs=np.array(policy_inputs), costs=costs,
                    infos=infos, stats=stats, metrics=metrics,
                    jacobians=np.array(jacs) if sensitivities else None,
                    jacobian_ok=np.array(jac_ok) if sensitivities else None, frames=frames,
                    obstacles=env.obstacles, layout_seed=reset_info.get("layout_seed"),
-                   predicted_next=np.array(predicted_next).reshape(-1, 3),
+                   predicted_next=np.array(predicted_next).reshape(-1, 3), chance=chance,
                    timings_ms=1000 * np.array(timings).reshape(-1, 4))

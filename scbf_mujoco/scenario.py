@@ -28,8 +28,11 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
     import tomli as tomllib
 
-BACKOFF_KINDS = ("cantelli", "gaussian")     # eq. (13) distribution-free, eq. (19) Gaussian
-DEADLINE_CLOCKS = ("cpu", "wall")
+BACKOFF_KINDS = ("cantelli", "gaussian", "conformal")   # eq. (13), eq. (19), a quantile measured in MuJoCo
+VARIANCES = ("paper", "one_step")   # of the condition (7a): (18b) as in the paper, or of (7a) itself (cbf.py)
+# What bounds a solve: "iterations" (each solver's max_iter: the same work on every machine, so the
+# same numbers), "cpu" (the solvers' CPU time) or "wall" (real time, what a robot needs).
+BUDGETS = ("iterations", "cpu", "wall")
 TASK_KINDS = ("tracking", "goal")
 THETA_SHARING = ("per_obstacle", "shared")   # theta per obstacle of a fixed layout, or one set for all
 PHYSICS_MARGIN_MS = 10.0   # of each control period, kept for the physics step and the rest of the loop
@@ -140,6 +143,8 @@ class ControllerConfig:
     horizon: int = 20
     gamma: float = 1.0
     backoff: str = "cantelli"
+    variance: str = "paper"       # VARIANCES; a conformal back-off always uses "one_step"
+    calibration: str = ""         # conformal: the fitted beta's file (python -m scbf_mujoco.calibration fit)
     kappa: tuple[float, ...] = (0.3, 0.01)
     slack_penalty: float = 1000.0
     Q: tuple[float, float, float] = (10.0, 10.0, 1.0)
@@ -152,7 +157,10 @@ class ControllerConfig:
     max_obstacles: int = 0        # obstacle slots of the NLP; the nearest obstacles fill them (0: none)
     theta_sharing: str = "per_obstacle"
     deadline_ms: float = 90.0     # per control step; default 1000 Ts - PHYSICS_MARGIN_MS
-    deadline_clock: str = "cpu"   # "cpu": the solvers' CPU time (load-independent); "wall": real time
+    budget: str = "iterations"    # BUDGETS: what cuts a solve short (control/mpc.py)
+    fatrop_max_iter: int = 200    # the iteration budget of the first-choice solver
+    ipopt_max_iter: int = 300     # and of the fallback
+    net_ms: float = 3000.0        # "iterations": CPU time after which a solve is cut anyway (FATROP can loop)
 
 
 @dataclass(frozen=True)
@@ -408,6 +416,8 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
         horizon=r.integer("horizon", d.horizon, ge=2),
         gamma=r.number("gamma", d.gamma, gt=0.0, le=1.0),
         backoff=r.string("backoff", d.backoff, choices=BACKOFF_KINDS),
+        variance=r.string("variance", d.variance, choices=VARIANCES),
+        calibration=r.string("calibration", d.calibration),
         kappa=r.vector("kappa", None, d.kappa, gt=0.0, le=1.0),
         slack_penalty=r.number("slack_penalty", d.slack_penalty, gt=0.0),
         Q=r.vector("Q", 3, d.Q, ge=0.0),
@@ -420,7 +430,10 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
         max_obstacles=r.integer("max_obstacles", slots, ge=0),
         theta_sharing=r.string("theta_sharing", sharing, choices=THETA_SHARING),
         deadline_ms=r.number("deadline_ms", default_deadline_ms(Ts), gt=0.0, le=1000.0 * Ts),
-        deadline_clock=r.string("deadline_clock", d.deadline_clock, choices=DEADLINE_CLOCKS),
+        budget=r.string("budget", d.budget, choices=BUDGETS),
+        fatrop_max_iter=r.integer("fatrop_max_iter", d.fatrop_max_iter, ge=1),
+        ipopt_max_iter=r.integer("ipopt_max_iter", d.ipopt_max_iter, ge=1),
+        net_ms=r.number("net_ms", d.net_ms, gt=0.0),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")

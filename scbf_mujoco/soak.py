@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .control.controller import HEALTH_KEYS
+from .scenario import BUDGETS
 
 SUITES = {"paper": (("tracking", "path_planning"), (1.0, 2.0, 3.0)),
           "layouts": (("forest_sparse", "forest_dense", "sidewalk", "crossing"), (1.0, 3.0))}
@@ -61,7 +62,7 @@ def _controller(name: str, clock: str):
     """One controller per scenario and worker process (building one takes seconds)."""
     from .control.mpc import StochasticCbfMpc
     if (name, clock) not in _CONTROLLERS:
-        _CONTROLLERS[name, clock] = StochasticCbfMpc(name, deadline_clock=clock)
+        _CONTROLLERS[name, clock] = StochasticCbfMpc(name, budget=clock)
     return _CONTROLLERS[name, clock]
 
 
@@ -124,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="paper: the two paper scenarios; layouts: the generated-layout scenarios")
     parser.add_argument("--episode-steps", type=int, help="shorten the episodes (default: the scenarios')")
     parser.add_argument("--out", default="runs/soak", help="output folder (default runs/soak)")
-    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
-                        help="what the deadline limits (default wall: the real-time guarantee)")
+    parser.add_argument("--budget", "--clock", dest="clock", choices=BUDGETS, default="wall",
+                        help="what bounds a solve (default wall: the real-time guarantee a robot needs)")
     a = parser.parse_args(argv)
     if a.episodes < 1 or a.workers < 1:
         parser.error("--episodes and --workers must be >= 1")

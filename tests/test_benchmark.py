@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from scbf_mujoco import benchmark
-from scbf_mujoco.calibration import calibration_cell, stage0_values
+from scbf_mujoco.calibration import fit_path
 from scbf_mujoco.control import cbf
 from scbf_mujoco.control.cbf_qp import CbfQp
 from scbf_mujoco.control.controller import Controller
@@ -101,32 +101,6 @@ def test_cbf_qp_keeps_h_nonnegative_on_a_noise_free_approach():
     assert nominal[0] > 0.5                                            # the LQR law alone would drive on
 
 
-def test_calibration_values_are_the_cbf_condition_at_the_realised_poses():
-    ctrl = StochasticCbfMpc("path_planning", **SLOW_OK)
-    ep = run_episode(ScbfEnv("path_planning"), ctrl, seed=3, steps=30)
-    realised, planned = stage0_values(ctrl, ep)
-    theta = ctrl.theta0
-    k1, k3 = theta[ctrl.layout.index("kappa")][:2]
-    o = ctrl.scenario.obstacles[0]
-    r = theta[ctrl.layout.index("radius")][0] + ctrl.footprint
-
-    def h(p):
-        return (p[0] - o.center[0]) ** 2 + (p[1] - o.center[1]) ** 2 - r ** 2
-
-    for k in (0, 10, 29):
-        hk = h(ep.poses[k])
-        assert realised[k, 0] == pytest.approx(h(ep.poses[k + 1]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
-        assert planned[k, 0] == pytest.approx(h(ep.predicted_next[k]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
-
-
-def test_a_calibration_cell_counts_what_it_saw():
-    row = calibration_cell(0.3, "gaussian", [10**9 + 7], workers=1)
-    assert row["episodes"] == 1 and row["pairs"] == 120 * 2
-    assert 0.0 <= row["violation_all"] <= 1.0
-    assert row["active_pairs"] <= row["pairs"]
-    assert row["failure_rate"] in (0.0, 1.0)
-
-
 def test_ci_sized_benchmark_writes_a_leaderboard_and_resumes(tmp_path):
     lay = layout(load("tracking"))
     theta = lay.initial.copy()
@@ -134,19 +108,22 @@ def test_ci_sized_benchmark_writes_a_leaderboard_and_resumes(tmp_path):
     (tmp_path / "learned" / "seed-1").mkdir(parents=True)
     save_json(tmp_path / "learned" / "seed-1" / "theta.json", lay, theta)
     out = tmp_path / "bench"
+    fit_path(out, "tracking", 0.1).parent.mkdir(parents=True)
+    fit_path(out, "tracking", 0.1).write_text(json.dumps({"eps": 0.1, "beta": 1.0}))   # a cached conformal fit
     args = ["--episodes", "2", "--scenarios", "tracking", "--out", str(out), "--workers", "1", "-q",
             "--learned", f"tracking={tmp_path / 'learned'}", "--learning-seeds", "1"]
     assert benchmark.main(args) == 0
     report = json.loads((out / "benchmark.json").read_text())
     cells = report["cells"]["tracking"]
-    assert list(cells) == list(benchmark.CONTROLLERS)
+    assert list(cells) == benchmark.controller_names()
+    assert {"scbf-onestep", "scbf-conformal"} <= set(cells)
     for name, row in cells.items():
         assert row["episodes"] == 2 and 0.0 <= row["failure_rate"] <= 1.0, name
         assert np.isfinite(row["tracking_rmse"]) and np.isfinite(row["solve_ms_median"]), name
     assert cells["scbf-learned"]["learning_seeds"] == [1]
     assert cells["cbf-qp"]["solve_ms_median"] < cells["scbf-cantelli"]["solve_ms_median"]
     text = (out / "benchmark.md").read_text()
-    assert "## tracking" in text and all(f"| {name} |" in text for name in benchmark.CONTROLLERS)
+    assert "## tracking" in text and all(f"| {name} |" in text for name in cells)
     assert (out / "figures" / "pareto.png").stat().st_size > 10_000
     stamp = (out / "cells" / "tracking" / "distance.json").stat().st_mtime_ns
     assert benchmark.main(args) == 0                       # everything done: nothing is run again

@@ -329,20 +329,23 @@ def test_every_controller_satisfies_the_protocol_and_runs_an_episode():
 
 
 def test_parameter_vector_packs_and_unpacks(planner):
-    """p = [x0, x_ref, u_ref, obstacles, theta]: unpacking inverts packing, for NumPy and CasADi symbols."""
+    """p = [x0, x_ref, u_ref, obstacles, beta, theta]: unpacking inverts packing, for NumPy and CasADi symbols."""
     ocp = planner.ocp
     N = planner.horizon
     rng = np.random.default_rng(0)
     x0, x_ref, u_ref, theta = rng.normal(size=3), rng.normal(size=(N + 1, 3)), rng.normal(size=(N, 2)), planner.theta0
     obstacles = rng.normal(size=(ocp.n_obs, 6))
-    p = ocp.pack_parameters(x0, x_ref, u_ref, obstacles, theta)
+    beta = 0.75
+    p = ocp.pack_parameters(x0, x_ref, u_ref, obstacles, theta, beta)
     assert p.size == ocp.p.numel()
-    for packed, unpacked in zip((x0, x_ref, u_ref, obstacles, theta), ocp.unpack_parameters(p), strict=True):
+    for packed, unpacked in zip((x0, x_ref, u_ref, obstacles, beta, theta), ocp.unpack_parameters(p), strict=True):
         np.testing.assert_array_equal(packed, unpacked)
+    assert ocp.unpack_parameters(ocp.pack_parameters(x0, x_ref, u_ref, obstacles, theta))[4] == ocp.beta
     symbolic = ocp.unpack_parameters(ocp.p)
     f = ca.Function("unpack", [ocp.p], list(symbolic))
-    x0_s, x_ref_s, u_ref_s, obstacles_s, theta_s = (np.array(v) for v in f(p))
+    x0_s, x_ref_s, u_ref_s, obstacles_s, beta_s, theta_s = (np.array(v) for v in f(p))
     np.testing.assert_array_equal(x_ref_s.T, x_ref)
     np.testing.assert_array_equal(u_ref_s.T, u_ref)
     np.testing.assert_array_equal(obstacles_s.T, obstacles)
+    assert beta_s.item() == beta
     np.testing.assert_array_equal(theta_s.ravel(), theta)

@@ -19,7 +19,7 @@ from scbf_mujoco.rollout import run_episode
 from scbf_mujoco.scenario import ScenarioError
 from scbf_mujoco.sim.env import ScbfEnv
 
-HANG = Path(__file__).resolve().parents[2] / "shared" / "repro" / "fatrop-hang" / "solve_inputs.npz"
+HANG = Path(__file__).resolve().parent / "data" / "fatrop-hang" / "solve_inputs.npz"   # a solve that never returns
 
 
 def within(seconds: float, fn, *args, **kwargs):
@@ -44,7 +44,7 @@ def within(seconds: float, fn, *args, **kwargs):
 
 @pytest.fixture(scope="module")
 def planner():
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_clock="wall")   # the real-time guarantee
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, budget="wall")   # the real-time guarantee
     yield ctrl
     ctrl.close()
 
@@ -55,7 +55,7 @@ def hang_inputs(planner):
     the obstacles were constants of the NLP, so their slots (path planning's two fixed obstacles,
     which do not move) go in between u_ref and theta."""
     if not HANG.is_file():
-        pytest.skip(f"{HANG} is not here (it lives in the steering repo's shared/)")
+        pytest.skip(f"{HANG} is missing")
     d = dict(np.load(HANG))
     ocp, n_theta = planner.ocp, planner.layout.size
     old = d["p"]
@@ -103,7 +103,7 @@ def test_act_answers_the_captured_hang_within_its_deadline(planner, hang_inputs)
 
 def test_cpu_clock_cuts_off_the_captured_hang_too(hang_inputs):
     d = hang_inputs
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_clock="cpu")
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, budget="cpu")
     try:
         started = time.perf_counter()
         attempt = within(10, ctrl.solvers["fatrop"].solve, d["guess"], d["p"], 0.1, clock="cpu")
@@ -113,9 +113,34 @@ def test_cpu_clock_cuts_off_the_captured_hang_too(hang_inputs):
         ctrl.close()
 
 
+def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
+    """Under the "iterations" budget the only time limit is the net (``net_ms`` of CPU time): it
+    ends FATROP's endless loop, IPOPT then solves within its iteration limit, and the cut is
+    counted as a net cut (the one thing that can make two runs differ)."""
+    from dataclasses import replace
+
+    from scbf_mujoco.scenario import load
+
+    d = hang_inputs
+    base = load("path_planning")
+    sc = base.replace(controller=replace(base.controller, net_ms=400.0))
+    ctrl = StochasticCbfMpc(sc, compiled=False, budget="iterations")
+    try:
+        started = time.perf_counter()
+        solution = within(20, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
+        wall_s = time.perf_counter() - started
+        st = solution.stats
+        assert st.attempts == ("fatrop:timeout", "ipopt:success") and st.solver == "ipopt"
+        assert st.net_cuts == 1 and solver_health([st])["net_cuts"] == 1
+        assert st.attempt_iterations[1] <= sc.controller.ipopt_max_iter
+        assert 0.4 <= wall_s < 4.0          # the net (CPU time), then IPOPT's iterations
+    finally:
+        ctrl.close()
+
+
 def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
     d = hang_inputs
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_ms=600.0, deadline_clock="wall")
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_ms=600.0, budget="wall")
     try:
         solution = within(10, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
         st = solution.stats
@@ -227,7 +252,7 @@ def test_cpu_clock_an_answer_past_the_limit_is_a_timeout(monkeypatch):
     """On the CPU clock the outcome depends on the solver's CPU time only, not on when the check
     ran: a solver that answers after its limit (the check came late) is a timeout, and the
     solver process is kept (it answered)."""
-    ctrl = StochasticCbfMpc("tracking", compiled=False, deadline_clock="cpu")
+    ctrl = StochasticCbfMpc("tracking", compiled=False, budget="cpu")
     fatrop = ctrl.solvers["fatrop"]
     p = ctrl.parameters(np.array([0.5, 0.0, 0.0]), 0.0, ctrl.theta0)
     guess = np.asarray(ctrl.ocp.initial_guess(p)).ravel()
@@ -267,7 +292,7 @@ class _LateTimeout:
 def test_cpu_clock_charges_a_cut_off_solver_its_limit_not_its_overshoot(overshoot_ms):
     """The second solver's limit must not depend on how late the first was stopped."""
     from scbf_mujoco.control.mpc import FIRST_CHOICE_SHARE, RESERVE_MS
-    ctrl = StochasticCbfMpc("tracking", compiled=False, deadline_clock="cpu")
+    ctrl = StochasticCbfMpc("tracking", compiled=False, budget="cpu")
     saved = dict(ctrl.solvers)
     try:
         ctrl.solvers = {n: _LateTimeout(n, overshoot_ms) for n in saved}
@@ -283,7 +308,7 @@ def test_cpu_clock_charges_a_cut_off_solver_its_limit_not_its_overshoot(overshoo
 def test_a_failed_solve_does_not_spoil_the_next_one():
     """A failed solve (here: NaN parameters) replaces the solver process, so the next ordinary
     solve starts clean (with the failed process kept, FATROP's next solve never returned)."""
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_clock="cpu")
+    ctrl = StochasticCbfMpc("path_planning", compiled=False, budget="cpu")
     fatrop = ctrl.solvers["fatrop"]
     p = ctrl.parameters(np.array([0.5, -0.2, 0.1]), 0.0, ctrl.theta0)
     guess = np.asarray(ctrl.ocp.initial_guess(p)).ravel()

@@ -34,11 +34,10 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..scenario import DEADLINE_CLOCKS
 from .inplace import InPlace
 
 CAN_FORK = "fork" in mp.get_all_start_methods()
-CLOCKS = DEADLINE_CLOCKS        # what a limit limits: the solver's CPU time or real time
+CLOCKS = ("cpu", "wall")        # what a limit limits: the solver's CPU time or real time
 WALL_BACKSTOP = (10.0, 1.0)   # a CPU-time limit also ends after max(10 x limit, 1 s) of wall time
 WARM_UP_LIMIT_S = 30.0
 CHILD_NICENESS = 5

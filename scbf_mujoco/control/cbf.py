@@ -14,9 +14,12 @@ from ..scenario import BACKOFF_KINDS as BACKOFFS
 
 def backoff(eps: float, kind: str = "cantelli") -> float:
     """Back-off coefficient beta_i: Cantelli sqrt((1-eps)/eps) (Prop. 1), or Gaussian
-    sqrt(2) erfinv(1 - 2 eps), eq. (19)."""
+    sqrt(2) erfinv(1 - 2 eps), eq. (19). A "conformal" beta is measured, not computed
+    (:mod:`scbf_mujoco.calibration`)."""
     if kind not in BACKOFFS:
         raise ValueError(f"back-off kind must be one of {', '.join(BACKOFFS)}, got {kind!r}")
+    if kind == "conformal":
+        raise ValueError("a conformal beta is fitted in MuJoCo (python -m scbf_mujoco.calibration fit), not computed")
     if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not 0.0 < eps < 1.0:
         raise ValueError(f"probability level eps must be in (0, 1), got {eps!r}")
     if kind == "cantelli":
@@ -72,5 +75,33 @@ def variance_floor() -> float:
 
 def stochastic_margin(C, Sigma, beta: float):
     """Right-hand side of (13)/(21d): beta sqrt(C Sigma C^T), guarded against indefinite Sigma."""
-    variance = ca.mtimes([C, Sigma, C.T])
-    return beta * ca.sqrt(ca.fmax(variance, 0.0) + variance_floor())
+    return beta * paper_std(C, Sigma)
+
+
+CONDITION_STD_FLOOR = 1e-3   # m^2: floor of the one-step standard deviation (the robot at rest has none)
+
+
+def condition_std(x_k, x_next, center: Sequence, radius, coeffs, A_cl, Sigma, G, Lambda,
+                  center_next: Sequence | None = None):
+    """Standard deviation of the condition (7a) itself, c_k = h(x_{k+1}) - h(x_k) + kappa(h(x_k)),
+    linearised about the plan, with x_{k+1} = f(x_k, u_k + K e_k) + G d random given x_k:
+
+        Var[c_k] ~= g_k Sigma_k g_k^T + C_{k+1} G Lambda G^T C_{k+1}^T,
+        g_k = grad h(x_{k+1}) A_k - grad h(x_k) + kappa'(h(x_k)) grad h(x_k),  C_{k+1} = grad h(x_{k+1})
+
+    (A_k the closed-loop Jacobian of (22), feedback included). It replaces (18b), which takes
+    C Sigma_k C^T with C of (20) and so has no variance at all at stage 0 (Sigma_0 = 0),
+    although (7a) involves the random x_{k+1}. The noise of (37) is multiplicative in v, so
+    a robot at rest has Var = 0: the result is sqrt(Var + CONDITION_STD_FLOOR^2), which keeps
+    the square root smooth and a score divided by it finite."""
+    center_next = center if center_next is None else center_next
+    h_k = safety(x_k, center, radius)
+    grad_k, grad_next = safety_gradient(x_k, center), safety_gradient(x_next, center_next)
+    g = grad_next @ A_cl - grad_k + kappa_prime(h_k, coeffs) * grad_k
+    variance = ca.mtimes([g, Sigma, g.T]) + ca.mtimes([grad_next, G, Lambda, G.T, grad_next.T])
+    return ca.sqrt(ca.fmax(variance, 0.0) + CONDITION_STD_FLOOR ** 2)
+
+
+def paper_std(C, Sigma):
+    """sqrt(C Sigma C^T) of (13)/(18b), guarded against an indefinite Sigma of an NLP iterate."""
+    return ca.sqrt(ca.fmax(ca.mtimes([C, Sigma, C.T]), 0.0) + variance_floor())

@@ -22,9 +22,12 @@ class SolveStats:
     """What one call of :meth:`StochasticCbfMpc.act` did.
 
     ``attempts`` lists each solver tried and how it ended, e.g.
-    ``("fatrop:timeout", "ipopt:success")``; ``timeouts`` counts the ones cut off at
-    their time limit. ``solve_ms`` is the whole call, parameters to plan;
-    ``deadline_missed`` says whether it took longer than ``deadline_ms``."""
+    ``("fatrop:timeout", "ipopt:success")``, with the iterations of each in
+    ``attempt_iterations``; ``timeouts`` counts the ones cut off at their time limit, and
+    ``net_cuts`` those of them cut by the CPU-time net of the "iterations" budget (the one
+    thing that can still make two runs of a seed differ). ``solve_ms`` is the whole call,
+    parameters to plan; ``deadline_missed`` says whether it took longer than ``deadline_ms``
+    (both timing fields: they differ from run to run)."""
 
     solve_ms: float
     iterations: int
@@ -35,18 +38,21 @@ class SolveStats:
     max_slack: float
     attempts: tuple[str, ...] = ()
     timeouts: int = 0
+    attempt_iterations: tuple[int, ...] = ()
+    net_cuts: int = 0
     deadline_ms: float = float("inf")
     deadline_missed: bool = False
 
 
-HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "previous_plan",
+HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "net_cuts", "previous_plan",
                "deadline_misses")
 
 
 def solver_health(stats: Iterable[SolveStats]) -> dict[str, int]:
     """Counts over steps: solves; first-choice solver succeeded / failed (its timeouts included);
-    rescued by the second solver; attempts cut off at their time limit; steps that applied the
-    shifted previous plan (both failed); steps past their deadline."""
+    rescued by the second solver; attempts cut off at their time limit, and those of them cut by
+    the net of the "iterations" budget; steps that applied the shifted previous plan (both
+    failed); steps past their deadline on the wall clock (a timing field)."""
     counts = dict.fromkeys(HEALTH_KEYS, 0)
     for s in stats:
         counts["solves"] += 1
@@ -54,6 +60,7 @@ def solver_health(stats: Iterable[SolveStats]) -> dict[str, int]:
         counts["first_choice_failed"] += int(s.fallback)
         counts["rescued"] += int(s.fallback and s.success)
         counts["timeouts"] += s.timeouts
+        counts["net_cuts"] += s.net_cuts
         counts["previous_plan"] += int(not s.success)
         counts["deadline_misses"] += int(s.deadline_missed)
     return counts
@@ -113,3 +120,13 @@ class DifferentiableController(Controller, Protocol):
 
     def prepare_sensitivity(self) -> None:
         """Get the derivative's machinery ready now (e.g. compile it) rather than at its first use."""
+
+
+@runtime_checkable
+class ChanceConstrainedController(Controller, Protocol):
+    """A controller that promises the chance constraint (12) at stage 0 and can say, after the
+    step, what it promised and what happened (the calibration study needs it)."""
+
+    def last_chance_record(self, x_next: np.ndarray) -> np.ndarray | None:
+        """(5, M): planned (7a), realised (7a) at ``x_next``, its standard deviation, active,
+        used slot; one column per obstacle slot (None where nothing was promised)."""

@@ -22,11 +22,11 @@ import casadi as ca
 import numpy as np
 
 from ..layout import PERCEIVED_FIELDS, perceived_obstacles
-from ..scenario import Scenario, load
+from ..scenario import BUDGETS, Scenario, load
 from ..sim.reference import reference
 from ..sim.world import robot_geometry
 from . import codegen
-from .bounded import CLOCKS, Attempt, BoundedSolver
+from .bounded import Attempt, BoundedSolver
 from .controller import ControllerSpec, SolveStats
 from .dynamics import NU, NX
 from .inplace import InPlace
@@ -52,15 +52,15 @@ class Solution:
     g: np.ndarray = field(repr=False)          # constraint values at w
 
 
-def _solver_options(name: str, tol: float, equality: list[bool], wall_s: float) -> dict:
+def _solver_options(name: str, tol: float, equality: list[bool], wall_s: float, max_iter: int) -> dict:
     """Iteration limits for both; IPOPT also stops itself at ``wall_s``. FATROP has no wall-time
-    option and a restoration loop that no option bounds: :mod:`scbf_mujoco.bounded` cuts it off."""
+    option and a restoration loop that no option bounds: :mod:`scbf_mujoco.control.bounded` cuts it off."""
     common = {"expand": True, "print_time": False, "error_on_fail": False}
     if name == "fatrop":
         return {**common, "structure_detection": "auto", "equality": equality,
-                "fatrop": {"print_level": 0, "tol": tol, "max_iter": 200, "mu_init": 1e-4,
+                "fatrop": {"print_level": 0, "tol": tol, "max_iter": max_iter, "mu_init": 1e-4,
                            "bound_push": 1e-4, "bound_frac": 1e-4}}
-    return {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": 500,
+    return {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter,
                                 "warm_start_init_point": "no", "max_wall_time": wall_s}}
 
 
@@ -109,17 +109,28 @@ class StochasticCbfMpc:
 
     Args:
         scenario: a scenario name, path or :class:`~scbf_mujoco.scenario.Scenario`.
-        backoff: "cantelli" (13) or "gaussian" (19); default the scenario's.
+        backoff: "cantelli" (13), "gaussian" (19) or "conformal" (a beta measured in MuJoCo,
+            :mod:`scbf_mujoco.calibration`); default the scenario's.
+        variance: what the back-off multiplies: "paper" (18b) or "one_step" (the variance of
+            the condition (7a) itself, :func:`scbf_mujoco.control.cbf.condition_std`); default
+            the scenario's; a conformal back-off always takes "one_step".
+        beta: the back-off coefficient, overriding the one of ``backoff`` (a conformal back-off
+            reads it from the scenario's ``controller.calibration`` file when not given).
         horizon: N; default the scenario's.
         solver: the first-choice solver, "fatrop" or "ipopt".
         tol: the solvers' convergence tolerance.
         compiled: compiled NLP callbacks (:mod:`scbf_mujoco.codegen`); default when a C
             compiler is there.
         deadline_ms: time per call of :meth:`act`, > RESERVE_MS.
-        deadline_clock: "cpu" (default: the scenario's) limits the solvers' CPU time, so
-            that results do not depend on how busy the machine is (simulation, learning,
-            benchmarks); "wall" limits real time, as a robot needs. Either way no solve
-            runs unbounded, and ``deadline_missed`` compares the call's wall time.
+        budget: what cuts a solve short (default: the scenario's ``controller.budget``).
+            "iterations": each solver's iteration limit (``fatrop_max_iter``,
+            ``ipopt_max_iter``) and nothing else, so that a seed gives the same numbers on
+            a fast and a slow machine (learning, evaluation, benchmarks); a CPU-time net
+            (``net_ms``) still ends a solver that loops inside an iteration, and every
+            time it does so is counted (``SolveStats.net_cuts``). "cpu": the deadline limits
+            the solvers' CPU time (independent of the load, not of the machine's speed).
+            "wall": the deadline limits real time, as a robot needs (and the soak).
+            ``deadline_missed`` always compares the call's wall time with the deadline.
         isolate: run the solvers in child processes, so that they can be cut off
             (default: where ``fork`` exists; otherwise the deadline cannot be enforced).
         safety: "scbf" (the paper's), or the deterministic baselines "cbf" and "distance"
@@ -128,36 +139,45 @@ class StochasticCbfMpc:
 
     def __init__(self, scenario: str | Scenario, backoff: str | None = None, horizon: int | None = None,
                  solver: str = "fatrop", tol: float = 1e-6, compiled: bool | None = None,
-                 deadline_ms: float | None = None, isolate: bool | None = None, deadline_clock: str | None = None,
-                 safety: str = "scbf"):
+                 deadline_ms: float | None = None, isolate: bool | None = None, budget: str | None = None,
+                 safety: str = "scbf", variance: str | None = None, beta: float | None = None):
         self.scenario = load(scenario)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
         self.deadline_ms = float(self.scenario.controller.deadline_ms if deadline_ms is None else deadline_ms)
         if not math.isfinite(self.deadline_ms) or self.deadline_ms <= RESERVE_MS:
             raise ValueError(f"deadline_ms must be a number > {RESERVE_MS:g}, got {deadline_ms!r}")
-        self.deadline_clock = deadline_clock or self.scenario.controller.deadline_clock
-        if self.deadline_clock not in CLOCKS:
-            raise ValueError(f"deadline_clock must be one of {', '.join(CLOCKS)}, got {deadline_clock!r}")
+        self.budget = budget or self.scenario.controller.budget
+        if self.budget not in BUDGETS:
+            raise ValueError(f"budget must be one of {', '.join(BUDGETS)}, got {budget!r}")
+        # the clock the bounded solvers' limits are read on (the net of "iterations" is CPU time)
+        self._clock = "wall" if self.budget == "wall" else "cpu"
         self.backoff = backoff or self.scenario.controller.backoff
+        self.variance = "one_step" if self.backoff == "conformal" else (variance or self.scenario.controller.variance)
+        if beta is None and self.backoff == "conformal" and safety == "scbf":
+            beta = fitted_beta(self.scenario)
         self.horizon = int(horizon or self.scenario.controller.horizon)
         self.spec = ControllerSpec(type(self), self.scenario, (
             ("backoff", self.backoff), ("horizon", self.horizon), ("solver", solver), ("tol", tol),
             ("compiled", compiled), ("deadline_ms", self.deadline_ms), ("isolate", isolate),
-            ("deadline_clock", self.deadline_clock), ("safety", safety)))
+            ("budget", self.budget), ("safety", safety), ("variance", self.variance), ("beta", beta)))
         self.safety = safety
         self.footprint = robot_geometry(self.scenario).footprint_radius
-        self.ocp = build_ocp(self.scenario, self.horizon, self.backoff, self.footprint, safety)
+        self.ocp = build_ocp(self.scenario, self.horizon, self.backoff if safety == "scbf" else "cantelli",
+                             self.footprint, safety, self.variance, beta)
+        self.beta = self.ocp.beta
         nlp = {"x": self.ocp.w, "p": self.ocp.p, "f": self.ocp.f, "g": self.ocp.g}
         order = [solver] + [s for s in SOLVERS if s != solver]
         self.compiled = codegen.enabled() if compiled is None else bool(compiled)
         equality = self.ocp.equality.tolist()
-        # IPOPT's own wall-time stop is the deadline only when real time is what is limited; under
-        # the CPU clock a busy machine would otherwise cut IPOPT where the clock says it may go on.
-        wall_s = self.deadline_ms / 1000 if self.deadline_clock == "wall" else max(10 * self.deadline_ms / 1000, 1.0)
+        cc = self.scenario.controller
+        # IPOPT's own wall-time stop is the deadline only when real time is what is limited;
+        # otherwise a busy or slow machine would cut IPOPT where the budget says it may go on.
+        wall_s = self.deadline_ms / 1000 if self.budget == "wall" else 10 * max(cc.net_ms, self.deadline_ms) / 1000
+        max_iter = {"fatrop": cc.fatrop_max_iter, "ipopt": cc.ipopt_max_iter}
 
         def options(name: str) -> dict:
-            return _solver_options(name, tol, equality, wall_s)
+            return _solver_options(name, tol, equality, wall_s, max_iter[name])
 
         nlpsols = {name: ca.nlpsol(f"scbf_{name}", name, nlp, options(name)) for name in order}
         if self.compiled:
@@ -242,7 +262,7 @@ class StochasticCbfMpc:
         x = np.asarray(x, dtype=float).reshape(NX).copy()
         x[2] += 2 * np.pi * np.round((x_ref[0, 2] - x[2]) / (2 * np.pi))
         slots = obstacle_slots(obstacles, x, self.ocp.n_obs, keep_order=not self.layout.shared)
-        return self.ocp.pack_parameters(x, x_ref, u_ref[:self.horizon], slots, theta)
+        return self.ocp.pack_parameters(x, x_ref, u_ref[:self.horizon], slots, theta, self.beta)
 
     def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """x_ref (N+1, 3) and u_ref (N+1, 2) over the horizon from t, remembered per t: episodes
@@ -337,33 +357,13 @@ class StochasticCbfMpc:
         x, t, theta = self._checked(x, t, theta)
         p = self.parameters(x, t, theta, self._checked_obstacles(obstacles, t))
         guess = self._warm_start(p) if warm_start is None else np.asarray(warm_start, dtype=float).ravel()
-        budget_s = (self.deadline_ms - RESERVE_MS) / 1000
-        attempts: list[Attempt] = []
-        result = None
-        charged_s = 0.0           # CPU clock: what the attempts so far used of the budget
-        for n, name in enumerate(self._order):
-            if self.deadline_clock == "wall":
-                left = budget_s - (time.perf_counter() - start)
-            else:
-                left = budget_s - charged_s
-            limit = min(left, FIRST_CHOICE_SHARE * budget_s) if n < len(self._order) - 1 else left
-            if limit <= 0:
-                attempts.append(Attempt(name, "timeout", "no time left in this step's deadline", 0, 0.0))
-                continue
-            attempt = self.solvers[name].solve(guess, p, limit, clock=self.deadline_clock)
-            attempts.append(attempt)
-            # A cut-off attempt is charged its limit, not the CPU time measured when it was stopped:
-            # that measurement varies by milliseconds from run to run, and with it the next
-            # solver's limit and, at the margin, the outcome (the CPU clock is there for
-            # results that do not depend on the machine's load).
-            used_ms = attempt.cpu_ms if np.isfinite(attempt.cpu_ms) else attempt.ms
-            charged_s += limit if attempt.outcome == "timeout" else used_ms / 1000
-            if attempt.success:
-                result = attempt
-                break
+        attempts = self._attempts(start, guess, p)
+        result = next((a for a in attempts if a.success), None)
         iterations = sum(a.iterations for a in attempts)
+        timeouts = sum(a.outcome == "timeout" for a in attempts)
         summary = dict(attempts=tuple(f"{a.solver}:{a.outcome}" for a in attempts),
-                       timeouts=sum(a.outcome == "timeout" for a in attempts), deadline_ms=self.deadline_ms)
+                       attempt_iterations=tuple(a.iterations for a in attempts), timeouts=timeouts,
+                       net_cuts=timeouts if self.budget == "iterations" else 0, deadline_ms=self.deadline_ms)
         status = attempts[-1].status
         if result is None:
             return self._fallback(p, start, iterations, status, summary)
@@ -376,6 +376,43 @@ class StochasticCbfMpc:
                            deadline_missed=solve_ms > self.deadline_ms, **summary)
         return Solution(poses=poses, inputs=inputs, covariances=vech_to_matrix(sigmas), slacks=slacks,
                         stats=stats, w=w, lam_g=result.lam_g, p=p, g=result.g)
+
+    def _attempts(self, start: float, guess: np.ndarray, p: np.ndarray) -> list[Attempt]:
+        """Each solver in turn until one succeeds, each within its share of the budget.
+
+        "iterations": every solver runs to its own iteration limit, and only the net (``net_ms``
+        of CPU time) can cut it, so the outcome is the same on any machine. "cpu" and "wall":
+        the deadline less RESERVE_MS is shared, the first-choice solver getting
+        FIRST_CHOICE_SHARE of it and the other what is left."""
+        attempts: list[Attempt] = []
+        if self.budget == "iterations":
+            net_s = self.scenario.controller.net_ms / 1000
+            for name in self._order:
+                attempts.append(self.solvers[name].solve(guess, p, net_s, clock="cpu"))
+                if attempts[-1].success:
+                    break
+            return attempts
+        budget_s = (self.deadline_ms - RESERVE_MS) / 1000
+        charged_s = 0.0           # CPU clock: what the attempts so far used of the budget
+        for n, name in enumerate(self._order):
+            if self.budget == "wall":
+                left = budget_s - (time.perf_counter() - start)
+            else:
+                left = budget_s - charged_s
+            limit = min(left, FIRST_CHOICE_SHARE * budget_s) if n < len(self._order) - 1 else left
+            if limit <= 0:
+                attempts.append(Attempt(name, "timeout", "no time left in this step's deadline", 0, 0.0))
+                continue
+            attempt = self.solvers[name].solve(guess, p, limit, clock=self._clock)
+            attempts.append(attempt)
+            # A cut-off attempt is charged its limit, not the CPU time measured when it was stopped:
+            # that measurement varies by milliseconds from run to run, and with it the next
+            # solver's limit and, at the margin, the outcome.
+            used_ms = attempt.cpu_ms if np.isfinite(attempt.cpu_ms) else attempt.ms
+            charged_s += limit if attempt.outcome == "timeout" else used_ms / 1000
+            if attempt.success:
+                break
+        return attempts
 
     def _fallback(self, p: np.ndarray, start: float, iterations: int, status: str, summary: dict) -> Solution:
         """Both solvers failed: the previous plan shifted by one step, else the feedback law."""
@@ -470,3 +507,57 @@ class StochasticCbfMpc:
         radius = theta[self.layout.index("radius")]
         radii = radius[0] * perceived[:, 4] + radius[1] if self.layout.shared else radius
         return tuple((float(c[0]), float(c[1]), float(r) + self.footprint) for c, r in zip(perceived, radii))
+
+    # ------------------------------------------------------------------ the chance constraint
+    def last_chance_record(self, x_next: np.ndarray) -> np.ndarray | None:
+        """:meth:`chance_record` of the last :meth:`act`, with the pose that followed it."""
+        return None if self.last_solution is None else self.chance_record(self.last_solution, x_next)
+
+    def chance_record(self, solution: Solution, x_next: np.ndarray) -> np.ndarray | None:
+        """What the stage-0 chance constraint (12) promised at a solution and what happened:
+        rows [planned (7a), realised (7a) at the next pose ``x_next``, its standard deviation
+        (the one the back-off multiplies), active (1: (21d) at its bound), used slot (1/0)],
+        one column per obstacle slot, shape (5, M). None without obstacles or a solved plan.
+
+        Active means the stage-0 row of (21d) at its bound: its value within ACTIVE_RESIDUAL
+        of zero, or its multiplier above ACTIVE_MULTIPLIER (the same test for every variant)."""
+        if self.ocp.chance is None or not solution.stats.success:
+            return None
+        values, stds = self.ocp.chance(solution.w, solution.p)
+        x_next = np.asarray(x_next, dtype=float).reshape(NX).copy()
+        x0 = solution.p[:NX]
+        x_next[2] += 2 * np.pi * np.round((x0[2] - x_next[2]) / (2 * np.pi))        # same branch as the plan
+        realised = np.asarray(self.ocp.condition0(x0, x_next, solution.p)).ravel()
+        rows = self.ocp.cbf_index[0]
+        used = self.ocp.unpack_parameters(solution.p)[3][:, 5]
+        active = (solution.g[rows] <= ACTIVE_RESIDUAL) | (solution.lam_g[rows] < -ACTIVE_MULTIPLIER)
+        return np.vstack([np.asarray(values)[0], realised, np.asarray(stds)[0], active & (used > 0), used])
+
+
+ACTIVE_RESIDUAL = 1e-4      # m^2: a row of (21d) this close to its bound is active
+ACTIVE_MULTIPLIER = 1e-2    # or one whose multiplier is above this (CasADi: lam_g < 0 at a lower bound)
+
+
+def fitted_beta(scenario: Scenario) -> float:
+    """The conformal beta of a scenario: ``controller.calibration``, a file written by
+    ``python -m scbf_mujoco.calibration fit`` (relative to the scenario file), for its eps."""
+    import json
+    from pathlib import Path
+
+    name = scenario.controller.calibration
+    if not name:
+        raise ValueError(f"{scenario.name}: backoff = \"conformal\" needs a fitted beta: run "
+                         f"python -m scbf_mujoco.calibration fit {scenario.name} --eps {scenario.epsilon:g} and name "
+                         "its file as [controller] calibration, or pass beta=")
+    path = Path(name)
+    if not path.is_absolute() and Path(scenario.source).is_file():
+        path = Path(scenario.source).parent / path
+    try:
+        fit = json.loads(path.read_text())
+        beta, eps = float(fit["beta"]), float(fit["eps"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{scenario.name}: controller.calibration {name!r}: not a calibration file ({err})") from None
+    if not math.isclose(eps, scenario.epsilon) or not math.isfinite(beta):
+        raise ValueError(f"{scenario.name}: controller.calibration {name!r} was fitted for eps = {eps:g}, "
+                         f"the scenario has eps = {scenario.epsilon:g}")
+    return beta

@@ -30,7 +30,7 @@ class StraightforwardMpc:
         opti = ca.Opti()
         X, U, D = opti.variable(3, N + 1), opti.variable(2, N), opti.variable(ocp.n_slack, N)
         P = opti.parameter(ocp.p.numel())
-        x0, x_ref, u_ref, obstacles, theta_p = ocp.unpack_parameters(P)
+        x0, x_ref, u_ref, obstacles, beta_p, theta_p = ocp.unpack_parameters(P)
         th = split_theta(theta_p, ocp.layout, n_obs)
         K_theta = ca.DM(ocp.K) + th.K_hat
         # Jacobians (22) of one step, as a function of its own symbols (Opti's variables are slices).
@@ -60,7 +60,7 @@ class StraightforwardMpc:
                     margin = 0
                 else:
                     margin = cbf.stochastic_margin(cbf.cbf_gradient(xk, xn, c_k, r, th.kappa[i], c_next), Sigma,
-                                                   ocp.beta)
+                                                   beta_p)
                 slack = D[0, k] if ocp.layout.shared else D[i, k]
                 opti.subject_to(slot[5] * (value + slack - margin) + (1 - slot[5]) >= 0)
             opti.subject_to(opti.bounded(np.array(sc.inputs.low), uk, np.array(sc.inputs.high)))

@@ -1,0 +1,34 @@
+"""The fields that may differ between two runs of the same command: timings, by name.
+
+With the "iterations" budget (``[controller] budget``, the default) every solve does the same
+work on any machine, so two runs of a command with the same seeds give the same numbers in
+every file they write, except the fields named here, which measure time on the clock. The
+CPU-time net that ends a looping solver is the one thing left that could make two runs
+differ; it is counted (``solver_health.net_cuts``), not hidden.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from typing import Any
+
+TIMING_FIELDS = frozenset({
+    "solve_ms_median", "solve_ms_p95", "solve_ms_p99", "solve_ms_max", "solve_ms_mean",   # per control step
+    "wall_s",              # a command's, a cell's or a learning run's wall time
+    "deadline_misses",     # steps past their deadline on the wall clock
+})
+
+
+def without_timing(value: Any) -> Any:
+    """``value`` (JSON-like: dicts, lists, numbers) with every key of TIMING_FIELDS dropped, at any depth."""
+    if isinstance(value, dict):
+        return {k: without_timing(v) for k, v in value.items() if k not in TIMING_FIELDS}
+    if isinstance(value, list):
+        return [without_timing(v) for v in value]
+    return value
+
+
+def csv_without_timing(text: str) -> list[dict[str, str]]:
+    """The rows of a CSV text (``history.csv``) without the columns of TIMING_FIELDS."""
+    return [{k: v for k, v in row.items() if k not in TIMING_FIELDS} for row in csv.DictReader(io.StringIO(text))]

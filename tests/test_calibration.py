@@ -1,0 +1,168 @@
+"""The calibrated chance constraint: the one-step variance of (7a) against Monte Carlo of the
+nominal model, the conformal quantile against its coverage guarantee, the chance records against
+the condition recomputed by hand, and a fit that the controller then reads from its scenario."""
+
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from scbf_mujoco import calibration
+from scbf_mujoco.control.dynamics import disturbed_step
+from scbf_mujoco.control.mpc import ACTIVE_RESIDUAL, StochasticCbfMpc, fitted_beta
+from scbf_mujoco.control.ocp import split_theta
+from scbf_mujoco.rollout import run_episode
+from scbf_mujoco.scenario import load, parse, to_dict
+from scbf_mujoco.sim.env import ScbfEnv
+from scbf_mujoco.sim.geometry import reference_error
+
+SLOW_OK = {"compiled": False, "deadline_ms": 5000.0, "isolate": False}   # solutions, not timing
+DRAWS = 10_000
+
+
+def closed_loop_step(ctrl: StochasticCbfMpc) -> ca.Function:
+    """x+ = f(x, u_bar + K_theta e(x, x_ref), d) of the nominal model (21b), mapped over DRAWS columns."""
+    x, ubar, xr, d = ca.SX.sym("x", 3), ca.SX.sym("ubar", 2), ca.SX.sym("xr", 3), ca.SX.sym("d", 3)
+    theta = ca.SX.sym("theta", ctrl.layout.size)
+    K_theta = ca.DM(ctrl.ocp.K) + split_theta(theta, ctrl.layout, ctrl.ocp.n_obs).K_hat
+    step = disturbed_step(x, ubar + K_theta @ reference_error(x, xr), d, ctrl.scenario.Ts)
+    return ca.Function("step", [x, ubar, xr, d, theta], [step]).map(DRAWS)
+
+
+def condition_samples(ctrl, solution, k: int, rng) -> np.ndarray:
+    """Monte Carlo of (7a) at stage k of a plan, per slot (DRAWS, M): the nominal model from x_0 with
+    d ~ N(d_bar, Lambda) at every step and the plan's feedforward, feedback on the sampled error."""
+    p = solution.p
+    _, x_ref, _, obstacles, _, theta = ctrl.ocp.unpack_parameters(p)
+    lay = ctrl.layout
+    d_bar, lam = theta[lay.index("d_bar")], theta[lay.index("Lambda")]
+    step = closed_loop_step(ctrl)
+    ubar = solution.w[ctrl.ocp.control_index[:, :2]]
+    x = np.repeat(p[:3, None], DRAWS, axis=1)
+    for j in range(k + 1):
+        if j == k:
+            x_k = x.copy()
+        d = d_bar[:, None] + np.sqrt(lam)[:, None] * rng.standard_normal((3, DRAWS))
+        x = np.asarray(step(x, ubar[j], x_ref[j], d, theta))
+    kappa = theta[lay.index("kappa")].reshape(ctrl.ocp.n_obs, -1)
+    radius = theta[lay.index("radius")] + ctrl.footprint
+    Ts = ctrl.scenario.Ts
+    out = []
+    for i, slot in enumerate(obstacles):
+        c_k, c_next = slot[:2] + k * Ts * slot[2:4], slot[:2] + (k + 1) * Ts * slot[2:4]
+        h_k = (x_k[0] - c_k[0]) ** 2 + (x_k[1] - c_k[1]) ** 2 - radius[i] ** 2
+        h_next = (x[0] - c_next[0]) ** 2 + (x[1] - c_next[1]) ** 2 - radius[i] ** 2
+        out.append(h_next - h_k + kappa[i, 0] * h_k + kappa[i, 1] * h_k ** 3)
+    return np.array(out).T
+
+
+def test_one_step_std_of_the_condition_matches_monte_carlo_near_an_obstacle():
+    """At 5 states of a closed loop near an obstacle, moving: the predicted standard deviation of
+    (7a) within 10% of 10,000 draws at stage 0 and within 20% at stage 5."""
+    ctrl = StochasticCbfMpc("path_planning", variance="one_step", backoff="gaussian", **SLOW_OK)
+    env = ScbfEnv(ctrl.scenario)
+    pose, info = env.reset(seed=11)
+    states, clearance = [], np.inf
+    for k in range(60):
+        u = ctrl.act(pose, k * ctrl.scenario.Ts, None, info["obstacles"])
+        if u[0] > 0.2 and clearance < 1.0 and k % 3 == 0:
+            states.append((pose.copy(), k * ctrl.scenario.Ts))
+        pose, _, _, _, info = env.step(u)
+        clearance = info["min_clearance"]
+    assert len(states) >= 5, "the episode never came near an obstacle"
+    rng = np.random.default_rng(0)
+    for pose, t in states[:5]:
+        solution = ctrl.solve(pose, t)
+        _, stds = (np.asarray(v) for v in ctrl.ocp.chance(solution.w, solution.p))
+        nearest = int(np.argmin(np.asarray(ctrl.ocp.chance(solution.w, solution.p)[0])[0]))
+        for k, tolerance in ((0, 0.10), (5, 0.20)):
+            sample_std = condition_samples(ctrl, solution, k, rng)[:, nearest].std(ddof=1)
+            assert stds[k, nearest] == pytest.approx(sample_std, rel=tolerance), (pose, k)
+        assert stds[0, nearest] > 3e-3                 # moving: well above the floor (1e-3)
+    ctrl.close()
+
+
+def test_a_robot_at_rest_has_the_floor_as_its_standard_deviation():
+    """The noise of (37) is multiplicative in v: at rest the one-step standard deviation is the floor."""
+    from scbf_mujoco.control.cbf import CONDITION_STD_FLOOR
+
+    ctrl = StochasticCbfMpc("path_planning", variance="one_step", backoff="gaussian", **SLOW_OK)
+    sc = ctrl.scenario
+    goal = np.array([*sc.task.goal, 0.0])
+    solution = ctrl.solve(goal, 30.0)                  # long past the reference's end: it stays put
+    _, stds = (np.asarray(v) for v in ctrl.ocp.chance(solution.w, solution.p))
+    assert abs(solution.inputs[0, 0]) < 1e-3
+    assert stds[0].min() == pytest.approx(CONDITION_STD_FLOOR, rel=1e-3)
+
+
+@pytest.mark.parametrize("eps", [0.05, 0.1, 0.3])
+def test_conformal_quantile_covers_between_one_minus_eps_and_that_plus_one_over_n_plus_one(eps):
+    """Split conformal's guarantee, checked by Monte Carlo with exchangeable (i.i.d.) scores."""
+    rng = np.random.default_rng(1)
+    n, trials = 60, 4000
+    covered = []
+    for _ in range(trials):
+        s = rng.standard_t(4, size=n + 1)
+        covered.append(s[-1] <= calibration.conformal_quantile(s[:-1], eps))
+    coverage, mc = np.mean(covered), 3 * np.sqrt(eps * (1 - eps) / trials)
+    assert 1 - eps - mc <= coverage <= 1 - eps + 1 / (n + 1) + mc
+
+
+def test_too_few_scores_for_an_eps_is_a_clear_error():
+    with pytest.raises(ValueError, match="too few for eps = 0.05"):
+        calibration.conformal_quantile(np.zeros(10), 0.05)
+
+
+def test_chance_records_are_the_condition_at_the_realised_poses():
+    ctrl = StochasticCbfMpc("path_planning", variance="one_step", backoff="gaussian", **SLOW_OK)
+    ep = run_episode(ScbfEnv(ctrl.scenario), ctrl, seed=3, steps=30)
+    assert ep.chance.shape == (30, 5, 2)
+    theta = ctrl.theta0
+    k1, k3 = theta[ctrl.layout.index("kappa")][:2]
+    o = ctrl.scenario.obstacles[0]
+    r = theta[ctrl.layout.index("radius")][0] + ctrl.footprint
+
+    def h(p):
+        return (p[0] - o.center[0]) ** 2 + (p[1] - o.center[1]) ** 2 - r ** 2
+
+    for k in (0, 10, 29):
+        hk = h(ep.poses[k])
+        planned, realised, std, active, used = ep.chance[k, :, 0]
+        assert realised == pytest.approx(h(ep.poses[k + 1]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
+        assert planned == pytest.approx(h(ep.predicted_next[k]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
+        assert used == 1.0 and std > 0
+        if active:                                      # at its bound: planned = beta sigma (no slack)
+            assert planned <= ctrl.beta * std + ACTIVE_RESIDUAL + 1e-9
+    ctrl.close()
+
+
+def test_a_fit_is_written_and_the_scenario_names_it(tmp_path):
+    """A small fit end to end; the conformal controller reads its beta from the scenario's file,
+    and refuses a file fitted at another eps or none at all."""
+    record = calibration.fit("path_planning", 0.3, episodes=8, rounds=2, workers=1, log=print)
+    assert record["eps"] == 0.3 and len(record["rounds"]) == 2
+    assert record["rounds"][1]["beta"] == record["rounds"][0]["next_beta"]
+    assert record["beta"] == record["rounds"][1]["next_beta"] and np.isfinite(record["beta"])
+    first = record["rounds"][0]                  # the bracket: a beta seen to violate too often is a lower bound
+    if first["violation_active"] > 0.3:
+        assert record["rounds"][1]["beta"] > first["beta"]
+    assert all(r["active_pairs"] >= 3 for r in record["rounds"])
+    (tmp_path / "fit.json").write_text(json.dumps(record))
+    data = to_dict(load("path_planning"))
+    data["controller"].update(backoff="conformal", calibration="fit.json")
+    scenario_file = tmp_path / "mine.toml"
+    sc = parse(data, source=str(scenario_file))
+    scenario_file.write_text("")                        # the calibration file is found beside it
+    assert fitted_beta(sc) == record["beta"]
+    with pytest.raises(ValueError, match="fitted for eps = 0.3"):
+        fitted_beta(sc.replace(epsilon=0.1))
+    data["controller"]["calibration"] = ""
+    with pytest.raises(ValueError, match="calibration fit path_planning"):
+        StochasticCbfMpc(parse(data, source="x"), **SLOW_OK)
+
+
+def test_fit_command_rejects_bad_input_with_one_line(capsys):
+    with pytest.raises(SystemExit):
+        calibration.main(["fit", "path_planning", "--eps", "1.5"])
+    assert "--eps must be in (0, 1)" in capsys.readouterr().err

@@ -1,0 +1,82 @@
+"""Same command, same numbers: with the "iterations" budget a run's files do not depend on the
+machine's speed (compiled against interpreted callbacks: the same arithmetic, about 2x slower,
+as a slower machine would be) nor on its load (two busy processes beside it), apart from the
+documented timing fields (:data:`scbf_mujoco.timing.TIMING_FIELDS`)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from scbf_mujoco.timing import TIMING_FIELDS, csv_without_timing, without_timing
+
+SHORT = ["--rl-steps", "1", "--episode-steps", "15", "--eval-episodes", "2", "-q"]
+BURN = "import time\nend = time.time() + 600\nwhile time.time() < end: pass\n"
+
+
+def command(args: list[str], compiled: bool) -> None:
+    env = {**os.environ, "SCBF_MUJOCO_COMPILE": "1" if compiled else "0"}
+    done = subprocess.run([sys.executable, "-m", *args], env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+
+
+def outputs(folder: Path) -> dict:
+    """Every file a run writes that holds results, timing fields dropped."""
+    files = {}
+    for path in sorted(folder.rglob("*")):
+        name = str(path.relative_to(folder))
+        if path.suffix == ".json" and path.name != "checkpoint.json":
+            files[name] = without_timing(json.loads(path.read_text()))
+        elif path.suffix == ".csv":
+            files[name] = csv_without_timing(path.read_text())
+    return files
+
+
+def busy(n: int) -> list[subprocess.Popen]:
+    return [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(n)]
+
+
+def test_timing_fields_are_dropped_at_any_depth_and_only_they():
+    row = {"a": 1, "wall_s": 3.0, "b": {"solve_ms_median": 2.0, "deadline_misses": 1, "net_cuts": 0},
+           "c": [{"wall_s": 1}]}
+    assert without_timing(row) == {"a": 1, "b": {"net_cuts": 0}, "c": [{}]}
+    assert "net_cuts" not in TIMING_FIELDS and "closed_loop_cost" not in TIMING_FIELDS
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["tracking", "path_planning"])
+def test_the_main_command_gives_the_same_files_on_a_slow_and_a_busy_machine(tmp_path, scenario):
+    runs = {"compiled": True, "interpreted": False}
+    if scenario == "tracking":
+        runs["busy"] = True
+    files = {}
+    for name, compiled in runs.items():
+        burners = busy(2) if name == "busy" else []
+        try:
+            command(["scbf_mujoco.run", scenario, *SHORT, "--out", str(tmp_path / name)], compiled)
+        finally:
+            for b in burners:
+                b.kill()
+        files[name] = outputs(tmp_path / name)
+    assert {"metrics.json", "theta.json", "history.csv"} <= set(files["compiled"])
+    for name in runs:
+        assert files[name] == files["compiled"], name
+    metrics = files["compiled"]["metrics.json"]
+    assert metrics["controllers"]["nominal"]["solver_health"]["net_cuts"] == 0
+
+
+@pytest.mark.slow
+def test_a_benchmark_cell_and_two_learning_seeds_are_the_same_compiled_and_interpreted(tmp_path):
+    for name, compiled in (("compiled", True), ("interpreted", False)):
+        command(["scbf_mujoco.benchmark", "--scenarios", "tracking", "--controllers", "scbf-cantelli,cbf",
+                 "--episodes", "2", "--workers", "2", "-q", "--out", str(tmp_path / name / "bench")], compiled)
+        command(["scbf_mujoco.run", "tracking", *SHORT, "--seeds", "1-2", "--workers", "2",
+                 "--out", str(tmp_path / name / "seeds")], compiled)
+    compiled, interpreted = outputs(tmp_path / "compiled"), outputs(tmp_path / "interpreted")
+    assert any(k.startswith("bench/cells/") for k in compiled) and any(k.startswith("seeds/seed-2") for k in compiled)
+    assert compiled == interpreted
