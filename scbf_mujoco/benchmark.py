@@ -280,7 +280,7 @@ def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .runner import usable_cores
+    from .runner import BACKENDS, usable_cores
     from .scenario import available
 
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
@@ -292,6 +292,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
     parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
     parser.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
+    parser.add_argument("--backend", choices=BACKENDS, help="where the grid's episodes run (default: process with "
+                        "more than one worker)")
     parser.add_argument("--learned", action="append", default=[], metavar="SCENARIO=DIR",
                         help="scbf-learned: a `run --seeds` folder of that scenario (default: learn now)")
     parser.add_argument("--learning-seeds", default="1-5", help="learning seeds of scbf-learned (default 1-5)")
@@ -328,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if a.calibration or a.calibration_only else None
     return run(scenario_names, [] if a.calibration_only else controllers, a.episodes, a.seed, Path(a.out), a.workers,
                learning_seeds, learned_dirs, calibration, a.quiet,
-               calibration_controllers=controllers)
+               calibration_controllers=controllers, backend=a.backend)
 
 
 @dataclass(frozen=True)
@@ -342,7 +344,7 @@ class Calibration:
 
 def run(scenario_names: list[str], controller_names: list[str], episodes: int, seed: int, out: Path, workers: int,
         learning_seeds: list[int], learned_dirs: dict, calibration: Calibration | None, quiet: bool = False,
-        calibration_controllers: list[str] | None = None) -> int:
+        calibration_controllers: list[str] | None = None, backend: str | None = None) -> int:
     from tqdm.auto import tqdm
 
     from .evaluation import evaluation_seeds
@@ -383,12 +385,12 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
                     if seed_path.is_file():
                         row = json.loads(seed_path.read_text())
                     else:
-                        row = {**run_cell(sc, controller, seeds, workers, theta), "learning_seed": s}
+                        row = {**run_cell(sc, controller, seeds, workers, theta, backend), "learning_seed": s}
                         write_json(seed_path, row)
                     rows.append(row)
                 row = over_seeds(rows)
             else:
-                row = run_cell(sc, controller, seeds, workers, **options)
+                row = run_cell(sc, controller, seeds, workers, backend=backend, **options)
             write_json(path, row)
             results[scenario_name][controller] = row
             log(f"{scenario_name} / {controller}: failure {100 * row['failure_rate']:.0f}%, "

@@ -24,6 +24,7 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 from .control.controller import Controller
 
@@ -76,10 +77,25 @@ def entry(name: str) -> Entry:
 
 
 def make(name: str, scenario, **options) -> Controller:
-    """Build controller ``name`` for ``scenario`` (a name, path or Scenario)."""
+    """Build controller ``name`` for ``scenario`` (a name, path or Scenario).
+
+    A controller that does not say how to rebuild it (no ``spec``) is given one that calls
+    ``make`` again with the same name and options, so that a third party's controller runs
+    in worker processes and Ray actors as the built-ins do; one without a ``scenario`` is
+    given that too (the runner builds its env from it)."""
+    from .control.controller import ControllerSpec
     from .scenario import load
 
-    return entry(name).factory(load(scenario), **options)
+    scenario = load(scenario)
+    controller = entry(name).factory(scenario, **options)
+    for attribute, value in (("spec", ControllerSpec(partial(make, name), scenario, tuple(options.items()))),
+                             ("scenario", scenario)):
+        if getattr(controller, attribute, None) is None:
+            try:
+                setattr(controller, attribute, value)
+            except AttributeError:              # a read-only attribute: the controller keeps its own
+                pass
+    return controller
 
 
 def _mpc(**fixed) -> Callable[..., Controller]:
