@@ -235,6 +235,7 @@ class _Reader:
         self.used: set[str] = set()
 
     def where(self, key: str) -> str:
+        key = key if str(key).isidentifier() else repr(key)      # a key of any text prints on one line
         return f"{self.path}.{key}" if self.path else key
 
     def fail(self, key: str, problem: str) -> ScenarioError:

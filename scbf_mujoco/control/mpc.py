@@ -296,7 +296,10 @@ class StochasticCbfMpc:
     def _checked_obstacles(self, obstacles: np.ndarray | None, t: float) -> np.ndarray:
         if obstacles is None:
             return self._default_obstacles(t)
-        perceived = np.asarray(obstacles, dtype=float)
+        try:
+            perceived = np.asarray(obstacles, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"obstacles must be an (n, {len(PERCEIVED_FIELDS)}) array of numbers") from None
         if perceived.ndim != 2 or perceived.shape[1] != len(PERCEIVED_FIELDS):
             raise ValueError(f"obstacles must have shape (n, {len(PERCEIVED_FIELDS)}) = "
                              f"[{', '.join(PERCEIVED_FIELDS)}] per row, got shape {perceived.shape}")
@@ -311,7 +314,10 @@ class StochasticCbfMpc:
 
     def _checked(self, x: np.ndarray, t: float, theta: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray]:
         """The inputs of a solve, or ValueError naming the bad entry (before any solver runs)."""
-        pose = np.asarray(x, dtype=float)
+        try:
+            pose = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"pose must be three numbers [x, y, psi], got {x!r}") from None
         if pose.shape not in ((NX,), (NX, 1), (1, NX)):
             raise ValueError(f"pose must have shape ({NX},) = [x, y, psi], got shape {pose.shape}")
         pose = pose.reshape(NX)

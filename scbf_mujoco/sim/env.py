@@ -237,7 +237,10 @@ class ScbfEnv(gym.Env):
         A finite action outside the action space is clipped to it (the motors' limits);
         a non-finite one raises ValueError (MuJoCo would reset its state and go on), and so
         does one of another shape than (2,)."""
-        u = np.asarray(action, dtype=float)
+        try:
+            u = np.asarray(action, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be two numbers [v, omega], got {action!r}") from None
         if u.shape not in ((2,), (2, 1), (1, 2)):
             raise ValueError(f"action must have shape (2,) = [v, omega], got shape {u.shape}")
         u = u.reshape(2)
