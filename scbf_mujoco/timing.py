@@ -15,15 +15,21 @@ from typing import Any
 
 TIMING_FIELDS = frozenset({
     "solve_ms_median", "solve_ms_p95", "solve_ms_p99", "solve_ms_max", "solve_ms_mean",   # per control step
-    "wall_s",              # a command's, a cell's or a learning run's wall time
+    "wall_s",              # a command's, a cell's or a fit's wall time
+    "learning_wall_s",     # a learning seed's wall time (the multi-seed protocol)
     "deadline_misses",     # steps past their deadline on the wall clock
 })
 
 
+def is_timing(key: str) -> bool:
+    """Whether a key is a timing field, or its spread over seeds (``<field>_std``)."""
+    return key in TIMING_FIELDS or (key.endswith("_std") and key[:-4] in TIMING_FIELDS)
+
+
 def without_timing(value: Any) -> Any:
-    """``value`` (JSON-like: dicts, lists, numbers) with every key of TIMING_FIELDS dropped, at any depth."""
+    """``value`` (JSON-like: dicts, lists, numbers) with every timing field dropped, at any depth."""
     if isinstance(value, dict):
-        return {k: without_timing(v) for k, v in value.items() if k not in TIMING_FIELDS}
+        return {k: without_timing(v) for k, v in value.items() if not is_timing(k)}
     if isinstance(value, list):
         return [without_timing(v) for v in value]
     return value
@@ -31,4 +37,4 @@ def without_timing(value: Any) -> Any:
 
 def csv_without_timing(text: str) -> list[dict[str, str]]:
     """The rows of a CSV text (``history.csv``) without the columns of TIMING_FIELDS."""
-    return [{k: v for k, v in row.items() if k not in TIMING_FIELDS} for row in csv.DictReader(io.StringIO(text))]
+    return [{k: v for k, v in row.items() if not is_timing(k)} for row in csv.DictReader(io.StringIO(text))]

@@ -46,6 +46,7 @@ def test_timing_fields_are_dropped_at_any_depth_and_only_they():
            "c": [{"wall_s": 1}]}
     assert without_timing(row) == {"a": 1, "b": {"net_cuts": 0}, "c": [{}]}
     assert "net_cuts" not in TIMING_FIELDS and "closed_loop_cost" not in TIMING_FIELDS
+    assert without_timing({"learning_wall_s_std": 1.0, "failure_rate_std": 0.1}) == {"failure_rate_std": 0.1}
 
 
 @pytest.mark.slow
