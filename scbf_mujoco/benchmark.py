@@ -361,7 +361,7 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
     scenarios = {name: load(name) for name in scenario_names}
     grid = [(s, c) for s in scenario_names for c in controller_names]
     results: dict = {s: {} for s in scenario_names}
-    with tqdm(total=len(grid), desc="benchmark", unit="cell", disable=quiet) as bar:
+    with tqdm(total=len(grid), desc="benchmark", unit="cell", disable=quiet or not grid) as bar:
         for scenario_name, controller in grid:
             sc = scenarios[scenario_name]
             path = cell_path(out, scenario_name, controller)

@@ -198,6 +198,13 @@ def _load_setup(opts: Options) -> RunSetup:
     if opts.backoff or run_table.get("backoff"):
         scenario = scenario.replace(controller=replace(scenario.controller,
                                                        backoff=opts.backoff or run_table["backoff"]))
+    if scenario.controller.backoff == "conformal":
+        from .control.mpc import fitted_beta
+
+        try:
+            fitted_beta(scenario)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
     seed = int(run_table.get("seed", opts.seed)) if opts.resume else opts.seed
     rl_steps = opts.rl_steps if opts.rl_steps is not None else int(run_table.get("rl_steps",
                                                                                  scenario.learning.rl_steps))

@@ -87,7 +87,7 @@ def bad_theta(tmp_path: Path, change) -> Path:
 
 
 @pytest.mark.parametrize("case", ["unknown", "invalid", "theta_missing", "theta_extra", "theta_bounds",
-                                  "unwritable", "not_empty"])
+                                  "unwritable", "not_empty", "conformal_unfitted"])
 def test_bad_input_exits_2_with_one_line_and_leaves_nothing(tmp_path, case):
     out = tmp_path / "out"
     scenario = "path_planning"
@@ -95,6 +95,8 @@ def test_bad_input_exits_2_with_one_line_and_leaves_nothing(tmp_path, case):
     expect = ""
     if case == "unknown":
         scenario, expect = "trackng", "unknown scenario 'trackng'"
+    elif case == "conformal_unfitted":
+        extra, expect = ["--backoff", "conformal"], "needs a fitted beta"
     elif case == "invalid":
         bad = tmp_path / "bad.toml"
         bad.write_text((scenario_dir() / "tracking.toml").read_text().replace("epsilon = 0.1", "epsilon = 2"))
