@@ -118,7 +118,10 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
                                   beta=beta))
         s = scores(pairs)
         violated = int(np.sum(pairs["realised"][pairs["active"]] < 0))
-        quantile = conformal_quantile(s, eps)
+        try:
+            quantile = conformal_quantile(s, eps)
+        except ValueError:
+            quantile = math.nan          # too few active pairs for this eps: the bracket alone decides
         if violated > eps * len(s):
             low = max(low, beta)
         else:
@@ -126,12 +129,17 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
         # The scores move with beta (a larger margin makes the robot slower where it is active), so
         # the next beta is the quantile where it lies between the betas seen to be too small and too
         # large, and their midpoint (or twice the too-small one) where it does not.
-        proposal = quantile if low < quantile < high else (2 * low if math.isinf(high) else (low + high) / 2)
-        history.append({"round": r, "beta": beta, "active_pairs": len(s), "violation_active": violated / len(s),
+        if low < quantile < high:
+            proposal = quantile
+        elif math.isinf(high):
+            proposal = 2 * max(low, beta)
+        else:
+            proposal = (low + high) / 2
+        history.append({"round": r, "beta": beta, "active_pairs": len(s), "violation_active": violated / max(len(s), 1),
                         "violation_active_ci95": list(wilson_interval(violated, len(s))), "quantile": quantile,
                         "next_beta": proposal})
-        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {100 * violated / len(s):.1f}% of {len(s)} "
-            f"active pairs violated; quantile {quantile:.3f} -> next beta {proposal:.3f}")
+        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {100 * violated / max(len(s), 1):.1f}% of "
+            f"{len(s)} active pairs violated; quantile {quantile:.3f} -> next beta {proposal:.3f}")
         beta = proposal
     return {"scenario": sc.name, "eps": eps, "beta": beta, "variance": "one_step", "episodes_per_round": episodes,
             "rounds": history, "seed": seed, "theta": None if theta is None else [float(v) for v in theta],
