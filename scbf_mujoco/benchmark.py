@@ -42,7 +42,6 @@ from .calibration import EPSILONS, FIT_EPISODES
 
 SCBF = ("scbf-cantelli", "scbf-gaussian")      # the paper's back-offs
 LEARNED = "scbf-learned"
-PAPER_SCENARIOS = ("tracking", "path_planning")
 CVAR_TAIL = 0.1     # the worst 10% of the tracking error
 
 
@@ -281,11 +280,11 @@ def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> int:
     from .runner import BACKENDS, usable_cores
-    from .scenario import available
+    from .scenario import available, group
 
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS),
-                        help="comma list of scenario names or all (default: the paper's two)")
+    parser.add_argument("--scenarios", default="paper",
+                        help="comma list of scenario names or tags (paper, layouts), or all (default: paper)")
     parser.add_argument("--controllers", default="all",
                         help=f"comma list of {', '.join(controller_names())}, module:function, or all")
     parser.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell (default 50)")
@@ -310,7 +309,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .protocol import parse_seeds
 
     try:
-        scenario_names = parse_names(a.scenarios, available(), "scenario")
+        expanded = [n for p in a.scenarios.split(",") for n in (group(p.strip()) or [p.strip()])]   # tags -> names
+        scenario_names = parse_names("all" if a.scenarios == "all" else ",".join(expanded), available(), "scenario")
         controllers = parse_names(a.controllers, controller_names(), "controller")
         learning_seeds = parse_seeds(a.learning_seeds)
         epsilons = [float(e) for e in a.epsilons.split(",") if e.strip()]

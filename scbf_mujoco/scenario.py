@@ -214,6 +214,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     baselines: BaselinesConfig = field(default_factory=BaselinesConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
+    tags: tuple[str, ...] = ()              # groups it belongs to ("paper", "layouts"): see ``group``
     source: str = "<memory>"
 
     def replace(self, **changes: Any) -> Scenario:
@@ -478,6 +479,9 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     top = _Reader(data, "", source)
     name = top.string("name")
     description = top.string("description", "")
+    tags = top.raw("tags", [])
+    if not isinstance(tags, list) or not all(isinstance(t, str) and t.isidentifier() for t in tags):
+        raise top.fail("tags", f"must be a list of words, e.g. [\"paper\"], got {tags!r}")
     Ts = top.number("Ts", gt=0.0, le=1.0)
     episode_steps = top.integer("episode_steps", ge=1)
     x0 = top.vector("x0", 3)
@@ -516,7 +520,7 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     br.finish()
     top.finish()
 
-    scenario = Scenario(name=name, description=description, Ts=Ts, episode_steps=episode_steps,
+    scenario = Scenario(name=name, description=description, tags=tuple(tags), Ts=Ts, episode_steps=episode_steps,
                         x0=(x0[0], x0[1], x0[2]), epsilon=epsilon, task=task, obstacles=obstacles,
                         robot_radius=robot_radius, layout=layout, noise=noise, physics=physics, inputs=inputs,
                         controller=controller, baselines=baselines, learning=learning, source=source)
@@ -542,6 +546,11 @@ def scenario_dir() -> Traversable:
 def available() -> list[str]:
     """Names of the scenarios shipped in ``scenarios/``."""
     return sorted(p.name.removesuffix(".toml") for p in scenario_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def group(tag: str) -> list[str]:
+    """The shipped scenarios tagged ``tag`` (``tags = [...]`` in their files), e.g. "paper"."""
+    return [name for name in available() if tag in load(name).tags]
 
 
 def resolve(name_or_path: str | Path) -> Path | Traversable:

@@ -31,8 +31,7 @@ import numpy as np
 from .control.controller import HEALTH_KEYS
 from .scenario import BUDGETS
 
-SUITES = {"paper": (("tracking", "path_planning"), (1.0, 2.0, 3.0)),
-          "layouts": (("forest_sparse", "forest_dense", "sidewalk", "crossing"), (1.0, 3.0))}
+SUITES = {"paper": (1.0, 2.0, 3.0), "layouts": (1.0, 3.0)}     # scenario tag -> noise scales
 
 
 @dataclass(frozen=True)
@@ -44,7 +43,9 @@ class SoakCase:
 
 
 def cases(episodes: int, seed: int, suite: str = "paper") -> list[SoakCase]:
-    scenarios, scales = SUITES[suite]
+    from .scenario import group
+
+    scenarios, scales = group(suite), SUITES[suite]
     return [SoakCase(i, scenarios[i % len(scenarios)], scales[(i // len(scenarios)) % len(scales)],
                      seed * 1_000_000 + i) for i in range(episodes)]
 

@@ -77,3 +77,19 @@ def test_unknown_name_and_missing_file():
         load("trackin")
     with pytest.raises(ScenarioError, match="no such scenario file"):
         load(Path("/nonexistent/x.toml"))
+
+
+def test_groups_come_from_the_scenario_files_tags():
+    from scbf_mujoco.scenario import group
+
+    assert group("paper") == ["path_planning", "tracking"]
+    assert set(group("layouts")) == {"forest_sparse", "forest_dense", "sidewalk", "crossing"}
+    assert group("no_such_tag") == []
+    with pytest.raises(ScenarioError, match="tags: must be a list of words"):
+        load_text(TRACKING.replace('tags = ["paper"]', 'tags = "paper"'))
+
+
+def load_text(text: str):
+    from scbf_mujoco.scenario import parse, tomllib
+
+    return parse(tomllib.loads(text), source="t.toml")
