@@ -72,7 +72,11 @@ class PolicySensitivity:
         H, J, Uw, Up = matrices(w, lam, p)
         D = ca.diag(mask)
         kkt = ca.blockcat([[H, J.T @ D], [D @ J, D - ca.MX.eye(n_g)]])
-        adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr")   # kkt is symmetric
+        # eps = 0: the interpreted QR declares no numerical singularity of its own (by default it
+        # raises below 1e-12 on R's diagonal, which the generated code does not), so that interpreted
+        # and compiled callbacks give the same numbers to the last bit; an exactly singular system
+        # still shows as a non-finite derivative.
+        adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr", {"eps": 0.0})   # kkt is symmetric
         n_w = ocp.w.numel()
         jac = Up - theta_products(w, lam, p, adjoint[:n_w, :], ca.repmat(mask, 1, NU) * adjoint[n_w:, :])
         self._jacobian = ca.Function("policy_jacobian", [w, lam, p, mask], [jac],
