@@ -1,5 +1,8 @@
-"""What the controller does, against a recording made with the code before the speed work
-(commit 200cf08, ``tests/data/closed_loop_200cf08.npz``).
+"""What the controller does, against a recording (``tests/data/closed_loop_sensitivity_eps0.npz``),
+first made with the code before the speed work and made again when the interpreted sensitivity
+stopped declaring near-singular KKT systems undefined (as the compiled one never did): the
+poses, inputs and solvers were the same to the last bit, and the derivative changed at the
+one step of the tracking episode where the KKT matrix is near singular.
 
 Faster solves and sensitivities must not change the closed loop: exploring episodes of both
 paper scenarios, with d pi / d theta at every step, are played again and compared with the
@@ -21,7 +24,7 @@ from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.rollout import run_episode
 from scbf_mujoco.sim.env import ScbfEnv
 
-RECORDING = Path(__file__).parent / "data" / "closed_loop_200cf08.npz"
+RECORDING = Path(__file__).parent / "data" / "closed_loop_sensitivity_eps0.npz"
 CASES = (("tracking", 0, 150), ("path_planning", 1, 80))     # scenario, noise seed, steps
 NO_DEADLINE_MS = 5000.0
 
