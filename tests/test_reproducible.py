@@ -81,3 +81,26 @@ def test_a_benchmark_cell_and_two_learning_seeds_are_the_same_compiled_and_inter
     compiled, interpreted = outputs(tmp_path / "compiled"), outputs(tmp_path / "interpreted")
     assert any(k.startswith("bench/cells/") for k in compiled) and any(k.startswith("seeds/seed-2") for k in compiled)
     assert compiled == interpreted
+
+
+@pytest.mark.slow
+def test_compiled_and_interpreted_solves_and_derivatives_agree_to_the_last_bit():
+    """An exploring tracking episode into contact, the same poses fed to both: the same inputs and
+    the same d pi / d theta at every step (a near-singular KKT system once made them differ)."""
+    import numpy as np
+
+    from scbf_mujoco.control.mpc import StochasticCbfMpc
+    from scbf_mujoco.sim.env import ScbfEnv
+
+    compiled = StochasticCbfMpc("tracking", compiled=True, isolate=False)
+    interpreted = StochasticCbfMpc("tracking", compiled=False, isolate=False)
+    env = ScbfEnv("tracking")
+    pose, info = env.reset(seed=12345)
+    rng = np.random.default_rng(0)
+    for k in range(90):
+        u = compiled.act(pose, k * 0.1, None, info["obstacles"])
+        np.testing.assert_array_equal(interpreted.act(pose, k * 0.1, None, info["obstacles"]), u)
+        (jc, ok_c), (ji, ok_i) = compiled.last_policy_jacobian(), interpreted.last_policy_jacobian()
+        assert ok_c == ok_i, k
+        np.testing.assert_array_equal(jc, ji)
+        pose, _, _, _, info = env.step(u + rng.normal(0, [0.05, 0.15]))
