@@ -19,9 +19,12 @@ standard deviation, :func:`~scbf_mujoco.control.cbf.condition_std`); beta(eps) i
 beta, so the fit is repeated under the fitted controller for a few rounds, each on fresh
 episodes: measured in MuJoCo, the scores move with beta (a larger margin slows the robot where
 the constraint is active, and the model's error there is not Gaussian noise), so a round's
-quantile is taken only where it lies between the betas already seen to violate too often and
-too rarely, and their midpoint otherwise (a bracketed fixed point). Every round's beta,
-coverage and quantile is kept in the fit's file; the fitted beta is the last round's proposal.
+quantile is taken only where it lies between the betas already seen to be too small (below the
+quantile of their own scores) and too large, and their midpoint otherwise (a bracketed fixed
+point); a round with too few active
+pairs for a quantile at its eps is played again at the same beta, its scores pooled. Every
+round's beta, coverage and quantile is kept in the fit's file; the fitted beta is the last
+round's proposal.
 
 Commands::
 
@@ -111,35 +114,44 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
     started = time.perf_counter()
     sc = load(scenario).replace(epsilon=eps)
     beta = cbf.backoff(eps, "gaussian")     # round 0: the quantile a calibrated Gaussian model would have
-    low, high = 0.0, math.inf               # betas seen to violate more than eps / at most eps
+    low, high = 0.0, math.inf               # betas seen to be below / above their own scores' quantile
+    pooled, pooled_violated = np.zeros(0), 0     # the scores of the rounds played at the current beta
     history = []
     for r in range(rounds):
         pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
                                   beta=beta))
         s = scores(pairs)
         violated = int(np.sum(pairs["realised"][pairs["active"]] < 0))
+        pooled, pooled_violated = np.concatenate([pooled, s]), pooled_violated + violated
+        n = len(pooled)
         try:
-            quantile = conformal_quantile(s, eps)
+            quantile = conformal_quantile(pooled, eps)
         except ValueError:
-            quantile = math.nan          # too few active pairs for this eps: the bracket alone decides
-        if violated > eps * len(s):
-            low = max(low, beta)
+            quantile = math.nan
+        if math.isnan(quantile):
+            proposal = beta          # too few active pairs to say anything at this eps: play again
         else:
-            high = min(high, beta)
-        # The scores move with beta (a larger margin makes the robot slower where it is active), so
-        # the next beta is the quantile where it lies between the betas seen to be too small and too
-        # large, and their midpoint (or twice the too-small one) where it does not.
-        if low < quantile < high:
-            proposal = quantile
-        elif math.isinf(high):
-            proposal = 2 * max(low, beta)
-        else:
-            proposal = (low + high) / 2
-        history.append({"round": r, "beta": beta, "active_pairs": len(s), "violation_active": violated / max(len(s), 1),
-                        "violation_active_ci95": list(wilson_interval(violated, len(s))), "quantile": quantile,
+            if quantile > beta:          # more than eps of the scores lie above beta: beta is too small
+                low = max(low, beta)
+            else:
+                high = min(high, beta)
+            # The scores move with beta (a larger margin makes the robot slower where it is active),
+            # so the next beta is the quantile where it lies between the betas seen to be too small
+            # and too large, and their midpoint (or twice the too-small one) where it does not.
+            if low < quantile < high:
+                proposal = quantile
+            elif math.isinf(high):
+                proposal = 2 * max(low, beta)
+            else:
+                proposal = (low + high) / 2
+        history.append({"round": r, "beta": beta, "active_pairs": len(s), "pooled_pairs": n,
+                        "violation_active": pooled_violated / max(n, 1),
+                        "violation_active_ci95": list(wilson_interval(pooled_violated, n)), "quantile": quantile,
                         "next_beta": proposal})
-        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {100 * violated / max(len(s), 1):.1f}% of "
-            f"{len(s)} active pairs violated; quantile {quantile:.3f} -> next beta {proposal:.3f}")
+        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {100 * pooled_violated / max(n, 1):.1f}% "
+            f"of {n} active pairs violated; quantile {quantile:.3f} -> next beta {proposal:.3f}")
+        if proposal != beta:
+            pooled, pooled_violated = np.zeros(0), 0
         beta = proposal
     return {"scenario": sc.name, "eps": eps, "beta": beta, "variance": "one_step", "episodes_per_round": episodes,
             "rounds": history, "seed": seed, "theta": None if theta is None else [float(v) for v in theta],
