@@ -22,9 +22,10 @@ the constraint is active, and the model's error there is not Gaussian noise), so
 quantile is taken only where it lies between the betas already seen to be too small (below the
 quantile of their own scores) and too large, and their midpoint otherwise (a bracketed fixed
 point); a round with too few active
-pairs for a quantile at its eps is played again at the same beta, its scores pooled. Every
-round's beta, coverage and quantile is kept in the fit's file; the fitted beta is the last
-round's proposal.
+pairs for a quantile at its eps is played again at the same beta, its scores pooled. The
+fitted beta is the smallest that a round played and found at or above its own scores' quantile
+(for that closed loop the split-conformal guarantee holds); every round's beta, coverage and
+quantile is kept in the fit's file.
 
 Commands::
 
@@ -153,9 +154,20 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
         if proposal != beta:
             pooled, pooled_violated = np.zeros(0), 0
         beta = proposal
-    return {"scenario": sc.name, "eps": eps, "beta": beta, "variance": "one_step", "episodes_per_round": episodes,
+    fitted = validated_beta(history)
+    return {"scenario": sc.name, "eps": eps, "beta": fitted, "last_proposal": beta, "variance": "one_step",
+            "episodes_per_round": episodes,
             "rounds": history, "seed": seed, "theta": None if theta is None else [float(v) for v in theta],
             "wall_s": time.perf_counter() - started}
+
+
+def validated_beta(history: list[dict]) -> float:
+    """The fitted beta of a fit's rounds: the smallest beta that a round played and found at or above
+    the conformal quantile of its own scores (the guarantee then holds for the closed loop that
+    produced them: P[s <= beta] >= P[s <= quantile] >= 1 - eps); the last proposal, unvalidated,
+    only where no round was."""
+    validated = [r["beta"] for r in history if np.isfinite(r["quantile"]) and r["quantile"] <= r["beta"]]
+    return min(validated) if validated else history[-1]["next_beta"]
 
 
 def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers: int, beta: float | None = None,

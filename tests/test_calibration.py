@@ -143,7 +143,8 @@ def test_a_fit_is_written_and_the_scenario_names_it(tmp_path):
     record = calibration.fit("path_planning", 0.3, episodes=8, rounds=2, workers=1, log=print)
     assert record["eps"] == 0.3 and len(record["rounds"]) == 2
     assert record["rounds"][1]["beta"] == record["rounds"][0]["next_beta"]
-    assert record["beta"] == record["rounds"][1]["next_beta"] and np.isfinite(record["beta"])
+    assert record["last_proposal"] == record["rounds"][1]["next_beta"] and np.isfinite(record["beta"])
+    assert record["beta"] == calibration.validated_beta(record["rounds"])
     first = record["rounds"][0]                  # the bracket: a beta seen to violate too often is a lower bound
     if first["violation_active"] > 0.3:
         assert record["rounds"][1]["beta"] > first["beta"]
@@ -166,3 +167,11 @@ def test_fit_command_rejects_bad_input_with_one_line(capsys):
     with pytest.raises(SystemExit):
         calibration.main(["fit", "path_planning", "--eps", "1.5"])
     assert "--eps must be in (0, 1)" in capsys.readouterr().err
+
+
+def test_the_fitted_beta_is_the_smallest_one_its_own_round_validated():
+    nan = float("nan")
+    rounds = [{"beta": 1.6, "quantile": nan, "next_beta": 1.6}, {"beta": 1.6, "quantile": 3.3, "next_beta": 3.3},
+              {"beta": 3.3, "quantile": 0.2, "next_beta": 2.5}, {"beta": 2.5, "quantile": 1.8, "next_beta": 1.8}]
+    assert calibration.validated_beta(rounds) == 2.5          # not 1.8: no round played at 1.8
+    assert calibration.validated_beta(rounds[:2]) == 3.3      # none validated: the last proposal
