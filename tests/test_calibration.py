@@ -175,3 +175,14 @@ def test_the_fitted_beta_is_the_smallest_one_its_own_round_validated():
               {"beta": 3.3, "quantile": 0.2, "next_beta": 2.5}, {"beta": 2.5, "quantile": 1.8, "next_beta": 1.8}]
     assert calibration.validated_beta(rounds) == 2.5          # not 1.8: no round played at 1.8
     assert calibration.validated_beta(rounds[:2]) == 3.3      # none validated: the last proposal
+
+
+def test_the_calibration_figure_draws_cells_with_no_violation(tmp_path):
+    """Wilson's interval at 0 of n has a lower end of 0 up to rounding: the figure must still draw."""
+    from scbf_mujoco.evaluation import wilson_interval
+
+    rows = [{"scenario": "path_planning", "controller": c, "eps": e, "violation_active": v / 100,
+             "violation_active_ci95": list(wilson_interval(v, 100))} for c, v in (("a", 0), ("b", 7))
+            for e in (0.05, 0.1)]
+    path = calibration.calibration_figure(tmp_path / "c.png", rows)
+    assert path.stat().st_size > 10_000
