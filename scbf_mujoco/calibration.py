@@ -304,7 +304,8 @@ def calibration_figure(path: Path, rows: list[dict]) -> Path:
             y = np.array([r["violation_active"] for r in cell])
             ci = np.array([r["violation_active_ci95"] for r in cell])
             yerr = np.maximum([y - ci[:, 0], ci[:, 1] - y], 0.0)     # Wilson's lower end at 0 is 0 up to rounding
-            ax.errorbar(eps, y, yerr=yerr, fmt="-o", ms=4, capsize=3, color=f"C{n}", label=controller)   # same colour in every panel
+            # the same colour in every panel
+            ax.errorbar(eps, y, yerr=yerr, fmt="-o", ms=4, capsize=3, color=f"C{n}", label=controller)
         ax.plot([0, 0.5], [0, 0.5], "k:", label="promised: eps")
         ax.set_xlim(0, 0.45)
         ax.set_ylim(0, min(1.0, top * 1.05))
