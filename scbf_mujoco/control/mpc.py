@@ -163,8 +163,7 @@ class StochasticCbfMpc:
             ("budget", self.budget), ("safety", safety), ("variance", self.variance), ("beta", beta)))
         self.safety = safety
         self.footprint = robot_geometry(self.scenario).footprint_radius
-        self.ocp = build_ocp(self.scenario, self.horizon, self.backoff if safety == "scbf" else "cantelli",
-                             self.footprint, safety, self.variance, beta)
+        self.ocp = build_ocp(self.scenario, self.horizon, self.backoff, self.footprint, safety, self.variance, beta)
         self.beta = self.ocp.beta
         nlp = {"x": self.ocp.w, "p": self.ocp.p, "f": self.ocp.f, "g": self.ocp.g}
         order = [solver] + [s for s in SOLVERS if s != solver]

@@ -201,8 +201,8 @@ def build_ocp(scenario: Scenario, horizon: int, backoff: str, footprint: float, 
     if variance not in VARIANCES:
         raise ValueError(f"variance must be one of {', '.join(VARIANCES)}, got {variance!r}")
     lay = layout(scenario)
-    if beta is None:
-        beta = cbf.backoff(scenario.epsilon, backoff)
+    if beta is None:                        # the deterministic baselines have no back-off
+        beta = cbf.backoff(scenario.epsilon, backoff) if safety == "scbf" else 0.0
     cc = scenario.controller
     A_r, B_r = reference_frame_linearisation(scenario.Ts, cc.lqr_speed)
     K, _ = lqr_gain(A_r, B_r, np.diag(cc.lqr_Q), np.diag(cc.lqr_R))       # eq. (23)-(24)
