@@ -223,14 +223,26 @@ def test_env_overrides_are_validated_like_scenario_files(kwargs, field):
         ScbfEnv("tracking", **kwargs)
 
 
-def test_episode_counts_solver_health(planner):
+@pytest.fixture(scope="module")
+def realtime_planner():
+    """The configuration a robot runs: compiled callbacks, the wall clock. (The interpreted
+    ``planner`` is the debugging mode: on this machine its solves take most of the deadline,
+    so nearly every step ends in the fallback, which the hang tests want.)"""
+    ctrl = StochasticCbfMpc("path_planning", budget="wall")
+    yield ctrl
+    ctrl.close()
+
+
+def test_episode_counts_solver_health(realtime_planner):
+    planner = realtime_planner
     env = ScbfEnv("path_planning", episode_steps=15)
-    ep = within(120, run_episode, env, planner, seed=3)
+    ep = within(300, run_episode, env, planner, seed=3)
     h = ep.metrics["solver_health"]
     assert h["solves"] == 15
     assert h["first_choice_ok"] + h["first_choice_failed"] == 15
-    assert h["deadline_misses"] == 0
-    assert all(s.solve_ms <= planner.deadline_ms for s in ep.stats)
+    steps = [(round(s.solve_ms, 1), s.attempts) for s in ep.stats]
+    assert h["deadline_misses"] == 0, steps
+    assert all(s.solve_ms <= planner.deadline_ms for s in ep.stats), steps
 
 
 def test_unbounded_mode_still_solves():
