@@ -1,7 +1,7 @@
 """Solver benchmark: ``python -m scbf_mujoco.bench``.
 
 One closed-loop tracking episode in MuJoCo solved by the structured controller
-(:class:`~scbf_mujoco.mpc.StochasticCbfMpc`: covariance in the stage state, FATROP,
+(:class:`~scbf_mujoco.control.mpc.StochasticCbfMpc`: covariance in the stage state, FATROP,
 compiled callbacks) and, in the same run, by a straightforward formulation of the
 same scheme (21) the way a first implementation writes it: ``casadi.Opti``, an MX
 graph, the covariance eliminated (Sigma_k an expression of all earlier states and
@@ -17,7 +17,7 @@ import numpy as np
 
 from .control.mpc import StochasticCbfMpc
 from .control.straightforward import StraightforwardMpc
-from .scenario import load
+from .problem.scenario import load
 from .sim.env import ScbfEnv
 
 
@@ -107,8 +107,8 @@ def padded_slots(scenario: str = "tracking", slots: int = 6, seed: int = 0, step
 def transition_breakdown(scenario: str = "tracking", seed: int = 0, steps: int | None = None) -> dict:
     """Where a learning transition's time goes: solve, d pi / d theta, physics and the rest
     (exploration, RL cost, bookkeeping), from one exploring episode with sensitivities."""
+    from .episodes.runner import SerialRunner
     from .learning import exploring_jobs
-    from .runner import SerialRunner
 
     controller = StochasticCbfMpc(load(scenario))
     sc = controller.scenario if steps is None else controller.scenario.replace(episode_steps=steps)
@@ -132,8 +132,8 @@ def throughput(scenario: str = "tracking", workers: int = 2, seed: int = 0,
     same size, serial against ``workers`` workers of each backend ("process", "ray": a local
     Ray with ``workers`` CPUs), side by side on the same episodes; each pool is started (and
     its solvers loaded) before the clock starts, as it is once per run."""
+    from .episodes.runner import EpisodeJob, SerialRunner, make_runner
     from .learning import exploring_jobs
-    from .runner import EpisodeJob, SerialRunner, make_runner
 
     controller = StochasticCbfMpc(load(scenario))
     sc = controller.scenario
@@ -222,7 +222,7 @@ def main(argv=None) -> int:
                 print(f"    {name:11} {r['episodes']} episodes: serial {r['serial_s']:.1f} s, "
                       f"{backend} {r['pool_s']:.1f} s, {r['speedup']:.2f}x")
     if args.json:
-        from .files import write_json
+        from .problem.files import write_json
         write_json(args.json, report)
     return 0
 

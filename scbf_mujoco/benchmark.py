@@ -21,7 +21,7 @@ and spread over seeds). ``scbf-conformal`` is fitted at the scenario's eps where
 under ``--out`` (cached in ``calibration/fits/``).
 
 Seeds: cell episodes use the evaluation seeds of ``--seed`` (``10**9 + 10_000 seed + i``,
-:mod:`scbf_mujoco.evaluation`), never used in learning; a generated layout comes from its
+:mod:`scbf_mujoco.episodes.evaluation`), never used in learning; a generated layout comes from its
 episode's seed, so every controller meets the same layouts.
 """
 
@@ -38,11 +38,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .calibration import EPSILONS, FIT_EPISODES
+from .episodes.metrics import cell_metrics, over_seeds
+from .learning.calibration import EPSILONS, FIT_EPISODES
 
 SCBF = ("scbf-cantelli", "scbf-gaussian")      # the paper's back-offs
 LEARNED = "scbf-learned"
-CVAR_TAIL = 0.1     # the worst 10% of the tracking error
 
 
 def controller_names() -> list[str]:
@@ -82,71 +82,6 @@ def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
 # ----------------------------------------------------------------------------- metrics
 
 
-def goal_metrics(scenario, episode) -> tuple[bool, float]:
-    """Whether the robot reached the goal (within its tolerance) and when (s; NaN if never)."""
-    goal = np.asarray(scenario.task.goal)
-    distance = np.linalg.norm(episode.poses[1:, :2] - goal, axis=1)
-    reached = np.flatnonzero(distance <= scenario.task.goal_tolerance)
-    return (reached.size > 0, float((reached[0] + 1) * scenario.Ts) if reached.size else float("nan"))
-
-
-def tracking_errors(scenario, episode) -> np.ndarray:
-    """Per-step position error to the reference (m)."""
-    from .sim.reference import reference
-
-    times = scenario.Ts * np.arange(1, len(episode.poses))
-    x_ref = reference(scenario, times)[0]
-    return np.linalg.norm(episode.poses[1:, :2] - x_ref[:, :2], axis=1)
-
-
-def cell_metrics(scenario, episodes: list) -> dict:
-    """The leaderboard's figures over one cell's episodes (module doc of the benchmark)."""
-    from .control.controller import solver_health
-    from .evaluation import wilson_interval
-
-    n = len(episodes)
-    failed = sum(ep.metrics["collided"] for ep in episodes)
-    solve_ms = np.array([s.solve_ms for ep in episodes for s in ep.stats])
-    health = solver_health(s for ep in episodes for s in ep.stats)
-    row = {
-        "episodes": n,
-        "failure_rate": failed / n, "failure_rate_ci95": list(wilson_interval(failed, n)),
-        "unsafe_steps_per_episode": float(np.mean([ep.metrics["unsafe_steps"] for ep in episodes])),
-        "closed_loop_cost": float(np.mean([ep.metrics["closed_loop_cost"] for ep in episodes])),
-        "solve_ms_median": float(np.median(solve_ms)), "solve_ms_p95": float(np.percentile(solve_ms, 95)),
-        "fallbacks": health["first_choice_failed"], "failed_solves": health["previous_plan"],
-        "solver_health": health,
-        "layout_seeds": [ep.layout_seed for ep in episodes] if episodes and episodes[0].layout_seed is not None
-        else None,
-    }
-    if scenario.task.kind == "goal":
-        reached = [goal_metrics(scenario, ep) for ep in episodes]
-        successes = sum(ok for ok, _ in reached)
-        times = [t for ok, t in reached if ok]
-        row.update(success_rate=successes / n, success_rate_ci95=list(wilson_interval(successes, n)),
-                   time_to_goal=float(np.mean(times)) if times else float("nan"),
-                   final_distance=float(np.mean([ep.metrics["tracking_rmse"] for ep in episodes])))
-    else:
-        errors = np.concatenate([tracking_errors(scenario, ep) for ep in episodes])
-        tail = np.sort(errors)[-max(1, int(math.ceil(CVAR_TAIL * errors.size))):]
-        row.update(tracking_rmse=float(np.mean([ep.metrics["tracking_rmse"] for ep in episodes])),
-                   tracking_error_cvar10=float(tail.mean()))
-    return row
-
-
-def over_seeds(rows: list[dict]) -> dict:
-    """A learned controller's row: the mean of every figure over its learning seeds, the
-    standard deviation next to it (``<key>_std``), and the per-seed rows."""
-    out: dict = {"learning_seeds": [r["learning_seed"] for r in rows], "per_seed": rows}
-    for key, value in rows[0].items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "learning_seed":
-            values = np.array([r[key] for r in rows], dtype=float)
-            out[key] = float(np.mean(values))
-            out[f"{key}_std"] = float(np.std(values))
-    out["episodes"] = int(sum(r["episodes"] for r in rows))
-    return out
-
-
 # ----------------------------------------------------------------------------- cells
 
 
@@ -157,8 +92,8 @@ def cell_path(out: Path, scenario: str, controller: str) -> Path:
 def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, theta: np.ndarray | None = None,
              backend: str | None = None, **options) -> dict:
     """One cell: the controller on every seed; its metrics."""
-    from .evaluation import evaluate
-    from .runner import make_runner
+    from .episodes.evaluation import evaluate
+    from .episodes.runner import make_runner
     from .sim.env import ScbfEnv
 
     started = time.perf_counter()
@@ -184,8 +119,8 @@ def learned_thetas(scenario, learned_dir: Path | None, seeds: list[int], out: Pa
     if missing:
         if learned_dir is not None:
             raise FileNotFoundError(f"{learned_dir}: no seed-{missing[0]}/theta.json (learning seeds {seeds})")
-        from .evaluation import evaluation_seeds
-        from .protocol import run_protocol
+        from .episodes.seeds import evaluation_seeds
+        from .learning.multiseed import run_protocol
 
         log(f"learning {scenario.name} from seeds {', '.join(map(str, seeds))} (the 5-seed protocol) into {folder}")
         run_protocol(scenario, seeds, scenario.learning.rl_steps, evaluation_seeds(0, 1), folder, workers, log)
@@ -279,8 +214,8 @@ def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .runner import BACKENDS, usable_cores
-    from .scenario import available, group
+    from .episodes.runner import BACKENDS, usable_cores
+    from .problem.scenario import available, group
 
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenarios", default="paper",
@@ -306,7 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=f"episodes per round of a conformal fit (default {FIT_EPISODES})")
     parser.add_argument("-q", "--quiet", action="store_true")
     a = parser.parse_args(argv)
-    from .protocol import parse_seeds
+    from .learning.multiseed import parse_seeds
 
     try:
         expanded = [n for p in a.scenarios.split(",") for n in (group(p.strip()) or [p.strip()])]   # tags -> names
@@ -347,9 +282,9 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
         calibration_controllers: list[str] | None = None, backend: str | None = None) -> int:
     from tqdm.auto import tqdm
 
-    from .evaluation import evaluation_seeds
-    from .files import write_atomic, write_json
-    from .scenario import load
+    from .episodes.seeds import evaluation_seeds
+    from .problem.files import write_atomic, write_json
+    from .problem.scenario import load
 
     def log(message: str) -> None:
         if not quiet:
@@ -373,7 +308,7 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
             path.parent.mkdir(parents=True, exist_ok=True)
             options = {}
             if controller == "scbf-conformal":
-                from .calibration import cached_fit
+                from .learning.calibration import cached_fit
 
                 options["beta"] = cached_fit(out, sc, sc.epsilon, calibration.fit_episodes if calibration else
                                              FIT_EPISODES, workers, log)["beta"]
@@ -403,8 +338,9 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
     if grid:
         pareto_figure(out / "figures" / "pareto.png", results, scenarios)
     if calibration is not None:
-        from .calibration import calibration_figure, calibration_table, study
         from .controllers import entry
+        from .learning.calibration import study
+        from .reporting.calibration import calibration_figure, calibration_table
 
         chance = [c for c in (calibration_controllers or controller_names) if c != LEARNED
                   and entry(c).chance_constrained]

@@ -26,9 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import Scenario, load
-
-FD_SEED_BASE = 555_000          # disjoint from training (learning.training_seed) and evaluation seeds
+from .episodes.seeds import finite_difference_seeds, gradcheck_learning_seed
+from .problem.scenario import Scenario, load
 
 _CACHE: dict = {}
 
@@ -43,8 +42,8 @@ def _setup(scenario: Scenario):
 
 def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
     """Discounted RL cost of one episode without exploration (a sample of J)."""
+    from .episodes.rollout import run_episode
     from .learning import discounted_cost
-    from .rollout import run_episode
     env, ctrl = _setup(scenario)
     ep = run_episode(env, ctrl, theta, seed=seed)
     return discounted_cost(ep.costs, scenario.learning.discount)
@@ -53,8 +52,8 @@ def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
 def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     """The learner's DPG estimate from one RL step's batch of exploring episodes, and the step
     the learner takes with it (its line search on J included; zero when it rejects)."""
+    from .episodes.runner import SerialRunner
     from .learning import TrustRegion, batch_J, dpg_gradient, exploration_std, exploring_episodes, line_search
-    from .runner import SerialRunner
     env, ctrl = _setup(scenario)
     runner = SerialRunner(env, ctrl)
     mask = ctrl.layout.mask(scenario.learning.learn)
@@ -84,7 +83,7 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
     mask = lay.mask(scenario.learning.learn)
     scale = parameter_scale(lay.initial)
     entries = np.flatnonzero(mask)
-    fd_seeds = [FD_SEED_BASE + seed * 1000 + i for i in range(fd_episodes)]
+    fd_seeds = finite_difference_seeds(seed, fd_episodes)
     jobs = []
     for i in entries if fd_gradient is None else ():
         h = rel_h * scale[i]
@@ -94,7 +93,7 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
             jobs.append(("fd", i, +1, up[i] - dn[i], episode_J, (scenario, up, s)))
             jobs.append(("fd", i, -1, up[i] - dn[i], episode_J, (scenario, dn, s)))
     for b in range(batches):
-        jobs.append(("dpg", b, 0, 0.0, batch_gradient, (scenario, theta, 7_000 + seed * 100 + b, 0)))
+        jobs.append(("dpg", b, 0, 0.0, batch_gradient, (scenario, theta, gradcheck_learning_seed(seed, b), 0)))
     started = time.perf_counter()
     results = {}
     from tqdm.auto import tqdm
@@ -155,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.theta:
         from .control.theta import layout, load_json
         theta = load_json(a.theta, layout(scenario))
-    from .files import write_json
+    from .problem.files import write_json
 
     fd = json.loads(Path(a.fd_from).read_text())["fd_gradient"] if a.fd_from else None
     result = check(scenario, theta, a.fd_episodes, a.batches, a.rel_h, a.workers, a.seed, fd_gradient=fd)

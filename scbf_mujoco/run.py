@@ -19,13 +19,13 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .runner import BACKENDS, RAY_ADDRESS_ENV, import_ray, usable_cores
-from .scenario import BACKOFF_KINDS
+from .episodes.runner import BACKENDS, RAY_ADDRESS_ENV, import_ray, usable_cores
+from .problem.scenario import BACKOFF_KINDS
 
 if TYPE_CHECKING:
     import numpy as np
 
-    from .scenario import Scenario
+    from .problem.scenario import Scenario
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -95,7 +95,7 @@ def parse_args(argv: Sequence[str] | None) -> Options:
         parser.error("give a scenario (see --list)")
     seeds: tuple[int, ...] = ()
     if a.seeds is not None:
-        from .protocol import parse_seeds
+        from .learning.multiseed import parse_seeds
         try:
             seeds = tuple(parse_seeds(a.seeds))
         except ValueError as err:
@@ -107,6 +107,7 @@ def parse_args(argv: Sequence[str] | None) -> Options:
             parser.error("--seeds needs --rl-steps >= 1")
     if a.workers < 1:
         parser.error("--workers must be >= 1")
+    _check_seeds(parser, a, seeds)
     if a.ray_address and a.backend not in (None, "ray"):
         parser.error("--ray-address goes with --backend ray")
     backend = "ray" if a.ray_address else a.backend
@@ -131,7 +132,7 @@ def parse_args(argv: Sequence[str] | None) -> Options:
 
 def scenario_list() -> str:
     """The shipped scenarios, a line each: name, whether layouts are generated, description."""
-    from .scenario import available, load
+    from .problem.scenario import available, load
 
     lines = []
     for name in available():
@@ -175,7 +176,7 @@ class RunSetup:
 def _load_setup(opts: Options) -> RunSetup:
     """Scenario, run options and output folder, all validated before anything is written."""
     from .control.theta import ThetaError, layout, load_json
-    from .scenario import ScenarioError, load, parse, tomllib
+    from .problem.scenario import ScenarioError, load, parse, tomllib
 
     run_table: dict = {}
     try:
@@ -260,7 +261,7 @@ def run(opts: Options) -> Path:
         return run_seeds(opts, setup, log)
 
     from .control.mpc import StochasticCbfMpc
-    from .runner import make_runner
+    from .episodes.runner import make_runner
     from .sim.env import ScbfEnv
 
     scenario, out = setup.scenario, setup.out
@@ -282,7 +283,7 @@ def run(opts: Options) -> Path:
 def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log, started: float) -> Path:
     """Learning (unless a theta is given), evaluation, metrics, figures: the body of :func:`run`."""
     from .control.theta import save_json
-    from .evaluation import evaluation_seeds
+    from .episodes.seeds import evaluation_seeds
 
     scenario, out = setup.scenario, setup.out
     result = _learn(opts, setup, controller, runner, log) if setup.rl_steps > 0 else None
@@ -303,7 +304,7 @@ def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log,
                      "collisions": [] if result is None else result.collisions,
                      "wall_s": 0.0 if result is None else result.wall_s},
         "evaluation_seeds": [seeds[0], seeds[-1]],
-        # a generated layout is drawn from its episode's seed (scbf_mujoco.layout): these are the held-out layouts
+        # a generated layout is drawn from its episode's seed (problem.layouts): these are the held-out layouts
         "layout_seeds": [seeds[0], seeds[-1]] if scenario.layout is not None else None,
         "tracking_rmse_meaning": "final distance to the goal (m)" if scenario.task.kind == "goal"
         else "RMS position error to the reference (m)",
@@ -320,15 +321,15 @@ def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log,
 
 def _write_config(out: Path, scenario: Scenario, run_table: dict) -> None:
     """config.toml: the scenario as run, plus a [run] table of the command's options."""
-    from .files import write_atomic
-    from .scenario import dumps_toml, to_dict
+    from .problem.files import write_atomic
+    from .problem.scenario import dumps_toml, to_dict
 
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "config.toml", dumps_toml({**to_dict(scenario), "run": run_table}))
 
 
 def _write_metrics(opts: Options, out: Path, metrics: dict) -> None:
-    from .files import write_json
+    from .problem.files import write_json
 
     write_json(out / "metrics.json", metrics)
     if opts.json:
@@ -338,9 +339,9 @@ def _write_metrics(opts: Options, out: Path, metrics: dict) -> None:
 def _learn(opts: Options, setup: RunSetup, controller, runner, log: Log):
     """Learning with progress (a bar on a terminal, one line per RL step otherwise); on Ctrl-C
     says how to resume. Writes history.csv; returns the LearningResult."""
-    from .files import write_atomic
     from .learning import LearningResult, learn, read_checkpoint
-    from .reporting.tables import history_csv
+    from .learning.checkpoint import history_csv
+    from .problem.files import write_atomic
 
     scenario, rl_steps, out = setup.scenario, setup.rl_steps, setup.out
     log(f"learning: {rl_steps} RL steps of {scenario.learning.episodes_per_step} episodes")
@@ -371,7 +372,7 @@ def _learn(opts: Options, setup: RunSetup, controller, runner, log: Log):
 
 def _evaluate_all(runner, thetas: dict, seeds: list[int], log: Log) -> tuple[dict, dict]:
     """Every theta on the same held-out seeds, with progress; summaries and episodes by name."""
-    from .evaluation import evaluate
+    from .episodes.evaluation import evaluate
 
     summaries, episodes = {}, {}
     for name, theta in thetas.items():
@@ -393,9 +394,9 @@ def _evaluate_all(runner, thetas: dict, seeds: list[int], log: Log) -> tuple[dic
 
 
 def run_seeds(opts: Options, setup: RunSetup, log: Log) -> Path:
-    """The multi-seed protocol (:mod:`scbf_mujoco.protocol`)."""
-    from .evaluation import evaluation_seeds
-    from .protocol import run_protocol
+    """The multi-seed protocol (:mod:`scbf_mujoco.learning.multiseed`)."""
+    from .episodes.seeds import evaluation_seeds
+    from .learning.multiseed import run_protocol
     from .reporting.figures import seeds_figure
     from .reporting.tables import seeds_table
 
@@ -420,9 +421,9 @@ def run_seeds(opts: Options, setup: RunSetup, log: Log) -> Path:
 
 
 def _render(out, scenario, controller, env, controllers, episodes, result, seeds, log) -> None:
+    from .episodes.rollout import run_episode
     from .reporting import figures
     from .reporting.video import side_by_side, write_video
-    from .rollout import run_episode
 
     log("rendering figures and video")
     folder = out / "figures"
@@ -474,6 +475,17 @@ def _print_summary(summaries: dict) -> None:
         cells = [fmt.format(*value(summaries[n], key)) if isinstance(value(summaries[n], key), list)
                  else fmt.format(value(summaries[n], key)) for n in names]
         print(f"{label:32}" + "".join(f"{c:>18}" for c in cells), file=sys.stderr)
+
+
+def _check_seeds(parser: argparse.ArgumentParser, a: argparse.Namespace, seeds: tuple[int, ...]) -> None:
+    """Seeds and counts inside the bounds that keep every seed stream apart (episodes.seeds)."""
+    from .episodes import seeds as streams
+    try:
+        streams.evaluation_seeds(a.seed, a.eval_episodes)
+        for s in seeds or (a.seed,):
+            streams.learning_seed(s, max((a.rl_steps or 1) - 1, 0), 0)
+    except ValueError as err:
+        parser.error(f"{err} (--seed, --seeds, --rl-steps, --eval-episodes: see scbf_mujoco/episodes/seeds.py)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -9,7 +9,8 @@ as it ends (an interrupted soak keeps what it did); ``soak.json`` holds the coun
 of each solver outcome, the solve-time median, p99 and max, and the wall time.
 
 Episode i of a suite with scenarios S and noise scales A uses scenario ``S[i % len(S)]``,
-noise scale ``A[(i // len(S)) % len(A)]`` and seed ``--seed * 1_000_000 + i`` for the noise,
+noise scale ``A[(i // len(S)) % len(A)]`` and seed
+:func:`~scbf_mujoco.episodes.seeds.soak_seed` ``(--seed, i)`` for the noise,
 theta and (generated layouts) the obstacles. Suites: ``paper`` (default: the two paper
 scenarios at 1x, 2x, 3x) and ``layouts`` (the four generated-layout scenarios at 1x and 3x,
 a new layout every episode).
@@ -29,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .control.controller import HEALTH_KEYS
-from .scenario import BUDGETS
+from .problem.scenario import BUDGETS
 
 SUITES = {"paper": (1.0, 2.0, 3.0), "layouts": (1.0, 3.0)}     # scenario tag -> noise scales
 
@@ -43,11 +44,12 @@ class SoakCase:
 
 
 def cases(episodes: int, seed: int, suite: str = "paper") -> list[SoakCase]:
-    from .scenario import group
+    from .episodes.seeds import soak_seed
+    from .problem.scenario import group
 
     scenarios, scales = group(suite), SUITES[suite]
     return [SoakCase(i, scenarios[i % len(scenarios)], scales[(i // len(scenarios)) % len(scales)],
-                     seed * 1_000_000 + i) for i in range(episodes)]
+                     soak_seed(seed, i)) for i in range(episodes)]
 
 
 _CONTROLLERS: dict = {}
@@ -55,7 +57,7 @@ _CONTROLLERS: dict = {}
 
 def _take_core(cores) -> None:
     """Pool initializer: this worker stays on the next core of the queue."""
-    from .runner import stay_on_core
+    from .episodes.runner import stay_on_core
     stay_on_core(cores.get())
 
 
@@ -69,7 +71,7 @@ def _controller(name: str, clock: str):
 
 def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wall") -> dict:
     """One soak episode; never raises: an exception is part of the record."""
-    from .rollout import run_episode
+    from .episodes.rollout import run_episode
     from .sim.env import ScbfEnv
 
     started = time.perf_counter()
@@ -159,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             import multiprocessing as mp
 
-            from .runner import worker_cores
+            from .episodes.runner import worker_cores
             ctx = mp.get_context("spawn")
             cores = ctx.Queue()
             for core in worker_cores(a.workers):              # a core each, as the episode runner's workers
@@ -171,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                     keep(future.result())
     summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
     summary.update(seed=a.seed, suite=a.suite, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
-    from .files import write_json
+    from .problem.files import write_json
     write_json(out / "soak.json", summary)
     print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))
     for e in summary["errors"]:

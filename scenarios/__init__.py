@@ -1,1 +1,1 @@
-"""The shipped scenarios (TOML), package data: see :func:`scbf_mujoco.scenario.scenario_dir`."""
+"""The shipped scenarios (TOML), package data: see :func:`scbf_mujoco.problem.scenario.scenario_dir`."""

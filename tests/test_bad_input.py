@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import ThetaError, layout, load_json
-from scbf_mujoco.scenario import ScenarioError, load, parse, to_dict
+from scbf_mujoco.problem.scenario import ScenarioError, load, parse, to_dict
 from scbf_mujoco.sim.env import ScbfEnv
 
 CASES = 500

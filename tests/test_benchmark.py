@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from scbf_mujoco import benchmark
-from scbf_mujoco.calibration import fit_path
 from scbf_mujoco.control import cbf
 from scbf_mujoco.control.cbf_qp import CbfQp
 from scbf_mujoco.control.controller import Controller
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import layout, save_json
-from scbf_mujoco.rollout import run_episode
-from scbf_mujoco.scenario import load, parse, to_dict
+from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.learning.calibration import fit_path
+from scbf_mujoco.problem.scenario import load, parse, to_dict
 from scbf_mujoco.sim.env import ScbfEnv
 
 SLOW_OK = {"compiled": False, "deadline_ms": 5000.0, "isolate": False}   # solutions, not timing

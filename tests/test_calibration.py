@@ -8,12 +8,13 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from scbf_mujoco import calibration
 from scbf_mujoco.control.dynamics import disturbed_step
 from scbf_mujoco.control.mpc import ACTIVE_RESIDUAL, StochasticCbfMpc, fitted_beta
 from scbf_mujoco.control.ocp import split_theta
-from scbf_mujoco.rollout import run_episode
-from scbf_mujoco.scenario import load, parse, to_dict
+from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.learning import calibration
+from scbf_mujoco.problem.scenario import load, parse, to_dict
+from scbf_mujoco.reporting.calibration import calibration_figure
 from scbf_mujoco.sim.env import ScbfEnv
 from scbf_mujoco.sim.geometry import reference_error
 
@@ -179,10 +180,10 @@ def test_the_fitted_beta_is_the_smallest_one_its_own_round_validated():
 
 def test_the_calibration_figure_draws_cells_with_no_violation(tmp_path):
     """Wilson's interval at 0 of n has a lower end of 0 up to rounding: the figure must still draw."""
-    from scbf_mujoco.evaluation import wilson_interval
+    from scbf_mujoco.episodes.evaluation import wilson_interval
 
     rows = [{"scenario": "path_planning", "controller": c, "eps": e, "violation_active": v / 100,
              "violation_active_ci95": list(wilson_interval(v, 100))} for c, v in (("a", 0), ("b", 7))
             for e in (0.05, 0.1)]
-    path = calibration.calibration_figure(tmp_path / "c.png", rows)
+    path = calibration_figure(tmp_path / "c.png", rows)
     assert path.stat().st_size > 10_000

@@ -9,8 +9,8 @@ import pytest
 
 from scbf_mujoco import run
 from scbf_mujoco.learning import dpg
+from scbf_mujoco.problem.scenario import scenario_dir
 from scbf_mujoco.reporting.video import video_frame_count
-from scbf_mujoco.scenario import scenario_dir
 
 SHORT = ["--rl-steps", "1", "--episode-steps", "25", "--eval-episodes", "2"]
 METRIC_KEYS = {"episodes", "collision_rate", "collision_rate_ci95", "unsafe_step_rate", "min_clearance",
@@ -77,7 +77,7 @@ def test_subprocess_nominal_only(tmp_path):
 
 def bad_theta(tmp_path: Path, change) -> Path:
     from scbf_mujoco.control.theta import layout, save_json
-    from scbf_mujoco.scenario import load
+    from scbf_mujoco.problem.scenario import load
     lay = layout(load("path_planning"))
     path = save_json(tmp_path / "theta.json", lay, lay.initial)
     data = json.loads(path.read_text())
@@ -151,7 +151,7 @@ def test_interrupted_learning_resumes(tmp_path, monkeypatch, capsys):
 
 
 def test_seed_specs_are_parsed_and_bad_ones_rejected():
-    from scbf_mujoco.protocol import parse_seeds
+    from scbf_mujoco.learning.multiseed import parse_seeds
     assert parse_seeds("1-5") == [1, 2, 3, 4, 5]
     assert parse_seeds("1,4, 9") == [1, 4, 9]
     assert parse_seeds("0-1,7") == [0, 1, 7]

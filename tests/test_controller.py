@@ -13,8 +13,8 @@ from scbf_mujoco.control.dynamics import disturbed_step, lqr_gain, reference_fra
 from scbf_mujoco.control.inplace import InPlace
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import ThetaError, layout, load_json, save_json
-from scbf_mujoco.rollout import run_episode
-from scbf_mujoco.scenario import load
+from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 from scbf_mujoco.sim.geometry import reference_error
 
@@ -308,7 +308,7 @@ def test_every_controller_satisfies_the_protocol_and_runs_an_episode():
     """One interface (reset, act, last_stats, last_plan): the rollout never asks which controller it holds."""
     from scbf_mujoco.control.controller import Controller, DifferentiableController
     from scbf_mujoco.control.straightforward import StraightforwardMpc
-    from scbf_mujoco.rollout import run_episode
+    from scbf_mujoco.episodes.rollout import run_episode
     from scbf_mujoco.sim.env import ScbfEnv
 
     mpc = StochasticCbfMpc("tracking", horizon=10, compiled=False)

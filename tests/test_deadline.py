@@ -15,8 +15,8 @@ import pytest
 
 from scbf_mujoco.control.controller import solver_health
 from scbf_mujoco.control.mpc import StochasticCbfMpc, fixed_obstacles, obstacle_slots
-from scbf_mujoco.rollout import run_episode
-from scbf_mujoco.scenario import ScenarioError
+from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.problem.scenario import ScenarioError
 from scbf_mujoco.sim.env import ScbfEnv
 
 HANG = Path(__file__).resolve().parent / "data" / "fatrop-hang" / "solve_inputs.npz"   # a solve that never returns
@@ -119,7 +119,7 @@ def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
     counted as a net cut (the one thing that can make two runs differ)."""
     from dataclasses import replace
 
-    from scbf_mujoco.scenario import load
+    from scbf_mujoco.problem.scenario import load
 
     d = hang_inputs
     base = load("path_planning")

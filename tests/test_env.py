@@ -8,8 +8,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import scbf_mujoco  # noqa: F401  (registers the ids)
+from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.reporting.video import video_frame_count, write_video
-from scbf_mujoco.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 from scbf_mujoco.sim.geometry import wrap_angle
 

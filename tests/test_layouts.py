@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from scbf_mujoco.control.mpc import StochasticCbfMpc, obstacle_slots
-from scbf_mujoco.layout import episode_obstacles
-from scbf_mujoco.rollout import run_episode
-from scbf_mujoco.scenario import ScenarioError, load, parse, to_dict, to_toml, tomllib
+from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.problem.layouts import episode_obstacles
+from scbf_mujoco.problem.scenario import ScenarioError, load, parse, to_dict, to_toml, tomllib
 from scbf_mujoco.sim.env import ScbfEnv
 
 SUITE = ("forest_sparse", "forest_dense", "sidewalk", "crossing")

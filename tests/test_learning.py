@@ -10,7 +10,9 @@ from helpers import failing
 
 from scbf_mujoco import learning
 from scbf_mujoco.control.mpc import StochasticCbfMpc
-from scbf_mujoco.evaluation import evaluate, evaluation_seeds, wilson_interval
+from scbf_mujoco.episodes.evaluation import evaluate, wilson_interval
+from scbf_mujoco.episodes.runner import SerialRunner
+from scbf_mujoco.episodes.seeds import evaluation_seeds
 from scbf_mujoco.learning import (
     CentredExploration,
     LearningError,
@@ -20,8 +22,7 @@ from scbf_mujoco.learning import (
     lstd_value,
     policy_gradient,
 )
-from scbf_mujoco.runner import SerialRunner
-from scbf_mujoco.scenario import load
+from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 
 
@@ -159,7 +160,7 @@ def test_failed_transitions_are_dropped():
     sc = toy_scenario()
     ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
     env = ScbfEnv(sc)
-    from scbf_mujoco.rollout import run_episode
+    from scbf_mujoco.episodes.rollout import run_episode
     ep = run_episode(env, ctrl, seed=0, sensitivities=True, steps=12)
     ep.stats[4] = dataclasses.replace(ep.stats[4], success=False)
     ep.jacobian_ok[7] = False

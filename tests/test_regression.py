@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from scbf_mujoco.control.mpc import StochasticCbfMpc
-from scbf_mujoco.rollout import run_episode
+from scbf_mujoco.episodes.rollout import run_episode
 from scbf_mujoco.sim.env import ScbfEnv
 
 RECORDING = Path(__file__).parent / "data" / "closed_loop_sensitivity_eps0.npz"

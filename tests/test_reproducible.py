@@ -1,7 +1,7 @@
 """Same command, same numbers: with the "iterations" budget a run's files do not depend on the
 machine's speed (compiled against interpreted callbacks: the same arithmetic, about 2x slower,
 as a slower machine would be) nor on its load (two busy processes beside it), apart from the
-documented timing fields (:data:`scbf_mujoco.timing.TIMING_FIELDS`)."""
+documented timing fields (:data:`scbf_mujoco.episodes.timing.TIMING_FIELDS`)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from scbf_mujoco.timing import TIMING_FIELDS, csv_without_timing, without_timing
+from scbf_mujoco.episodes.timing import TIMING_FIELDS, csv_without_timing, without_timing
 
 SHORT = ["--rl-steps", "1", "--episode-steps", "15", "--eval-episodes", "2", "-q"]
 BURN = "import time\nend = time.time() + 600\nwhile time.time() < end: pass\n"

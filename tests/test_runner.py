@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from scbf_mujoco.control.mpc import StochasticCbfMpc
-from scbf_mujoco.evaluation import evaluate
+from scbf_mujoco.episodes.evaluation import evaluate
+from scbf_mujoco.episodes.runner import EpisodeJob, ProcessRunner, RunnerError, SerialRunner, make_runner, worker_cores
 from scbf_mujoco.learning import exploring_jobs, learn
-from scbf_mujoco.runner import EpisodeJob, ProcessRunner, RunnerError, SerialRunner, make_runner, worker_cores
-from scbf_mujoco.scenario import load
+from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 
 

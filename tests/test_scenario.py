@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from scbf_mujoco.scenario import ScenarioError, available, load, scenario_dir, to_toml
+from scbf_mujoco.problem.scenario import ScenarioError, available, load, scenario_dir, to_toml
 
 TRACKING = (scenario_dir() / "tracking.toml").read_text()
 
@@ -80,7 +80,7 @@ def test_unknown_name_and_missing_file():
 
 
 def test_groups_come_from_the_scenario_files_tags():
-    from scbf_mujoco.scenario import group
+    from scbf_mujoco.problem.scenario import group
 
     assert group("paper") == ["path_planning", "tracking"]
     assert set(group("layouts")) == {"forest_sparse", "forest_dense", "sidewalk", "crossing"}
@@ -90,6 +90,6 @@ def test_groups_come_from_the_scenario_files_tags():
 
 
 def load_text(text: str):
-    from scbf_mujoco.scenario import parse, tomllib
+    from scbf_mujoco.problem.scenario import parse, tomllib
 
     return parse(tomllib.loads(text), source="t.toml")

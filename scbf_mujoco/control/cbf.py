@@ -9,7 +9,7 @@ from collections.abc import Sequence
 import casadi as ca
 from scipy.special import erfinv
 
-from ..scenario import BACKOFF_KINDS as BACKOFFS
+from ..problem.scenario import BACKOFF_KINDS as BACKOFFS
 
 
 def backoff(eps: float, kind: str = "cantelli") -> float:

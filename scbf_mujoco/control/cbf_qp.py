@@ -26,10 +26,10 @@ import time
 
 import numpy as np
 
-from ..layout import PERCEIVED_FIELDS
-from ..scenario import Scenario, load
+from ..problem.layouts import PERCEIVED_FIELDS
+from ..problem.reference import reference
+from ..problem.scenario import Scenario, load
 from ..sim.geometry import reference_error, wrap_angle
-from ..sim.reference import reference
 from ..sim.world import robot_geometry
 from .controller import ControllerSpec, SolveStats
 from .dynamics import lqr_gain, reference_frame_linearisation

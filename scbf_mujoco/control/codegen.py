@@ -21,7 +21,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from ..files import atomic_path
+from ..problem.files import atomic_path
 
 
 def enabled() -> bool:

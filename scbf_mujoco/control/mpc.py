@@ -1,6 +1,6 @@
 """The controller: the stochastic CBF-MPC (21) solved in closed loop.
 
-FATROP (structure-exploiting interior point) solves the NLP of :mod:`scbf_mujoco.ocp`,
+FATROP (structure-exploiting interior point) solves the NLP of :mod:`scbf_mujoco.control.ocp`,
 warm-started from the previous solution shifted by one step. When FATROP fails,
 IPOPT solves the same NLP from the same guess; when both fail the controller
 applies the next input of its previous plan (the shifted previous plan) or,
@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from ..layout import PERCEIVED_FIELDS, perceived_obstacles
-from ..scenario import BUDGETS, Scenario, load
-from ..sim.reference import reference
+from ..problem.layouts import PERCEIVED_FIELDS, perceived_obstacles
+from ..problem.reference import reference
+from ..problem.scenario import BUDGETS, Scenario, load
 from ..sim.world import robot_geometry
 from . import codegen
 from .bounded import Attempt, BoundedSolver
@@ -104,11 +104,11 @@ class StochasticCbfMpc:
     Every call of :meth:`act` returns within ``deadline_ms`` (default: the scenario's
     ``controller.deadline_ms``, Ts less a margin for the physics): the first-choice
     solver (FATROP) gets ``FIRST_CHOICE_SHARE`` of it, the other (IPOPT) what is left,
-    each in a child process killed at its limit (:mod:`scbf_mujoco.bounded`); when
+    each in a child process killed at its limit (:mod:`scbf_mujoco.control.bounded`); when
     both fail or run out of time, the shifted previous plan is applied.
 
     Args:
-        scenario: a scenario name, path or :class:`~scbf_mujoco.scenario.Scenario`.
+        scenario: a scenario name, path or :class:`~scbf_mujoco.problem.scenario.Scenario`.
         backoff: "cantelli" (13), "gaussian" (19) or "conformal" (a beta measured in MuJoCo,
             :mod:`scbf_mujoco.calibration`); default the scenario's.
         variance: what the back-off multiplies: "paper" (18b) or "one_step" (the variance of
@@ -119,7 +119,7 @@ class StochasticCbfMpc:
         horizon: N; default the scenario's.
         solver: the first-choice solver, "fatrop" or "ipopt".
         tol: the solvers' convergence tolerance.
-        compiled: compiled NLP callbacks (:mod:`scbf_mujoco.codegen`); default when a C
+        compiled: compiled NLP callbacks (:mod:`scbf_mujoco.control.codegen`); default when a C
             compiler is there.
         deadline_ms: time per call of :meth:`act`, > RESERVE_MS.
         budget: what cuts a solve short (default: the scenario's ``controller.budget``).

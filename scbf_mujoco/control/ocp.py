@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..scenario import VARIANCES, Scenario
+from ..problem.scenario import VARIANCES, Scenario
 from ..sim.geometry import reference_error, reference_rotation
 from . import cbf
 from .dynamics import NU, NX, disturbed_step, lqr_gain, reference_frame_linearisation

@@ -51,7 +51,7 @@ class SensitivityStats:
 
 
 class PolicySensitivity:
-    """The KKT system (34) of an :class:`~scbf_mujoco.ocp.Ocp` as one CasADi function.
+    """The KKT system (34) of an :class:`~scbf_mujoco.control.ocp.Ocp` as one CasADi function.
 
     The active set enters as a 0/1 mask ``m`` over the rows of g, so the matrix has a fixed
     sparsity and the function can be compiled: an inactive row j reads ``-dlam_j = 0``,

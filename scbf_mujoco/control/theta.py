@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import write_json
-from ..scenario import Scenario
+from ..problem.files import write_json
+from ..problem.scenario import Scenario
 
 GROUPS = ("Q", "R", "P", "K_hat", "Lambda", "d_bar", "M", "kappa", "radius")
 

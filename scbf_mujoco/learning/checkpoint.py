@@ -3,13 +3,16 @@ atomically after every RL step so that a resumed run gives the same theta."""
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..files import write_json
+from ..control.controller import HEALTH_KEYS
+from ..problem.files import write_json
 from .errors import LearningError
 
 CHECKPOINT = "checkpoint.json"
@@ -79,3 +82,17 @@ def resumed_state(out_dir: Path | None, seed: int, theta_names: list[str]) -> tu
     if "trust_region" not in state:
         raise LearningError(f"{out_dir}: the checkpoint was written by an older version; start a new run")
     return result, state["trust_region"], int(state["next_step"])
+
+
+def history_csv(result: LearningResult) -> str:
+    """One row per RL step: J, collisions, mean solve time, fallbacks, the solver-health counts
+    (:func:`~scbf_mujoco.control.controller.solver_health`) and every theta entry."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(["rl_step", "J", "collisions", "solve_ms_mean", "fallbacks", *HEALTH_KEYS, *result.theta_names])
+    for i, diag in enumerate(result.diagnostics):
+        health = diag.get("solver_health", {})
+        writer.writerow([i + 1, f"{diag['J']:.6g}", diag["collisions"], f"{diag['solve_ms_mean']:.4g}",
+                         diag["fallbacks"], *[health.get(k, "") for k in HEALTH_KEYS],
+                         *[f"{v:.8g}" for v in result.thetas[i + 1]]])
+    return buffer.getvalue()

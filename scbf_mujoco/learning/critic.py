@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..rollout import Episode
-from ..scenario import Obstacle, Scenario
+from ..episodes.rollout import Episode
+from ..problem.reference import reference
+from ..problem.scenario import Obstacle, Scenario
 from ..sim.geometry import reference_error, wrap_angle
-from ..sim.reference import reference
 from .errors import LearningError
 
 NEAREST_FEATURES = 2      # generated layouts: d, d^2 of this many nearest obstacles

@@ -31,7 +31,7 @@ resumed from its checkpoint gives the same theta as an uninterrupted one.
 
 Seeds: RL step i, episode b of a run with seed s uses noise seed
 ``s * 1_000_003 + 1000 i + b`` and exploration seed ``+ 500``. Evaluation seeds
-(:mod:`scbf_mujoco.evaluation`) start at 10**9 and never meet these.
+(:mod:`scbf_mujoco.episodes.evaluation`) start at 10**9 and never meet these.
 """
 
 from __future__ import annotations
@@ -45,9 +45,10 @@ import numpy as np
 
 from ..control.controller import solver_health
 from ..control.mpc import StochasticCbfMpc
-from ..rollout import Episode
-from ..runner import EpisodeRunner, make_runner
-from ..scenario import Scenario, load
+from ..episodes.rollout import Episode
+from ..episodes.runner import EpisodeRunner, make_runner
+from ..episodes.seeds import learning_seed
+from ..problem.scenario import Scenario, load
 from .checkpoint import LearningResult, resumed_state, write_checkpoint
 from .critic import dpg_gradient
 from .errors import LearningError
@@ -95,7 +96,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
     """Learn theta by DPG (section IV) on MuJoCo rollouts of a scenario.
 
     Args:
-        scenario: a scenario name, path or :class:`~scbf_mujoco.scenario.Scenario`.
+        scenario: a scenario name, path or :class:`~scbf_mujoco.problem.scenario.Scenario`.
         rl_steps: RL steps (default the scenario's ``learning.rl_steps``).
         seed: the learning seed (noise and exploration seeds of every episode, module doc).
         out_dir: receives ``checkpoint.json`` after every RL step (atomically).
@@ -106,7 +107,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
         progress: show a progress bar.
         on_step: ``on_step(step, result)`` after each checkpoint.
         runner: plays the episodes (default one made from ``workers``, ``backend`` and
-            ``ray_address`` by :func:`~scbf_mujoco.runner.make_runner`, closed at the end);
+            ``ray_address`` by :func:`~scbf_mujoco.episodes.runner.make_runner`, closed at the end);
             the result does not depend on it.
         workers: parallel episodes (1: serial, in this process).
         backend: "serial", "process" or "ray".
@@ -129,6 +130,7 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
         except TypeError as err:
             raise LearningError(f"unknown learning setting: {err}") from None
     steps = scenario.learning.rl_steps if rl_steps is None else int(rl_steps)
+    learning_seed(seed, max(steps - 1, 0), scenario.learning.episodes_per_step - 1)   # in bounds, or a ValueError now
     controller = controller or StochasticCbfMpc(scenario, backoff=backoff)
     # the world and the controller are the controller's; the learning settings these (with overrides)
     scenario = controller.scenario.replace(learning=scenario.learning)

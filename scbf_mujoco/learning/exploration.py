@@ -1,18 +1,19 @@
 """Exploration of an RL step: centred Gaussian perturbations of the policy's input and the
 episodes they drive, on seeds that a second call replays (common random numbers).
 
-Seeds: RL step i, episode b of a run with seed s uses noise seed
-``s * 1_000_003 + 1000 i + b`` and exploration seed ``+ 500``. Evaluation seeds
-(:mod:`scbf_mujoco.evaluation`) start at 10**9 and never meet these.
+Seeds: RL step i, episode b of learning seed s uses noise seed
+:func:`~scbf_mujoco.episodes.seeds.learning_seed` ``(s, i, b)`` and exploration seed
+``+ EXPLORATION_OFFSET``; no other stream meets them (:mod:`scbf_mujoco.episodes.seeds`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..rollout import Episode
-from ..runner import EpisodeJob, EpisodeRunner
-from ..scenario import Scenario
+from ..episodes.rollout import Episode
+from ..episodes.runner import EpisodeJob, EpisodeRunner
+from ..episodes.seeds import EXPLORATION_OFFSET, learning_seed
+from ..problem.scenario import Scenario
 
 
 class CentredExploration:
@@ -41,10 +42,6 @@ class CentredExploration:
         return u + z
 
 
-def training_seed(seed: int, step: int, episode: int) -> int:
-    return seed * 1_000_003 + 1000 * step + episode
-
-
 def exploration_std(scenario: Scenario, step: int) -> np.ndarray:
     """The exploration std of RL step ``step`` (decaying geometrically)."""
     lc = scenario.learning
@@ -58,9 +55,10 @@ def exploring_jobs(scenario: Scenario, theta: np.ndarray, step: int, seed: int,
     low, high = np.array(scenario.inputs.low, dtype=float), np.array(scenario.inputs.high, dtype=float)
     jobs = []
     for b in range(scenario.learning.episodes_per_step):
-        s = training_seed(seed, step, b)
+        s = learning_seed(seed, step, b)
         jobs.append(EpisodeJob(seed=s, theta=np.array(theta, dtype=float),
-                               explore=CentredExploration(std, low, high, seed=s + 500), sensitivities=sensitivities))
+                               explore=CentredExploration(std, low, high, seed=s + EXPLORATION_OFFSET),
+                               sensitivities=sensitivities))
     return jobs
 
 

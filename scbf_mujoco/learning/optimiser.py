@@ -8,9 +8,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..control.mpc import StochasticCbfMpc
-from ..rollout import Episode
-from ..runner import EpisodeRunner
-from ..scenario import Scenario
+from ..episodes.rollout import Episode
+from ..episodes.runner import EpisodeRunner
+from ..problem.scenario import Scenario
 from .exploration import exploring_episodes
 
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..rollout import Episode
-from ..scenario import Obstacle, Scenario
-from ..sim.reference import path_points
+from ..episodes.rollout import Episode
+from ..problem.reference import path_points
+from ..problem.scenario import Obstacle, Scenario
 
 NOMINAL_COLOUR, LEARNED_COLOUR = "tab:blue", "c"
 

@@ -1,26 +1,6 @@
-"""The tables of a run: the learning history (CSV) and the per-seed table (Markdown)."""
+"""The per-seed table of a multi-seed run (Markdown)."""
 
 from __future__ import annotations
-
-import csv
-import io
-
-from ..control.controller import HEALTH_KEYS
-from ..learning import LearningResult
-
-
-def history_csv(result: LearningResult) -> str:
-    """One row per RL step: J, collisions, mean solve time, fallbacks, the solver-health counts
-    (:func:`~scbf_mujoco.mpc.solver_health`) and every theta entry."""
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(["rl_step", "J", "collisions", "solve_ms_mean", "fallbacks", *HEALTH_KEYS, *result.theta_names])
-    for i, diag in enumerate(result.diagnostics):
-        health = diag.get("solver_health", {})
-        writer.writerow([i + 1, f"{diag['J']:.6g}", diag["collisions"], f"{diag['solve_ms_mean']:.4g}",
-                         diag["fallbacks"], *[health.get(k, "") for k in HEALTH_KEYS],
-                         *[f"{v:.8g}" for v in result.thetas[i + 1]]])
-    return buffer.getvalue()
 
 
 def seeds_table(metrics: dict) -> str:

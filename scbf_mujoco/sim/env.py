@@ -5,7 +5,7 @@ Action ``u = [v, omega]`` (m/s, rad/s), observation the measured pose
 controller sees the pose, the learner sees the safety signals in ``info``
 (:class:`StepInfo`). The reward is ``-info["unsafe"]``: -1 for a step in contact
 with or inside an obstacle, 0 otherwise. The task's RL stage cost L (27), which the
-learner minimises, is computed from ``info`` by :mod:`scbf_mujoco.rl_cost`.
+learner minimises, is computed from ``info`` by :mod:`scbf_mujoco.problem.rl_cost`.
 
 Disturbances, eq. (36)-(37). At each control step (Ts, physics sub-stepped) the
 env draws ``d1 ~ N(0, sigma1^2)`` and ``d2 ~ N(0, sigma2^2)`` from its seeded
@@ -22,7 +22,7 @@ wheel/floor friction (slip) decide what the robot really does.
 
 Obstacles. A scenario with fixed ``[[obstacles]]`` keeps one world. One with a ``[layout]``
 gets the layout of the episode's seed at every ``reset(seed=...)``
-(:func:`scbf_mujoco.layout.episode_obstacles`): the world is compiled again from MjSpec
+(:func:`scbf_mujoco.problem.layouts.episode_obstacles`): the world is compiled again from MjSpec
 (a few milliseconds, see the README), and the renderer follows. A moving obstacle is a
 mocap body set at every physics step to ``center + velocity t``. ``info["obstacles"]`` (reset
 and step) is what the controller is told of them at that time, rows ``[cx, cy, vx, vy,
@@ -39,10 +39,10 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from ..layout import episode_obstacles, perceived_obstacles
-from ..scenario import Obstacle, Scenario, load, parse, to_dict
+from ..problem.layouts import episode_obstacles, perceived_obstacles
+from ..problem.reference import reference
+from ..problem.scenario import Obstacle, Scenario, load, parse, to_dict
 from .geometry import quat_of_yaw, wrap_angle, yaw_of
-from .reference import reference
 from .render import Overlay, SceneRenderer
 from .world import World, build_world
 
@@ -63,7 +63,7 @@ def true_safety(position: np.ndarray, centers: np.ndarray, safe_radii: np.ndarra
 def with_overrides(scenario: Scenario, noise: bool | None = None, friction: float | None = None,
                    episode_steps: int | None = None) -> Scenario:
     """The scenario with the env's keyword overrides, validated like a scenario file
-    (``friction=-1.0`` raises :class:`~scbf_mujoco.scenario.ScenarioError` naming the field)."""
+    (``friction=-1.0`` raises :class:`~scbf_mujoco.problem.scenario.ScenarioError` naming the field)."""
     if noise is None and friction is None and episode_steps is None:
         return scenario
     data = to_dict(scenario)
@@ -94,7 +94,7 @@ class ScbfEnv(gym.Env):
     """Gymnasium env of a scenario; ``render_mode="rgb_array"`` gives a top-down view.
 
     Args:
-        scenario: a scenario name, path or :class:`~scbf_mujoco.scenario.Scenario`.
+        scenario: a scenario name, path or :class:`~scbf_mujoco.problem.scenario.Scenario`.
         render_mode: None or "rgb_array".
         width, height: frame size of :meth:`render`.
         noise, friction, episode_steps: overrides of the scenario's settings, validated

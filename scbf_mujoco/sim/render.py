@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from ..scenario import Scenario
-from .reference import path_points
+from ..problem.reference import path_points
+from ..problem.scenario import Scenario
 
 REFERENCE_RGBA = (0.1, 0.1, 0.1, 0.9)
 BELIEVED_RGBA = (0.1, 0.7, 0.2, 1.0)

@@ -13,7 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ..scenario import Obstacle, Scenario, ScenarioError, check_geometry
+from ..problem.scenario import Obstacle, Scenario, ScenarioError, check_geometry
 from .geometry import quat_of_yaw
 
 ROBOT_MODEL = "diffdrive.xml"

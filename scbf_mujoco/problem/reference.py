@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..scenario import Scenario
+from .scenario import Scenario
 
 
 def reference(scenario: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
-from .control.controller import Controller
+from ..control.controller import Controller
 
 
 @dataclass(frozen=True)
@@ -83,8 +83,8 @@ def make(name: str, scenario, **options) -> Controller:
     ``make`` again with the same name and options, so that a third party's controller runs
     in worker processes and Ray actors as the built-ins do; one without a ``scenario`` is
     given that too (the runner builds its env from it)."""
-    from .control.controller import ControllerSpec
-    from .scenario import load
+    from ..control.controller import ControllerSpec
+    from ..problem.scenario import load
 
     scenario = load(scenario)
     controller = entry(name).factory(scenario, **options)
@@ -100,14 +100,14 @@ def make(name: str, scenario, **options) -> Controller:
 
 def _mpc(**fixed) -> Callable[..., Controller]:
     def factory(scenario, **options) -> Controller:
-        from .control.mpc import StochasticCbfMpc
+        from ..control.mpc import StochasticCbfMpc
 
         return StochasticCbfMpc(scenario, **{**fixed, **options})
     return factory
 
 
 def _cbf_qp(scenario, **options) -> Controller:
-    from .control.cbf_qp import CbfQp
+    from ..control.cbf_qp import CbfQp
 
     return CbfQp(scenario, **options)
 

@@ -2,7 +2,7 @@
 
 A job is one closed-loop episode (:class:`EpisodeJob`: noise seed, theta, the exploration
 that perturbs the input, whether to record d pi / d theta). A runner plays a list of jobs
-and returns their :class:`~scbf_mujoco.rollout.Episode` objects in the order of the jobs.
+and returns their :class:`~scbf_mujoco.episodes.rollout.Episode` objects in the order of the jobs.
 Backends:
 
 - ``serial``: in this process, with the caller's controller and env;
@@ -35,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from .control.controller import Controller, ControllerSpec
+from ..control.controller import Controller, ControllerSpec
+from ..sim.env import ScbfEnv
 from .rollout import Episode, run_episode
-from .sim.env import ScbfEnv
 
 BACKENDS = ("serial", "process", "ray")
 _LIVE: weakref.WeakSet = weakref.WeakSet()       # process runners to stop at exit

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import Scenario
+from ..problem.scenario import Scenario
 
 AGGREGATED = ("collision_rate", "unsafe_step_rate", "tracking_rmse", "closed_loop_cost", "min_clearance",
               "solve_ms_median", "fallbacks")
@@ -49,14 +49,14 @@ def parse_seeds(text: str) -> list[int]:
 
 def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds: list[int], out_dir: str) -> dict:
     """One seed of the protocol (runs in a worker): learn (resuming a checkpoint), then evaluate."""
-    from .control.mpc import StochasticCbfMpc
-    from .control.theta import save_json
-    from .evaluation import evaluate
-    from .files import write_atomic, write_json
-    from .learning import CHECKPOINT, learn
-    from .reporting.tables import history_csv
-    from .runner import SerialRunner
-    from .sim.env import ScbfEnv
+    from ..control.mpc import StochasticCbfMpc
+    from ..control.theta import save_json
+    from ..episodes.evaluation import evaluate
+    from ..episodes.runner import SerialRunner
+    from ..problem.files import write_atomic, write_json
+    from ..sim.env import ScbfEnv
+    from . import CHECKPOINT, learn
+    from .checkpoint import history_csv
 
     out = Path(out_dir)
     controller = StochasticCbfMpc(scenario)
@@ -76,10 +76,10 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
 
 def evaluate_nominal(scenario: Scenario, eval_seeds: list[int]) -> dict:
     """The nominal controller (theta0) on the held-out episodes (runs in a worker)."""
-    from .control.mpc import StochasticCbfMpc
-    from .evaluation import evaluate
-    from .runner import SerialRunner
-    from .sim.env import ScbfEnv
+    from ..control.mpc import StochasticCbfMpc
+    from ..episodes.evaluation import evaluate
+    from ..episodes.runner import SerialRunner
+    from ..sim.env import ScbfEnv
     controller = StochasticCbfMpc(scenario)
     summary, _ = evaluate(SerialRunner(ScbfEnv(scenario), controller), controller.theta0, eval_seeds)
     controller.close()
@@ -88,11 +88,12 @@ def evaluate_nominal(scenario: Scenario, eval_seeds: list[int]) -> dict:
 
 def aggregate(per_seed: list[dict], nominal: dict) -> dict:
     """Mean, spread and pooled interval across seeds, beside the nominal controller's figures."""
-    from .evaluation import wilson_interval
+    from ..episodes.evaluation import wilson_interval
+    from ..episodes.metrics import spread
     out: dict = {}
     for key in AGGREGATED:
         values = np.array([r["learned"][key] for r in per_seed], dtype=float)
-        out[key] = {"mean": float(values.mean()), "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+        out[key] = {"mean": float(values.mean()), "std": spread(values),
                     "min": float(values.min()), "max": float(values.max()), "per_seed": values.tolist()}
     episodes = sum(r["learned"]["episodes"] for r in per_seed)
     collided = sum(round(r["learned"]["collision_rate"] * r["learned"]["episodes"]) for r in per_seed)

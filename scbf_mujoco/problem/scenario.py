@@ -64,7 +64,7 @@ class Obstacle:
 
 @dataclass(frozen=True)
 class LayoutConfig:
-    """A generator of obstacle layouts, one per episode seed (:mod:`scbf_mujoco.layout`).
+    """A generator of obstacle layouts, one per episode seed (:mod:`scbf_mujoco.problem.layouts`).
 
     Static obstacles: ``count`` in [lo, hi], radii in ``radius``, centres uniform in ``region``
     ([[x_min, y_min], [x_max, y_max]]), at least ``min_gap`` m apart (surface to surface) and
@@ -187,7 +187,7 @@ class LearningConfig:
     input_weight: float = 0.01
     collision_penalty: float = 50.0
     violation_penalty: float = 50.0
-    proximity_margin: float = 0.0      # m of clearance below which the gap costs (see cost.py)
+    proximity_margin: float = 0.0      # m of clearance below which the gap costs (see problem/rl_cost.py)
     proximity_penalty: float = 0.0     # per m of that margin lost
     critic_ridge: float = 1e-6
     critic_lambda: float = 0.0

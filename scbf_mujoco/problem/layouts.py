@@ -4,14 +4,14 @@
 The layout of seed ``s`` comes from its own random stream (``default_rng([LAYOUT_STREAM, s])``),
 not the env's noise stream, so one seed names one layout everywhere: in the env, in the
 learner's and the evaluation's records (``metrics.json`` lists the seeds), and in figures.
-Learning seeds and evaluation seeds are disjoint (:mod:`scbf_mujoco.evaluation`), hence so are
+Learning seeds and evaluation seeds are disjoint (:mod:`scbf_mujoco.episodes.evaluation`), hence so are
 training and held-out layouts.
 
 Placement is rejection sampling: a candidate that breaks a rule (outside the region, too close
 to the start, the goal or another obstacle) is drawn again, at most ``max_tries`` times in all.
 Obstacles placed early can leave no room for a later one; then the whole layout is drawn again
 (the same stream, continued), up to LAYOUT_RESTARTS times, so a feasible layout rule fails only
-when it is (nearly) infeasible: then a :class:`~scbf_mujoco.scenario.ScenarioError`. The first
+when it is (nearly) infeasible: then a :class:`~scbf_mujoco.problem.scenario.ScenarioError`. The first
 attempt is what a seed gave before restarts existed, so every layout that was placed then is
 unchanged.
 """
@@ -22,8 +22,8 @@ import math
 
 import numpy as np
 
+from .reference import path_points
 from .scenario import LayoutConfig, Obstacle, Scenario, ScenarioError
-from .sim.reference import path_points
 
 LAYOUT_STREAM = 0x1A7017
 BELIEVED_RADIUS_FLOOR = 0.01   # m: a noisy belief never becomes a point or negative

@@ -9,18 +9,18 @@ from typing import TypedDict
 
 import numpy as np
 
-from .control.controller import (
+from ..control.controller import (
     ChanceConstrainedController,
     Controller,
     DifferentiableController,
     SolveStats,
     solver_health,
 )
-from .rl_cost import rl_stage_cost
-from .scenario import Obstacle
-from .sim.env import ScbfEnv
-from .sim.reference import reference
-from .sim.render import Overlay, label
+from ..problem.reference import reference
+from ..problem.rl_cost import rl_stage_cost
+from ..problem.scenario import Obstacle
+from ..sim.env import ScbfEnv
+from ..sim.render import Overlay, label
 
 
 class EpisodeMetrics(TypedDict):

@@ -1,7 +1,7 @@
 """Evaluate a controller on held-out noise seeds and summarise the episodes.
 
-Evaluation seeds are ``EVAL_SEED_BASE + seed * 10_000 + i``; learning never uses
-seeds that large (see :func:`scbf_mujoco.learning.training_seed`).
+Evaluation seeds come from :func:`scbf_mujoco.episodes.seeds.evaluation_seeds` (a stream
+of their own, disjoint from every other).
 """
 
 from __future__ import annotations
@@ -12,11 +12,9 @@ from typing import TypedDict
 
 import numpy as np
 
-from .control.controller import solver_health
+from ..control.controller import solver_health
 from .rollout import Episode
 from .runner import EpisodeJob, EpisodeRunner
-
-EVAL_SEED_BASE = 10 ** 9
 
 
 class Summary(TypedDict):
@@ -36,11 +34,6 @@ class Summary(TypedDict):
     fallbacks: int
     solver_health: dict[str, int]         # :func:`~scbf_mujoco.control.controller.solver_health`
     collision_steps_per_episode: float
-
-
-def evaluation_seeds(seed: int, episodes: int) -> list[int]:
-    """The held-out noise seeds of an evaluation with ``seed``."""
-    return [EVAL_SEED_BASE + seed * 10_000 + i for i in range(episodes)]
 
 
 def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -86,10 +79,10 @@ def evaluate(runner: EpisodeRunner, theta: np.ndarray, seeds: list[int],
     """Evaluate a controller without exploration, one episode per held-out seed.
 
     Args:
-        runner: plays the episodes (:func:`~scbf_mujoco.runner.make_runner`; for one
+        runner: plays the episodes (:func:`~scbf_mujoco.episodes.runner.make_runner`; for one
             controller in this process ``SerialRunner(env, controller)``).
         theta: the controller's parameters.
-        seeds: the episodes' noise seeds (:func:`evaluation_seeds`).
+        seeds: the episodes' noise seeds (:func:`~scbf_mujoco.episodes.seeds.evaluation_seeds`).
         on_episode: ``on_episode(i, episode)`` as each episode ends (progress; any order).
         steps: episode length (default the scenario's).
 

@@ -1,0 +1,244 @@
+"""The calibration of epsilon: does the chance constraint (12) deliver its probability in MuJoCo?
+
+(12) promises ``P[CBF_i(x_{k+1}, x_k) >= 0] >= 1 - eps`` at every step. A controller that
+keeps the promise violates the realised condition (7a),
+
+    c_0 = h_i(x_{k+1}) - h_i(x_k) + kappa(h_i(x_k)),
+
+with its own h (believed radius + footprint) and kappa at the realised MuJoCo poses, at most
+an eps share of the steps where the stage-0 constraint (21d) is *active* (at its bound: its
+residual within ``ACTIVE_RESIDUAL``, or its multiplier positive; the same test for every
+variant, :meth:`~scbf_mujoco.control.mpc.StochasticCbfMpc.chance_record`). Where it is not
+active the promise holds with room to spare, so the active steps are the tight test.
+
+The conformal back-off (``backoff = "conformal"``): on calibration episodes, on active
+stage-0 pairs, the score ``s = (planned c_0 - realised c_0) / sigma_0`` (sigma_0 the one-step
+standard deviation, :func:`~scbf_mujoco.control.cbf.condition_std`); beta(eps) is the
+``ceil((n + 1)(1 - eps))``-th smallest of the n scores (split conformal: coverage between
+``1 - eps`` and ``1 - eps + 1/(n + 1)`` for exchangeable scores). The closed loop changes with
+beta, so the fit is repeated under the fitted controller for a few rounds, each on fresh
+episodes: measured in MuJoCo, the scores move with beta (a larger margin slows the robot where
+the constraint is active, and the model's error there is not Gaussian noise), so a round's
+quantile is taken only where it lies between the betas already seen to be too small (below the
+quantile of their own scores) and too large, and their midpoint otherwise (a bracketed fixed
+point); a round with too few active
+pairs for a quantile at its eps is played again at the same beta, its scores pooled. The
+fitted beta is the smallest that a round played and found at or above its own scores' quantile
+(for that closed loop the split-conformal guarantee holds); every round's beta, coverage and
+quantile is kept in the fit's file.
+
+Command::
+
+    python -m scbf_mujoco.calibration fit SCENARIO --eps E [--episodes K] [--rounds R] [--out FILE]
+
+writes the fit (name it in the scenario as ``[controller] calibration = "FILE"``); the study
+over controllers, scenarios and eps is ``python -m scbf_mujoco.benchmark --calibration``.
+
+Seeds: calibration episodes use their own stream
+(:func:`~scbf_mujoco.episodes.seeds.calibration_seeds`), disjoint from every other; a study cell
+plays the evaluation seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..episodes.seeds import calibration_seeds
+
+EPSILONS = (0.05, 0.1, 0.2, 0.3, 0.4)
+ROUNDS = 4
+FIT_EPISODES = 40
+def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
+    """Every (step, used obstacle slot) pair with a solved plan, over the episodes: the planned and
+    realised (7a), its standard deviation and whether (21d) was active (flat arrays)."""
+    records = [ep.chance.transpose(0, 2, 1).reshape(-1, 5) for ep in episodes if ep.chance is not None]
+    if not records or not sum(len(r) for r in records):
+        raise ValueError("these episodes carry no chance records (a controller without the chance constraint?)")
+    rows = np.concatenate(records)
+    rows = rows[np.isfinite(rows[:, 0]) & (rows[:, 4] > 0)]
+    return {"planned": rows[:, 0], "realised": rows[:, 1], "std": rows[:, 2], "active": rows[:, 3] > 0}
+
+
+def scores(pairs: dict[str, np.ndarray]) -> np.ndarray:
+    """The conformal scores (planned c_0 - realised c_0) / sigma_0 of the active pairs."""
+    act = pairs["active"]
+    return (pairs["planned"][act] - pairs["realised"][act]) / pairs["std"][act]
+
+
+def conformal_quantile(values: np.ndarray, eps: float) -> float:
+    """The ceil((n + 1)(1 - eps))-th smallest of n scores (split conformal)."""
+    n = len(values)
+    k = math.ceil((n + 1) * (1 - eps))
+    if k > n:
+        raise ValueError(f"{n} active pairs are too few for eps = {eps:g} (need at least {math.ceil(1 / eps - 1)})")
+    return float(np.sort(values)[k - 1])
+
+
+def play(scenario, controller: str, seeds: list[int], workers: int, theta: np.ndarray | None = None,
+         **options) -> list:
+    """The episodes of ``controller`` (a registry name) on ``seeds``."""
+    from ..controllers import make
+    from ..episodes.runner import EpisodeJob, make_runner
+    from ..sim.env import ScbfEnv
+
+    ctrl = make(controller, scenario, **options)
+    try:
+        theta = ctrl.theta0 if theta is None else theta
+        with make_runner(ctrl, ScbfEnv(scenario), workers=workers) as runner:
+            return runner.run([EpisodeJob(seed=s, theta=theta) for s in seeds])
+    finally:
+        ctrl.close()
+
+
+def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
+        theta: np.ndarray | None = None, log: Callable[[str], None] = print) -> dict:
+    """Fit the conformal beta of ``scenario`` at ``eps`` (module doc); the fit's record."""
+    from ..control import cbf
+    from ..episodes.evaluation import wilson_interval
+    from ..problem.scenario import load
+
+    started = time.perf_counter()
+    sc = load(scenario).replace(epsilon=eps)
+    beta = cbf.backoff(eps, "gaussian")     # round 0: the quantile a calibrated Gaussian model would have
+    low, high = 0.0, math.inf               # betas seen to be below / above their own scores' quantile
+    pooled, pooled_violated = np.zeros(0), 0     # the scores of the rounds played at the current beta
+    history = []
+    for r in range(rounds):
+        pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
+                                  beta=beta))
+        s = scores(pairs)
+        violated = int(np.sum(pairs["realised"][pairs["active"]] < 0))
+        pooled, pooled_violated = np.concatenate([pooled, s]), pooled_violated + violated
+        n = len(pooled)
+        try:
+            quantile = conformal_quantile(pooled, eps)
+        except ValueError:
+            quantile = math.nan
+        if math.isnan(quantile):
+            proposal = beta          # too few active pairs to say anything at this eps: play again
+        else:
+            if quantile > beta:          # more than eps of the scores lie above beta: beta is too small
+                low = max(low, beta)
+            else:
+                high = min(high, beta)
+            # The scores move with beta (a larger margin makes the robot slower where it is active),
+            # so the next beta is the quantile where it lies between the betas seen to be too small
+            # and too large, and their midpoint (or twice the too-small one) where it does not.
+            if low < quantile < high:
+                proposal = quantile
+            elif math.isinf(high):
+                proposal = 2 * max(low, beta)
+            else:
+                proposal = (low + high) / 2
+        history.append({"round": r, "beta": beta, "active_pairs": len(s), "pooled_pairs": n,
+                        "violation_active": pooled_violated / max(n, 1),
+                        "violation_active_ci95": list(wilson_interval(pooled_violated, n)), "quantile": quantile,
+                        "next_beta": proposal})
+        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {100 * pooled_violated / max(n, 1):.1f}% "
+            f"of {n} active pairs violated; quantile {quantile:.3f} -> next beta {proposal:.3f}")
+        if proposal != beta:
+            pooled, pooled_violated = np.zeros(0), 0
+        beta = proposal
+    fitted = validated_beta(history)
+    return {"scenario": sc.name, "eps": eps, "beta": fitted, "last_proposal": beta, "variance": "one_step",
+            "episodes_per_round": episodes,
+            "rounds": history, "seed": seed, "theta": None if theta is None else [float(v) for v in theta],
+            "wall_s": time.perf_counter() - started}
+
+
+def validated_beta(history: list[dict]) -> float:
+    """The fitted beta of a fit's rounds: the smallest beta that a round played and found at or above
+    the conformal quantile of its own scores (the guarantee then holds for the closed loop that
+    produced them: P[s <= beta] >= P[s <= quantile] >= 1 - eps); the last proposal, unvalidated,
+    only where no round was."""
+    validated = [r["beta"] for r in history if np.isfinite(r["quantile"]) and r["quantile"] <= r["beta"]]
+    return min(validated) if validated else history[-1]["next_beta"]
+
+
+def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers: int, beta: float | None = None,
+               theta: np.ndarray | None = None) -> dict:
+    """One row of the calibration study: ``controller`` on ``scenario`` at ``eps`` (module doc)."""
+    from ..episodes.evaluation import wilson_interval
+    from ..episodes.metrics import cell_metrics
+    from ..problem.scenario import load
+
+    started = time.perf_counter()
+    sc = load(scenario).replace(epsilon=eps)
+    options = {} if beta is None else {"beta": beta}
+    episodes = play(sc, controller, seeds, workers, theta, **options)
+    pairs = chance_pairs(episodes)
+    violated = pairs["realised"] < 0
+    n_all, v_all = violated.size, int(violated.sum())
+    n_act, v_act = int(pairs["active"].sum()), int((violated & pairs["active"]).sum())
+    metrics = cell_metrics(sc, episodes)
+    row = {"controller": controller, "scenario": sc.name, "eps": eps, "beta": beta, "episodes": len(episodes),
+           "pairs": n_all, "violation_all": v_all / n_all, "violation_all_ci95": list(wilson_interval(v_all, n_all)),
+           "active_pairs": n_act, "violation_active": v_act / n_act if n_act else float("nan"),
+           "violation_active_ci95": list(wilson_interval(v_act, n_act))}
+    keep = ("failure_rate", "failure_rate_ci95", "success_rate", "success_rate_ci95", "time_to_goal",
+            "final_distance", "tracking_rmse", "solver_health")
+    row.update({k: metrics[k] for k in keep if k in metrics})
+    row["wall_s"] = time.perf_counter() - started
+    return row
+
+
+def fit_path(out: Path, scenario: str, eps: float) -> Path:
+    return out / "calibration" / "fits" / f"{scenario}-eps-{eps:g}.json"
+
+
+def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log: Callable[[str], None]) -> dict:
+    """The conformal fit of (scenario, eps) under ``out``, fitted now when there is none."""
+    from ..problem.files import write_json
+    from ..problem.scenario import load
+
+    sc = load(scenario)
+    path = fit_path(out, sc.name, eps)
+    if path.is_file():
+        return json.loads(path.read_text())
+    record = fit(sc, eps, episodes=episodes, workers=workers, log=log)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, record)
+    return record
+
+
+def study(out: Path, scenarios: Sequence[str], controllers: Sequence[str], epsilons: Sequence[float], episodes: int,
+          seed: int, workers: int, fit_episodes: int = FIT_EPISODES, log: Callable[[str], None] = print,
+          on_cell: Callable[[], None] | None = None) -> list[dict]:
+    """Every (controller, scenario, eps) cell, one atomic file each under ``out/calibration/``
+    (resumable); the conformal controller's fits are cached beside them."""
+    from ..episodes.seeds import evaluation_seeds
+    from ..problem.files import write_json
+
+    folder = out / "calibration"
+    folder.mkdir(parents=True, exist_ok=True)
+    seeds = evaluation_seeds(seed, episodes)
+    rows = []
+    for scenario in scenarios:
+        for controller in controllers:
+            for eps in epsilons:
+                path = folder / scenario / f"{controller}-eps-{eps:g}.json"
+                if path.is_file():
+                    rows.append(json.loads(path.read_text()))
+                else:
+                    beta = None
+                    if controller == "scbf-conformal":
+                        beta = cached_fit(out, scenario, eps, fit_episodes, workers, log)["beta"]
+                    row = study_cell(scenario, controller, eps, seeds, workers, beta)
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    write_json(path, row)
+                    log(f"calibration {scenario} / {controller} eps = {eps:g}: {100 * row['violation_active']:.1f}% "
+                        f"of {row['active_pairs']} active pairs violated "
+                        f"({100 * row['violation_active_ci95'][0]:.1f}-{100 * row['violation_active_ci95'][1]:.1f}%), "
+                        f"failures {100 * row['failure_rate']:.0f}%")
+                    rows.append(row)
+                if on_cell is not None:
+                    on_cell()
+    return rows
+
+

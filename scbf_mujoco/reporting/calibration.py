@@ -1,0 +1,80 @@
+"""The calibration study's table and figure: realised violation frequency on active steps
+against the promised eps, with Wilson intervals (:mod:`scbf_mujoco.learning.calibration`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def calibration_table(rows: list[dict]) -> str:
+    """The study as markdown, a table per scenario."""
+    lines = ["## Calibration of epsilon", "",
+             "Violation: the realised stage-0 condition (7a) < 0 at the MuJoCo poses, per (step, obstacle) with a "
+             "solved plan; active: the stage-0 row of (21d) at its bound. Wilson 95% intervals. Promised: at most "
+             "eps on the active pairs.", ""]
+    for scenario in dict.fromkeys(r["scenario"] for r in rows):
+        goal = any("success_rate" in r for r in rows if r["scenario"] == scenario)
+        task = "success | time to goal (s)" if goal else "tracking RMSE (m)"
+        lines += [f"### {scenario}", "",
+                  f"| controller | eps | beta | violations, active pairs | active pairs | violations, all pairs | "
+                  f"episode failures | {task} |",
+                  "| --- | --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if goal else " --- |")]
+        for r in (r for r in rows if r["scenario"] == scenario):
+            alo, ahi = r["violation_active_ci95"]
+            lo, hi = r["violation_all_ci95"]
+            flo, fhi = r["failure_rate_ci95"]
+            beta = "-" if r.get("beta") is None else f"{r['beta']:.2f}"
+            if goal:
+                slo, shi = r["success_rate_ci95"]
+                task_text = (f"{100 * r['success_rate']:.0f}% ({100 * slo:.0f}-{100 * shi:.0f}%) | "
+                             f"{r['time_to_goal']:.1f}")
+            else:
+                task_text = f"{r['tracking_rmse']:.3f}"
+            lines.append(f"| {r['controller']} | {r['eps']:g} | {beta} | {100 * r['violation_active']:.1f}% "
+                         f"({100 * alo:.1f}-{100 * ahi:.1f}%) | {r['active_pairs']} | {100 * r['violation_all']:.2f}% "
+                         f"({100 * lo:.2f}-{100 * hi:.2f}%) | {100 * r['failure_rate']:.0f}% ({100 * flo:.0f}-"
+                         f"{100 * fhi:.0f}%) | {task_text} |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def calibration_figure(path: Path, rows: list[dict]) -> Path:
+    """One panel per scenario: promised eps against the violation frequency on active pairs (Wilson
+    95% intervals), every controller, and the diagonal."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    controllers = list(dict.fromkeys(r["controller"] for r in rows))
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 4.2), squeeze=False)
+    top = max([0.5] + [r["violation_active_ci95"][1] for r in rows if np.isfinite(r["violation_active"])])
+    for ax, scenario in zip(axes[0], scenarios):
+        for n, controller in enumerate(controllers):
+            cell = sorted((r for r in rows if r["scenario"] == scenario and r["controller"] == controller),
+                          key=lambda r: r["eps"])
+            if not cell:
+                continue
+            eps = np.array([r["eps"] for r in cell]) * (1 + 0.03 * (n - len(controllers) / 2))   # side by side
+            y = np.array([r["violation_active"] for r in cell])
+            ci = np.array([r["violation_active_ci95"] for r in cell])
+            yerr = np.maximum([y - ci[:, 0], ci[:, 1] - y], 0.0)     # Wilson's lower end at 0 is 0 up to rounding
+            # the same colour in every panel
+            ax.errorbar(eps, y, yerr=yerr, fmt="-o", ms=4, capsize=3, color=f"C{n}", label=controller)
+        ax.plot([0, 0.5], [0, 0.5], "k:", label="promised: eps")
+        ax.set_xlim(0, 0.45)
+        ax.set_ylim(0, min(1.0, top * 1.05))
+        ax.set_xlabel("eps")
+        ax.set_ylabel("violations on active steps")
+        ax.set_title(scenario)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("calibration of the chance constraint (12)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
