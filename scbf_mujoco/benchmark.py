@@ -112,7 +112,7 @@ def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, the
 def learned_thetas(scenario, learned_dir: Path | None, seeds: list[int], out: Path, workers: int, log) -> dict:
     """theta per learning seed: read from a ``run --seeds`` folder (``seed-<s>/theta.json``), or
     learned now by the same protocol into ``out/learned/<scenario>/`` (resumable)."""
-    from .control.theta import layout, load_json
+    from .control.theta import load_json, theta_layout
 
     folder = learned_dir if learned_dir is not None else out / "learned" / scenario.name
     missing = [s for s in seeds if not (folder / f"seed-{s}" / "theta.json").is_file()]
@@ -124,7 +124,7 @@ def learned_thetas(scenario, learned_dir: Path | None, seeds: list[int], out: Pa
 
         log(f"learning {scenario.name} from seeds {', '.join(map(str, seeds))} (the 5-seed protocol) into {folder}")
         run_protocol(scenario, seeds, scenario.learning.rl_steps, evaluation_seeds(0, 1), folder, workers, log)
-    lay = layout(scenario)
+    lay = theta_layout(scenario)
     return {s: load_json(folder / f"seed-{s}" / "theta.json", lay) for s in seeds}
 
 

@@ -76,9 +76,9 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
 
     ``fd_gradient`` (name -> value, from an earlier check at the same theta) skips the
     finite differences."""
-    from .control.theta import layout
+    from .control.theta import theta_layout
     from .learning import parameter_scale
-    lay = layout(scenario)
+    lay = theta_layout(scenario)
     theta = lay.initial.copy() if theta is None else lay.check(theta)
     mask = lay.mask(scenario.learning.learn)
     scale = parameter_scale(lay.initial)
@@ -152,8 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     scenario = load(a.scenario)
     theta = None
     if a.theta:
-        from .control.theta import layout, load_json
-        theta = load_json(a.theta, layout(scenario))
+        from .control.theta import load_json, theta_layout
+        theta = load_json(a.theta, theta_layout(scenario))
     from .problem.files import write_json
 
     fd = json.loads(Path(a.fd_from).read_text())["fd_gradient"] if a.fd_from else None

@@ -105,6 +105,9 @@ def parse_args(argv: Sequence[str] | None) -> Options:
                          "--out to resume)")
         if a.rl_steps == 0:
             parser.error("--seeds needs --rl-steps >= 1")
+        if a.backend == "ray" or a.ray_address:
+            parser.error("--seeds learns its seeds in local processes (--workers); --backend ray is for "
+                         "one learning run's episodes")
     if a.workers < 1:
         parser.error("--workers must be >= 1")
     _check_seeds(parser, a, seeds)
@@ -175,7 +178,7 @@ class RunSetup:
 
 def _load_setup(opts: Options) -> RunSetup:
     """Scenario, run options and output folder, all validated before anything is written."""
-    from .control.theta import ThetaError, layout, load_json
+    from .control.theta import ThetaError, load_json, theta_layout
     from .problem.scenario import ScenarioError, load, parse, tomllib
 
     run_table: dict = {}
@@ -212,7 +215,7 @@ def _load_setup(opts: Options) -> RunSetup:
     theta_file = None
     if opts.theta:
         try:
-            theta_file = load_json(opts.theta, layout(scenario))
+            theta_file = load_json(opts.theta, theta_layout(scenario))
         except ThetaError as err:
             raise UsageError(f"{err}; write it with this scenario's run (theta.json)") from None
         rl_steps = 0
@@ -486,6 +489,22 @@ def _check_seeds(parser: argparse.ArgumentParser, a: argparse.Namespace, seeds: 
             streams.learning_seed(s, max((a.rl_steps or 1) - 1, 0), 0)
     except ValueError as err:
         parser.error(f"{err} (--seed, --seeds, --rl-steps, --eval-episodes: see scbf_mujoco/episodes/seeds.py)")
+
+
+SUBCOMMANDS = ("benchmark", "calibration", "soak", "bench", "gradcheck")
+
+
+def cli(argv: Sequence[str] | None = None) -> int:
+    """``scbf-mujoco [COMMAND] ...``: the experiment (``run``, the default), or another command
+    by name, with the same arguments as ``python -m scbf_mujoco.COMMAND``."""
+    import importlib
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SUBCOMMANDS:
+        return importlib.import_module(f"scbf_mujoco.{argv[0]}").main(argv[1:])
+    if argv and argv[0] == "run":
+        argv = argv[1:]
+    return main(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

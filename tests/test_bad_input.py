@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from scbf_mujoco.control.mpc import StochasticCbfMpc
-from scbf_mujoco.control.theta import ThetaError, layout, load_json
+from scbf_mujoco.control.theta import ThetaError, load_json, theta_layout
 from scbf_mujoco.problem.scenario import ScenarioError, load, parse, to_dict
 from scbf_mujoco.sim.env import ScbfEnv
 
@@ -72,7 +72,7 @@ def test_any_scenario_is_accepted_or_rejected_with_a_scenario_error(data):
 
 @pytest.fixture(scope="module")
 def tracking_layout():
-    return layout(load("tracking"))
+    return theta_layout(load("tracking"))
 
 
 @settings(max_examples=CASES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -12,7 +12,7 @@ from scbf_mujoco.control import cbf
 from scbf_mujoco.control.cbf_qp import CbfQp
 from scbf_mujoco.control.controller import Controller
 from scbf_mujoco.control.mpc import StochasticCbfMpc
-from scbf_mujoco.control.theta import layout, save_json
+from scbf_mujoco.control.theta import save_json, theta_layout
 from scbf_mujoco.episodes.rollout import run_episode
 from scbf_mujoco.learning.calibration import fit_path
 from scbf_mujoco.problem.scenario import load, parse, to_dict
@@ -102,7 +102,7 @@ def test_cbf_qp_keeps_h_nonnegative_on_a_noise_free_approach():
 
 
 def test_ci_sized_benchmark_writes_a_leaderboard_and_resumes(tmp_path):
-    lay = layout(load("tracking"))
+    lay = theta_layout(load("tracking"))
     theta = lay.initial.copy()
     theta[lay.index("radius")] = 0.36                        # a "learned" theta: radii nearer the truth
     (tmp_path / "learned" / "seed-1").mkdir(parents=True)

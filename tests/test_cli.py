@@ -76,9 +76,9 @@ def test_subprocess_nominal_only(tmp_path):
 
 
 def bad_theta(tmp_path: Path, change) -> Path:
-    from scbf_mujoco.control.theta import layout, save_json
+    from scbf_mujoco.control.theta import save_json, theta_layout
     from scbf_mujoco.problem.scenario import load
-    lay = layout(load("path_planning"))
+    lay = theta_layout(load("path_planning"))
     path = save_json(tmp_path / "theta.json", lay, lay.initial)
     data = json.loads(path.read_text())
     change(data["theta"])
@@ -187,3 +187,20 @@ def test_seeds_protocol_writes_per_seed_and_aggregate_metrics(tmp_path):
     for a, b in zip(again["per_seed"], metrics["per_seed"]):       # timings aside, the same run
         assert a["J"] == b["J"]
         assert a["learned"]["closed_loop_cost"] == b["learned"]["closed_loop_cost"]
+
+
+@pytest.mark.parametrize("command", ["benchmark", "soak", "calibration", "bench", "gradcheck"])
+def test_scbf_mujoco_runs_every_command_as_a_subcommand(command, capsys):
+    from scbf_mujoco.run import cli
+    with pytest.raises(SystemExit) as done:
+        cli([command, "--help"])
+    assert done.value.code == 0
+    assert f"python -m scbf_mujoco.{command}" in capsys.readouterr().out
+
+
+def test_seeds_with_the_ray_backend_is_refused_not_run_locally(tmp_path, capsys):
+    from scbf_mujoco.run import cli
+    with pytest.raises(SystemExit) as done:
+        cli(["tracking", "--seeds", "1-2", "--backend", "ray", "--out", str(tmp_path / "o")])
+    assert done.value.code == 2 and "--backend ray" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

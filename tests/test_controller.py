@@ -12,7 +12,7 @@ from scbf_mujoco.control import cbf
 from scbf_mujoco.control.dynamics import disturbed_step, lqr_gain, reference_frame_linearisation, rk4, rk4_unicycle
 from scbf_mujoco.control.inplace import InPlace
 from scbf_mujoco.control.mpc import StochasticCbfMpc
-from scbf_mujoco.control.theta import ThetaError, layout, load_json, save_json
+from scbf_mujoco.control.theta import ThetaError, load_json, save_json, theta_layout
 from scbf_mujoco.episodes.rollout import run_episode
 from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
@@ -195,7 +195,7 @@ def test_closed_loop_episode_has_no_nan(planner):
 
 
 def test_theta_layout_and_json_round_trip(tmp_path, planner):
-    lay = layout(load("tracking"))
+    lay = theta_layout(load("tracking"))
     assert lay.size == len(set(lay.names))
     assert np.all(lay.lower <= lay.initial) and np.all(lay.initial <= lay.upper)
     assert np.all(lay.lower[lay.index("kappa")] > 0) and np.all(lay.upper[lay.index("kappa")] <= 1)
@@ -221,7 +221,7 @@ def test_theta_layout_and_json_round_trip(tmp_path, planner):
     with pytest.raises(ThetaError, match="unknown entries colour"):
         load_json(tmp_path / "extra.json", lay)
     ctrl = planner
-    assert ctrl.theta_names == list(layout(ctrl.scenario).names)
+    assert ctrl.theta_names == list(theta_layout(ctrl.scenario).names)
     lo, hi = ctrl.theta_bounds
     assert lo.shape == hi.shape == ctrl.theta0.shape
 

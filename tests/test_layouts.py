@@ -276,12 +276,12 @@ def test_a_suite_episode_records_its_layout():
 
 
 def test_shared_theta_has_one_set_for_all_obstacles_and_round_trips_through_json(tmp_path):
-    from scbf_mujoco.control.theta import layout, load_json, save_json
+    from scbf_mujoco.control.theta import load_json, save_json, theta_layout
 
     sc = load("forest_dense")
-    lay = layout(sc)
+    lay = theta_layout(sc)
     assert lay.shared and lay.names[-4:] == ("kappa_1", "kappa_3", "radius_scale", "radius_margin")
-    assert lay.size == layout(load("crossing")).size, "the layout of theta does not depend on the obstacles"
+    assert lay.size == theta_layout(load("crossing")).size, "the layout of theta does not depend on the obstacles"
     theta = lay.project(lay.initial + 0.01)
     save_json(tmp_path / "theta.json", lay, theta)
     np.testing.assert_array_equal(load_json(tmp_path / "theta.json", lay), theta)

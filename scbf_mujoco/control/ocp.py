@@ -46,7 +46,7 @@ from ..problem.scenario import VARIANCES, Scenario
 from ..sim.geometry import reference_error, reference_rotation
 from . import cbf
 from .dynamics import NU, NX, disturbed_step, lqr_gain, reference_frame_linearisation
-from .theta import ThetaLayout, layout
+from .theta import ThetaLayout, theta_layout
 
 NS = NX + 6          # stage state: pose + the 6 entries of the symmetric Sigma
 SAFETY_KINDS = ("scbf", "cbf", "distance")   # the paper's; the benchmark's two deterministic baselines
@@ -200,7 +200,7 @@ def build_ocp(scenario: Scenario, horizon: int, backoff: str, footprint: float, 
         raise ValueError(f"safety must be one of {', '.join(SAFETY_KINDS)}, got {safety!r}")
     if variance not in VARIANCES:
         raise ValueError(f"variance must be one of {', '.join(VARIANCES)}, got {variance!r}")
-    lay = layout(scenario)
+    lay = theta_layout(scenario)
     if beta is None:                        # the deterministic baselines have no back-off
         beta = cbf.backoff(scenario.epsilon, backoff) if safety == "scbf" else 0.0
     cc = scenario.controller

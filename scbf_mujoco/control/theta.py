@@ -111,7 +111,7 @@ class ThetaLayout:
             raise ThetaError(f"{source}: {err}") from None
 
 
-def layout(scenario: Scenario) -> ThetaLayout:
+def theta_layout(scenario: Scenario) -> ThetaLayout:
     """The theta layout of a scenario's controller, with the paper's initial values."""
     c = scenario.controller
     shared = c.theta_sharing == "shared"
