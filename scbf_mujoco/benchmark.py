@@ -38,27 +38,37 @@ from pathlib import Path
 
 import numpy as np
 
-from .episodes.metrics import cell_metrics, over_seeds
+from .episodes.metrics import over_seeds
 from .learning.calibration import EPSILONS, FIT_EPISODES
 
 SCBF = ("scbf-cantelli", "scbf-gaussian")      # the paper's back-offs
-LEARNED = "scbf-learned"
+LEARNED_SUFFIX = "@learned"                     # a row: a learnable controller with theta learned per seed
+ALIASES = {"scbf-learned": "scbf-cantelli@learned"}   # the paper's controller, learned (the row's old name)
+
+
+def row_controller(row: str) -> tuple[str, bool]:
+    """A row's controller and whether its theta is learned: ``"scbf-onestep@learned"`` ->
+    ``("scbf-onestep", True)``. Learning is a source of theta, not a controller of its own."""
+    row = ALIASES.get(row, row)
+    if row.endswith(LEARNED_SUFFIX):
+        return row[:-len(LEARNED_SUFFIX)], True
+    return row, False
 
 
 def controller_names() -> list[str]:
-    """Every row the benchmark knows: the registry's controllers and the learned one."""
+    """Every row the benchmark offers by name: the registry's controllers, the paper's learned."""
     from .controllers import names
 
     built = names()
-    return [*built[:built.index("scbf-gaussian") + 1], LEARNED, *built[built.index("scbf-gaussian") + 1:]]
+    return [*built[:built.index("scbf-gaussian") + 1], "scbf-learned", *built[built.index("scbf-gaussian") + 1:]]
 
 
 def build_controller(name: str, scenario, **options):
-    """The controller of a benchmark row, built from ``scenario`` (``scbf-learned``: the paper's
-    controller, to be given a learned theta)."""
+    """The controller of a benchmark row, built from ``scenario`` (a learned row: its controller,
+    to be given each learned theta)."""
     from .controllers import make
 
-    return make("scbf-cantelli" if name == LEARNED else name, scenario, **options)
+    return make(row_controller(name)[0], scenario, **options)
 
 
 def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
@@ -70,7 +80,9 @@ def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
     for part in (p.strip() for p in text.split(",") if p.strip()):
         expanded = list(SCBF) if part == "scbf" and what == "controller" else [part]
         for name in expanded:
-            if name not in choices and not (what == "controller" and ":" in name):
+            if what == "controller" and name not in choices:
+                _check_controller_row(name, choices)
+            elif name not in choices:
                 raise ValueError(f"unknown {what} {name!r}; choose from {', '.join(choices)} or all")
             if name not in names:
                 names.append(name)
@@ -79,7 +91,23 @@ def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
     return names
 
 
-# ----------------------------------------------------------------------------- metrics
+def _check_controller_row(name: str, choices: Sequence[str]) -> None:
+    """A row outside ``choices``: ``module:function``, or ``NAME@learned`` of a learnable NAME."""
+    from .controllers import entry
+
+    base, learned = row_controller(name)
+    if ":" in base and not learned:
+        return
+    try:
+        known = entry(base)
+    except ValueError:
+        raise ValueError(f"unknown controller {name!r}; choose from {', '.join(choices)}, "
+                         f"NAME{LEARNED_SUFFIX}, module:function or all") from None
+    if learned and not known.learnable:
+        raise ValueError(f"{name!r}: {base} cannot be learned (not a DifferentiableController)")
+    if not learned:
+        raise ValueError(f"unknown controller {name!r}; choose from {', '.join(choices)} or all")
+
 
 
 # ----------------------------------------------------------------------------- cells
@@ -101,20 +129,23 @@ def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, the
     env = ScbfEnv(scenario)
     try:
         with make_runner(controller, env, backend=backend, workers=workers) as runner:
-            _, episodes = evaluate(runner, controller.theta0 if theta is None else theta, seeds)
+            row, _ = evaluate(runner, controller.theta0 if theta is None else theta, seeds)
     finally:
         controller.close()
-    row = cell_metrics(scenario, episodes)
     row["wall_s"] = time.perf_counter() - started
     return row
 
 
-def learned_thetas(scenario, learned_dir: Path | None, seeds: list[int], out: Path, workers: int, log) -> dict:
-    """theta per learning seed: read from a ``run --seeds`` folder (``seed-<s>/theta.json``), or
-    learned now by the same protocol into ``out/learned/<scenario>/`` (resumable)."""
+def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: list[int], out: Path, workers: int,
+                   log, options: dict | None = None) -> dict:
+    """theta per learning seed of ``controller``: read from a ``run --seeds`` folder
+    (``seed-<s>/theta.json``), or learned now by the same protocol into
+    ``out/learned/<scenario>/`` (the paper's controller) or ``out/learned/<scenario>-<controller>/``
+    (resumable)."""
     from .control.theta import load_json, theta_layout
 
-    folder = learned_dir if learned_dir is not None else out / "learned" / scenario.name
+    name = scenario.name if controller == "scbf-cantelli" else f"{scenario.name}-{controller}"
+    folder = learned_dir if learned_dir is not None else out / "learned" / name
     missing = [s for s in seeds if not (folder / f"seed-{s}" / "theta.json").is_file()]
     if missing:
         if learned_dir is not None:
@@ -123,7 +154,8 @@ def learned_thetas(scenario, learned_dir: Path | None, seeds: list[int], out: Pa
         from .learning.multiseed import run_protocol
 
         log(f"learning {scenario.name} from seeds {', '.join(map(str, seeds))} (the 5-seed protocol) into {folder}")
-        run_protocol(scenario, seeds, scenario.learning.rl_steps, evaluation_seeds(0, 1), folder, workers, log)
+        run_protocol(scenario, seeds, scenario.learning.rl_steps, evaluation_seeds(0, 1), folder, workers, log,
+                     controller=controller, options=options or {})
     lay = theta_layout(scenario)
     return {s: load_json(folder / f"seed-{s}" / "theta.json", lay) for s in seeds}
 
@@ -307,20 +339,23 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
             bar.set_postfix_str(f"{scenario_name} / {controller}")
             path.parent.mkdir(parents=True, exist_ok=True)
             options = {}
-            if controller == "scbf-conformal":
+            base, learned = row_controller(controller)
+            if base == "scbf-conformal":
                 from .learning.calibration import cached_fit
 
                 options["beta"] = cached_fit(out, sc, sc.epsilon, calibration.fit_episodes if calibration else
                                              FIT_EPISODES, workers, log)["beta"]
-            if controller == LEARNED:
-                thetas = learned_thetas(sc, learned_dirs.get(scenario_name), learning_seeds, out, workers, log)
+            if learned:
+                thetas = learned_thetas(sc, base, learned_dirs.get(scenario_name), learning_seeds, out, workers, log,
+                                        options)
                 rows = []
                 for s, theta in thetas.items():
                     seed_path = path.with_name(f"{controller}-seed-{s}.json")
                     if seed_path.is_file():
                         row = json.loads(seed_path.read_text())
                     else:
-                        row = {**run_cell(sc, controller, seeds, workers, theta, backend), "learning_seed": s}
+                        row = run_cell(sc, controller, seeds, workers, theta, backend, **options)
+                        row["learning_seed"] = s
                         write_json(seed_path, row)
                     rows.append(row)
                 row = over_seeds(rows)
@@ -342,7 +377,7 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
         from .learning.calibration import study
         from .reporting.calibration import calibration_figure, calibration_table
 
-        chance = [c for c in (calibration_controllers or controller_names) if c != LEARNED
+        chance = [c for c in (calibration_controllers or controller_names) if not row_controller(c)[1]
                   and entry(c).chance_constrained]
         if not chance:
             raise SystemExit("--calibration: none of --controllers promises the chance constraint (12)")

@@ -309,8 +309,6 @@ def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log,
         "evaluation_seeds": [seeds[0], seeds[-1]],
         # a generated layout is drawn from its episode's seed (problem.layouts): these are the held-out layouts
         "layout_seeds": [seeds[0], seeds[-1]] if scenario.layout is not None else None,
-        "tracking_rmse_meaning": "final distance to the goal (m)" if scenario.task.kind == "goal"
-        else "RMS position error to the reference (m)",
         "wall_s": time.perf_counter() - started,
     }
     _write_metrics(opts, out, metrics)
@@ -458,9 +456,11 @@ def _render(out, scenario, controller, env, controllers, episodes, result, seeds
 
 
 def _print_summary(summaries: dict) -> None:
-    keys = [("collision_rate", "collision rate", "{:.3f}"), ("collision_rate_ci95", "  95% CI", "[{:.3f}, {:.3f}]"),
+    task = ([("tracking_rmse", "tracking RMSE (m)", "{:.3f}")] if "tracking_rmse" in next(iter(summaries.values()))
+            else [("success_rate", "success rate", "{:.3f}"), ("final_distance", "final distance (m)", "{:.3f}")])
+    keys = [("failure_rate", "failure rate", "{:.3f}"), ("failure_rate_ci95", "  95% CI", "[{:.3f}, {:.3f}]"),
             ("unsafe_step_rate", "unsafe steps", "{:.4f}"), ("min_clearance", "min clearance (m)", "{:.3f}"),
-            ("tracking_rmse", "tracking RMSE / goal dist (m)", "{:.3f}"),
+            *task,
             ("closed_loop_cost", "closed-loop cost", "{:.2f}"), ("solve_ms_median", "solve ms median", "{:.2f}"),
             ("solve_ms_p95", "solve ms p95", "{:.2f}"), ("solve_ms_p99", "solve ms p99", "{:.2f}"),
             ("solve_ms_max", "solve ms max", "{:.2f}"), ("fallbacks", "fallbacks", "{}"),

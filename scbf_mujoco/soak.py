@@ -90,7 +90,7 @@ def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wal
             record["obstacles"] = len(ep.obstacles)
         solve_ms = [s.solve_ms for s in ep.stats]
         finite = bool(np.all(np.isfinite(ep.poses)) and np.all(np.isfinite(ep.inputs)))
-        record.update(ok=True, steps=len(ep.stats), nan=not finite, collided=ep.metrics["collided"],
+        record.update(ok=True, steps=len(ep.stats), nan=not finite, failed=ep.metrics["failed"],
                       health=ep.metrics["solver_health"], solve_ms=solve_ms)
     except Exception as err:           # a soak records what breaks instead of stopping
         record.update(ok=False, error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc())
@@ -109,7 +109,7 @@ def summarise(records: list[dict], wall_s: float) -> dict:
     return {
         "episodes": len(records), "exceptions": len(records) - len(ok),
         "episodes_with_nan": int(sum(r["nan"] for r in ok)), "steps": int(sum(r["steps"] for r in ok)),
-        "collided_episodes": int(sum(r["collided"] for r in ok)),
+        "failed_episodes": int(sum(r["failed"] for r in ok)),
         "solver_health": health,
         "solve_ms_median": float(np.median(solve_ms)) if solve_ms.size else float("nan"),
         "solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms.size else float("nan"),

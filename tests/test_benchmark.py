@@ -134,3 +134,30 @@ def test_benchmark_rejects_unknown_names(capsys):
     with pytest.raises(SystemExit):
         benchmark.main(["--controllers", "mpc-magic"])
     assert "unknown controller 'mpc-magic'" in capsys.readouterr().err
+
+
+def test_learned_is_a_source_of_theta_for_a_learnable_controller():
+    assert benchmark.row_controller("scbf-onestep@learned") == ("scbf-onestep", True)
+    assert benchmark.row_controller("scbf-learned") == ("scbf-cantelli", True)        # the paper's, by its old name
+    assert benchmark.row_controller("cbf") == ("cbf", False)
+    names = benchmark.parse_names("scbf-onestep@learned,cbf", benchmark.controller_names(), "controller")
+    assert names == ["scbf-onestep@learned", "cbf"]
+    with pytest.raises(ValueError, match="cannot be learned"):
+        benchmark.parse_names("cbf-qp@learned", benchmark.controller_names(), "controller")
+    with pytest.raises(ValueError, match="unknown controller"):
+        benchmark.parse_names("magic@learned", benchmark.controller_names(), "controller")
+
+
+def test_the_protocol_learns_the_named_controller(tmp_path):
+    """run_protocol with a registered controller learns and evaluates that controller."""
+    from scbf_mujoco.episodes.seeds import evaluation_seeds
+    from scbf_mujoco.learning.multiseed import run_protocol
+
+    sc = load("tracking").replace(episode_steps=8)
+    metrics = run_protocol(sc, [1], 1, evaluation_seeds(0, 1), tmp_path, 1, print, controller="scbf-onestep")
+    assert [r["seed"] for r in metrics["per_seed"]] == [1]
+    saved = json.loads((tmp_path / "seed-1" / "theta.json").read_text())
+    assert set(saved["theta"]) == set(theta_layout(sc).names)
+    with pytest.raises(ValueError, match="cannot be learned"):
+        from scbf_mujoco.learning.multiseed import learn_and_evaluate
+        learn_and_evaluate(sc, 1, 1, evaluation_seeds(0, 1), str(tmp_path / "x"), controller_name="cbf-qp")

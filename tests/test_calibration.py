@@ -180,7 +180,7 @@ def test_the_fitted_beta_is_the_smallest_one_its_own_round_validated():
 
 def test_the_calibration_figure_draws_cells_with_no_violation(tmp_path):
     """Wilson's interval at 0 of n has a lower end of 0 up to rounding: the figure must still draw."""
-    from scbf_mujoco.episodes.evaluation import wilson_interval
+    from scbf_mujoco.episodes.metrics import wilson_interval
 
     rows = [{"scenario": "path_planning", "controller": c, "eps": e, "violation_active": v / 100,
              "violation_active_ci95": list(wilson_interval(v, 100))} for c, v in (("a", 0), ("b", 7))

@@ -13,8 +13,8 @@ from scbf_mujoco.problem.scenario import scenario_dir
 from scbf_mujoco.reporting.video import video_frame_count
 
 SHORT = ["--rl-steps", "1", "--episode-steps", "25", "--eval-episodes", "2"]
-METRIC_KEYS = {"episodes", "collision_rate", "collision_rate_ci95", "unsafe_step_rate", "min_clearance",
-               "tracking_rmse", "closed_loop_cost", "solve_ms_median", "solve_ms_p95", "fallbacks"}
+METRIC_KEYS = {"episodes", "failure_rate", "failure_rate_ci95", "unsafe_step_rate", "min_clearance",
+               "final_distance", "success_rate", "closed_loop_cost", "solve_ms_median", "solve_ms_p95", "fallbacks"}
 
 
 def short_scenario(tmp_path: Path) -> Path:
@@ -41,8 +41,8 @@ def test_full_run_in_process_writes_every_output(tmp_path, capsys):
     for name in ("nominal", "learned"):
         m = metrics["controllers"][name]
         assert METRIC_KEYS <= set(m) and m["episodes"] == 2
-        lo, hi = m["collision_rate_ci95"]
-        assert 0 <= lo <= m["collision_rate"] <= hi <= 1
+        lo, hi = m["failure_rate_ci95"]
+        assert 0 <= lo <= m["failure_rate"] <= hi <= 1
     assert metrics["learning"]["rl_steps"] == 1 and len(metrics["learning"]["J"]) == 1
     assert metrics["learning"]["wall_s"] > 0
     theta = json.loads((out / "theta.json").read_text())
@@ -176,7 +176,7 @@ def test_seeds_protocol_writes_per_seed_and_aggregate_metrics(tmp_path):
                      "--eval-episodes", "2", "--workers", "2", "--out", str(out), "-q"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert [r["seed"] for r in metrics["per_seed"]] == [1, 2]
-    assert metrics["aggregate"]["collision_rate"]["per_seed"] == [r["learned"]["collision_rate"]
+    assert metrics["aggregate"]["failure_rate"]["per_seed"] == [r["learned"]["failure_rate"]
                                                                  for r in metrics["per_seed"]]
     for s in (1, 2):
         assert (out / f"seed-{s}" / "theta.json").is_file() and (out / f"seed-{s}" / "history.csv").is_file()

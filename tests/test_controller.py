@@ -182,7 +182,7 @@ def test_closed_loop_episode_has_no_nan(planner):
     assert episode.poses.shape == (61, 3) and episode.inputs.shape == (60, 2)
     assert np.all(np.isfinite(episode.poses)) and np.all(np.isfinite(episode.inputs))
     m = episode.metrics
-    for key in ("collision_steps", "min_clearance", "tracking_rmse", "closed_loop_cost", "solve_ms_median",
+    for key in ("collision_steps", "min_clearance", "final_distance", "closed_loop_cost", "solve_ms_median",
                 "solve_ms_p95", "fallbacks"):
         assert np.isfinite(m[key])
     assert m["fallbacks"] <= 3

@@ -81,3 +81,22 @@ def test_an_outside_controller_is_benchmarked_on_worker_processes(tmp_path, back
     row = json.loads((out / "cells" / "tracking" / "mymod:make.json").read_text())
     assert row["episodes"] == 2 and row["failure_rate"] == 1.0      # straight on into the obstacles
     assert "| mymod:make |" in (out / "benchmark.md").read_text()
+
+
+def test_an_installed_package_registers_its_controller_through_the_entry_point_group(tmp_path):
+    """An installed distribution (here: its metadata on the path) names its factory in the
+    entry-point group ``scbf_mujoco.controllers``; the registry lists and builds it by name."""
+    (tmp_path / "mymod.py").write_text(OUTSIDE)
+    info = tmp_path / "mymod-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: mymod\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[{controllers.ENTRY_POINT_GROUP}]\nstraight = mymod:make\n")
+    script = ("from scbf_mujoco import controllers, benchmark\n"
+              "assert controllers.names()[-1] == 'straight', controllers.names()\n"
+              "c = controllers.make('straight', 'tracking', speed=0.2)\n"
+              "print(type(c).__name__, c.act(None, 0.0)[0])\n"
+              "print(benchmark.parse_names('straight', benchmark.controller_names(), 'controller'))\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["Straight", "0.2", "['straight']"]

@@ -10,7 +10,8 @@ from helpers import failing
 
 from scbf_mujoco import learning
 from scbf_mujoco.control.mpc import StochasticCbfMpc
-from scbf_mujoco.episodes.evaluation import evaluate, wilson_interval
+from scbf_mujoco.episodes.evaluation import evaluate
+from scbf_mujoco.episodes.metrics import wilson_interval
 from scbf_mujoco.episodes.runner import SerialRunner
 from scbf_mujoco.episodes.seeds import evaluation_seeds
 from scbf_mujoco.learning import (

@@ -3,7 +3,10 @@
 ``make(name, scenario, **options)`` builds one; ``names()`` lists them; ``register(name, factory)``
 adds one (a factory is ``factory(scenario, **options) -> Controller``). A name of the form
 ``module:function`` names a factory outside the package, imported on first use, so a
-third party's controller needs no edit here: ``--controllers mypkg.ctrl:make``.
+third party's controller needs no edit here: ``--controllers mypkg.ctrl:make``. An installed
+package can also register its controllers by name through the entry-point group
+``scbf_mujoco.controllers`` (``[project.entry-points."scbf_mujoco.controllers"] myctrl =
+"mypkg.ctrl:make"``); they are listed after the built-ins.
 
 The built-ins differ only in their safety mechanism (same horizon, cost, input bounds and
 pre-stabilising gain from the scenario):
@@ -15,7 +18,7 @@ pre-stabilising gain from the scenario):
 - ``scbf-onestep``: the variance of the condition (7a) itself (non-zero at stage 0) with the
   Gaussian back-off (19);
 - ``scbf-conformal``: the one-step variance with a back-off measured in MuJoCo
-  (:mod:`scbf_mujoco.calibration`; give ``beta=`` or name a fit in the scenario);
+  (:mod:`scbf_mujoco.learning.calibration`; give ``beta=`` or name a fit in the scenario);
 - ``cbf-qp``: a one-step CBF-QP safety filter over the LQR tracking law.
 """
 
@@ -25,6 +28,7 @@ import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
+from importlib.metadata import entry_points
 
 from ..control.controller import Controller
 
@@ -126,3 +130,16 @@ def _builtins() -> None:
     register("scbf-conformal", _mpc(backoff="conformal"), "variance of (7a) itself, back-off fitted in MuJoCo",
              chance_constrained=True, learnable=True)
     register("cbf-qp", _cbf_qp, "one-step CBF-QP filter over the LQR law")
+    for point in entry_points(group=ENTRY_POINT_GROUP):
+        if point.name not in _REGISTRY:          # a built-in keeps its name
+            register(point.name, _entry_point_factory(point), f"entry point {point.value}")
+
+
+ENTRY_POINT_GROUP = "scbf_mujoco.controllers"
+
+
+def _entry_point_factory(point) -> Callable[..., Controller]:
+    """A factory that imports the entry point's target when first called (listing stays cheap)."""
+    def factory(scenario, **options) -> Controller:
+        return point.load()(scenario, **options)
+    return factory

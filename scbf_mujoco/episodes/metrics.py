@@ -4,6 +4,7 @@ over learning seeds: one name per quantity, one definition of the spread (ddof, 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -17,52 +18,62 @@ def spread(values) -> float:
     return float(np.std(values, ddof=SPREAD_DDOF)) if values.size > SPREAD_DDOF else 0.0
 
 
-def goal_metrics(scenario, episode) -> tuple[bool, float]:
-    """Whether the robot reached the goal (within its tolerance) and when (s; NaN if never)."""
-    goal = np.asarray(scenario.task.goal)
-    distance = np.linalg.norm(episode.poses[1:, :2] - goal, axis=1)
-    reached = np.flatnonzero(distance <= scenario.task.goal_tolerance)
-    return (reached.size > 0, float((reached[0] + 1) * scenario.Ts) if reached.size else float("nan"))
+def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if trials == 0:
+        return (0.0, 1.0)
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def tracking_errors(scenario, episode) -> np.ndarray:
-    """Per-step position error to the reference (m)."""
-    from ..problem.reference import reference
+def summarise(episodes: Sequence) -> dict:
+    """The figures of a set of episodes, the same in ``metrics.json``, the leaderboard and the
+    calibration study.
 
-    times = scenario.Ts * np.arange(1, len(episode.poses))
-    x_ref = reference(scenario, times)[0]
-    return np.linalg.norm(episode.poses[1:, :2] - x_ref[:, :2], axis=1)
-
-
-def cell_metrics(scenario, episodes: list) -> dict:
-    """The leaderboard's figures over one cell's episodes (module doc of the benchmark)."""
+    failure_rate: episodes with any contact or ``h_true < 0`` (Wilson 95% interval beside it);
+    unsafe_step_rate: unsafe steps over all steps; min_clearance: the smallest (m);
+    closed_loop_cost: mean discounted RL cost (a sample of J, (27)); fallbacks: steps answered
+    by another than the first-choice solver; failed_solves: steps with no converged solve.
+    Tracking tasks: tracking_rmse (mean over episodes of the RMS error to the reference) and
+    tracking_error_cvar10 (the mean of the worst CVAR_TAIL of all steps' errors). Goal tasks:
+    success_rate (reached the goal tolerance; Wilson), time_to_goal (s, over those that did)
+    and final_distance (m).
+    """
     from ..control.controller import solver_health
-    from .evaluation import wilson_interval
 
     n = len(episodes)
-    failed = sum(ep.metrics["collided"] for ep in episodes)
+    if n == 0:
+        raise ValueError("no episodes to summarise")
+    failed = sum(ep.metrics["failed"] for ep in episodes)
+    steps = sum(ep.metrics["steps"] for ep in episodes)
+    unsafe = sum(ep.metrics["unsafe_steps"] for ep in episodes)
     solve_ms = np.array([s.solve_ms for ep in episodes for s in ep.stats])
-    health = solver_health(s for ep in episodes for s in ep.stats)
-    row = {
+    row: dict = {
         "episodes": n,
         "failure_rate": failed / n, "failure_rate_ci95": list(wilson_interval(failed, n)),
+        "unsafe_step_rate": unsafe / steps if steps else float("nan"),
         "unsafe_steps_per_episode": float(np.mean([ep.metrics["unsafe_steps"] for ep in episodes])),
+        "collision_steps_per_episode": float(np.mean([ep.metrics["collision_steps"] for ep in episodes])),
+        "min_clearance": float(min(ep.metrics["min_clearance"] for ep in episodes)),
         "closed_loop_cost": float(np.mean([ep.metrics["closed_loop_cost"] for ep in episodes])),
         "solve_ms_median": float(np.median(solve_ms)), "solve_ms_p95": float(np.percentile(solve_ms, 95)),
-        "fallbacks": health["first_choice_failed"], "failed_solves": health["previous_plan"],
-        "solver_health": health,
-        "layout_seeds": [ep.layout_seed for ep in episodes] if episodes and episodes[0].layout_seed is not None
-        else None,
+        "solve_ms_p99": float(np.percentile(solve_ms, 99)), "solve_ms_max": float(np.max(solve_ms)),
+        "fallbacks": int(sum(ep.metrics["fallbacks"] for ep in episodes)),
+        "failed_solves": int(sum(ep.metrics["failed_solves"] for ep in episodes)),
+        "solver_health": solver_health(s for ep in episodes for s in ep.stats),
+        "layout_seeds": [ep.layout_seed for ep in episodes] if episodes[0].layout_seed is not None else None,
     }
-    if scenario.task.kind == "goal":
-        reached = [goal_metrics(scenario, ep) for ep in episodes]
-        successes = sum(ok for ok, _ in reached)
-        times = [t for ok, t in reached if ok]
+    if "final_distance" in episodes[0].metrics:
+        successes = sum(ep.metrics["reached_goal"] for ep in episodes)
+        times = [ep.metrics["time_to_goal"] for ep in episodes if ep.metrics["reached_goal"]]
         row.update(success_rate=successes / n, success_rate_ci95=list(wilson_interval(successes, n)),
                    time_to_goal=float(np.mean(times)) if times else float("nan"),
-                   final_distance=float(np.mean([ep.metrics["tracking_rmse"] for ep in episodes])))
+                   final_distance=float(np.mean([ep.metrics["final_distance"] for ep in episodes])))
     else:
-        errors = np.concatenate([tracking_errors(scenario, ep) for ep in episodes])
+        errors = np.concatenate([ep.tracking_errors for ep in episodes])
         tail = np.sort(errors)[-max(1, int(math.ceil(CVAR_TAIL * errors.size))):]
         row.update(tracking_rmse=float(np.mean([ep.metrics["tracking_rmse"] for ep in episodes])),
                    tracking_error_cvar10=float(tail.mean()))

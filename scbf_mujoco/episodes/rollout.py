@@ -23,22 +23,25 @@ from ..sim.env import ScbfEnv
 from ..sim.render import Overlay, label
 
 
-class EpisodeMetrics(TypedDict):
-    """Per-episode figures (:func:`episode_metrics`)."""
+class EpisodeMetrics(TypedDict, total=False):
+    """Per-episode figures (:func:`episode_metrics`); the task decides which of the last ones."""
 
     steps: int
     collision_steps: int        # steps with a MuJoCo contact
-    unsafe_steps: int           # steps with info["unsafe"]
-    collided: bool              # any unsafe step
+    unsafe_steps: int           # steps with info["unsafe"] (a contact, or h_true < 0)
+    failed: bool                # any unsafe step
     min_clearance: float        # m
-    tracking_rmse: float        # m (goal tasks: final distance to the goal)
-    closed_loop_cost: float     # discounted RL cost of the episode
+    closed_loop_cost: float     # discounted RL cost of the episode, a sample of J (27)
     solve_ms_median: float
     solve_ms_p95: float
     solve_ms_max: float
-    fallbacks: int
-    failures: int               # steps where no NLP solver converged
+    fallbacks: int              # steps answered by another than the first-choice solver
+    failed_solves: int          # steps where no NLP solver converged (the previous plan)
     solver_health: dict[str, int]
+    tracking_rmse: float        # tracking tasks: RMS position error to the reference (m)
+    final_distance: float       # goal tasks: distance to the goal at the end (m)
+    reached_goal: bool          # goal tasks: within the goal tolerance at some step
+    time_to_goal: float         # goal tasks: s until then (NaN: never)
 
 
 @dataclass
@@ -63,34 +66,46 @@ class Episode:
     chance: np.ndarray | None = None
     # per transition, ms: act (the solve), d pi / d theta, env.step (physics), the whole transition
     timings_ms: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    tracking_errors: np.ndarray | None = None     # (T,) m to the reference, tracking tasks (its tail is a metric)
+
+
+def tracking_errors(scenario, poses: np.ndarray) -> np.ndarray:
+    """Per-step position error to the reference (m), steps 1..T."""
+    times = scenario.Ts * np.arange(1, len(poses))
+    x_ref = reference(scenario, times)[0]
+    return np.linalg.norm(poses[1:, :2] - x_ref[:, :2], axis=1)
 
 
 def episode_metrics(env: ScbfEnv, poses: np.ndarray, costs: np.ndarray, infos: list[dict],
                     stats: list[SolveStats], discount: float) -> EpisodeMetrics:
-    """Collisions, clearance, tracking RMSE (final distance to the goal for goal tasks), J, solve times."""
+    """Failure, clearance, J, solve times, and the task's figure: tracking RMSE, or the final
+    distance, whether and when the goal was reached."""
     scenario = env.scenario
-    times = scenario.Ts * np.arange(1, len(poses))
-    x_ref = reference(scenario, times)[0]
-    if scenario.task.kind == "goal":
-        tracking = float(np.linalg.norm(poses[-1, :2] - np.asarray(scenario.task.goal)))
-    else:
-        tracking = float(np.sqrt(np.mean(np.sum((poses[1:, :2] - x_ref[:, :2]) ** 2, axis=1))))
     solve_ms = np.array([s.solve_ms for s in stats])
-    return {
+    metrics: EpisodeMetrics = {
         "steps": len(infos),
         "collision_steps": int(sum(i["collision"] for i in infos)),
         "unsafe_steps": int(sum(i["unsafe"] > 0 for i in infos)),
-        "collided": bool(any(i["unsafe"] > 0 for i in infos)),
+        "failed": bool(any(i["unsafe"] > 0 for i in infos)),
         "min_clearance": float(min(i["min_clearance"] for i in infos)),
-        "tracking_rmse": tracking,
         "closed_loop_cost": float(np.sum(discount ** np.arange(len(costs)) * costs)),
         "solve_ms_median": float(np.median(solve_ms)),
         "solve_ms_p95": float(np.percentile(solve_ms, 95)),
         "solve_ms_max": float(np.max(solve_ms)),
         "fallbacks": int(sum(s.fallback for s in stats)),
-        "failures": int(sum(not s.success for s in stats)),
+        "failed_solves": int(sum(not s.success for s in stats)),
         "solver_health": solver_health(stats),
     }
+    if scenario.task.kind == "goal":
+        distance = np.linalg.norm(poses[1:, :2] - np.asarray(scenario.task.goal), axis=1)
+        reached = np.flatnonzero(distance <= scenario.task.goal_tolerance)
+        metrics.update(final_distance=float(np.linalg.norm(poses[-1, :2] - np.asarray(scenario.task.goal))),
+                       reached_goal=bool(reached.size),
+                       time_to_goal=float((reached[0] + 1) * scenario.Ts) if reached.size else float("nan"))
+    else:
+        x_ref = reference(scenario, scenario.Ts * np.arange(1, len(poses)))[0]
+        metrics["tracking_rmse"] = float(np.sqrt(np.mean(np.sum((poses[1:, :2] - x_ref[:, :2]) ** 2, axis=1))))
+    return metrics
 
 
 def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController, theta: np.ndarray | None = None,
@@ -177,4 +192,5 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
                    jacobian_ok=np.array(jac_ok) if sensitivities else None, frames=frames,
                    obstacles=env.obstacles, layout_seed=reset_info.get("layout_seed"),
                    predicted_next=np.array(predicted_next).reshape(-1, 3), chance=chance,
-                   timings_ms=1000 * np.array(timings).reshape(-1, 4))
+                   timings_ms=1000 * np.array(timings).reshape(-1, 4),
+                   tracking_errors=None if scenario.task.kind == "goal" else tracking_errors(scenario, poses))

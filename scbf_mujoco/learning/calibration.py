@@ -100,7 +100,7 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
         theta: np.ndarray | None = None, log: Callable[[str], None] = print) -> dict:
     """Fit the conformal beta of ``scenario`` at ``eps`` (module doc); the fit's record."""
     from ..control import cbf
-    from ..episodes.evaluation import wilson_interval
+    from ..episodes.metrics import wilson_interval
     from ..problem.scenario import load
 
     started = time.perf_counter()
@@ -164,8 +164,7 @@ def validated_beta(history: list[dict]) -> float:
 def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers: int, beta: float | None = None,
                theta: np.ndarray | None = None) -> dict:
     """One row of the calibration study: ``controller`` on ``scenario`` at ``eps`` (module doc)."""
-    from ..episodes.evaluation import wilson_interval
-    from ..episodes.metrics import cell_metrics
+    from ..episodes.metrics import summarise, wilson_interval
     from ..problem.scenario import load
 
     started = time.perf_counter()
@@ -176,7 +175,7 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     violated = pairs["realised"] < 0
     n_all, v_all = violated.size, int(violated.sum())
     n_act, v_act = int(pairs["active"].sum()), int((violated & pairs["active"]).sum())
-    metrics = cell_metrics(sc, episodes)
+    metrics = summarise(episodes)
     row = {"controller": controller, "scenario": sc.name, "eps": eps, "beta": beta, "episodes": len(episodes),
            "pairs": n_all, "violation_all": v_all / n_all, "violation_all_ci95": list(wilson_interval(v_all, n_all)),
            "active_pairs": n_act, "violation_active": v_act / n_act if n_act else float("nan"),

@@ -76,7 +76,7 @@ def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarr
     diagnostics = {
         "step": step, "J": J, "J_after": J_new, "accepted": bool(length != 0.0), "tries": tries,
         "step_length": float(length), "trust_radius": region.radius,
-        "collisions": int(sum(ep.metrics["collided"] for ep in episodes)),
+        "collisions": int(sum(ep.metrics["failed"] for ep in episodes)),
         **critic,
         "grad_norm": float(np.linalg.norm(grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
         "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),

@@ -23,8 +23,8 @@ import numpy as np
 
 from ..problem.scenario import Scenario
 
-AGGREGATED = ("collision_rate", "unsafe_step_rate", "tracking_rmse", "closed_loop_cost", "min_clearance",
-              "solve_ms_median", "fallbacks")
+AGGREGATED = ("failure_rate", "unsafe_step_rate", "closed_loop_cost", "min_clearance", "solve_ms_median", "fallbacks")
+TASK_KEYS = ("tracking_rmse", "tracking_error_cvar10", "success_rate", "time_to_goal", "final_distance")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -47,9 +47,20 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds: list[int], out_dir: str) -> dict:
+def _controller(scenario: Scenario, name: str | None, options: dict):
+    """The controller learned: the scenario's own stochastic CBF-MPC, or a learnable registered one."""
+    if name is None:
+        from ..control.mpc import StochasticCbfMpc
+        return StochasticCbfMpc(scenario, **options)
+    from ..controllers import entry, make
+    if not entry(name).learnable:
+        raise ValueError(f"controller {name!r} cannot be learned (not a DifferentiableController)")
+    return make(name, scenario, **options)
+
+
+def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds: list[int], out_dir: str,
+                       controller_name: str | None = None, options: dict | None = None) -> dict:
     """One seed of the protocol (runs in a worker): learn (resuming a checkpoint), then evaluate."""
-    from ..control.mpc import StochasticCbfMpc
     from ..control.theta import save_json
     from ..episodes.evaluation import evaluate
     from ..episodes.runner import SerialRunner
@@ -59,7 +70,7 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
     from .checkpoint import history_csv
 
     out = Path(out_dir)
-    controller = StochasticCbfMpc(scenario)
+    controller = _controller(scenario, controller_name, options or {})
     result = learn(scenario, rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file(),
                    controller=controller, progress=False)
     save_json(out / "theta.json", controller.layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
@@ -74,13 +85,13 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
     return record
 
 
-def evaluate_nominal(scenario: Scenario, eval_seeds: list[int]) -> dict:
+def evaluate_nominal(scenario: Scenario, eval_seeds: list[int], controller_name: str | None = None,
+                     options: dict | None = None) -> dict:
     """The nominal controller (theta0) on the held-out episodes (runs in a worker)."""
-    from ..control.mpc import StochasticCbfMpc
     from ..episodes.evaluation import evaluate
     from ..episodes.runner import SerialRunner
     from ..sim.env import ScbfEnv
-    controller = StochasticCbfMpc(scenario)
+    controller = _controller(scenario, controller_name, options or {})
     summary, _ = evaluate(SerialRunner(ScbfEnv(scenario), controller), controller.theta0, eval_seeds)
     controller.close()
     return summary
@@ -88,29 +99,35 @@ def evaluate_nominal(scenario: Scenario, eval_seeds: list[int]) -> dict:
 
 def aggregate(per_seed: list[dict], nominal: dict) -> dict:
     """Mean, spread and pooled interval across seeds, beside the nominal controller's figures."""
-    from ..episodes.evaluation import wilson_interval
-    from ..episodes.metrics import spread
+    from ..episodes.metrics import spread, wilson_interval
     out: dict = {}
-    for key in AGGREGATED:
+    for key in AGGREGATED + tuple(k for k in TASK_KEYS if k in per_seed[0]["learned"]):
         values = np.array([r["learned"][key] for r in per_seed], dtype=float)
         out[key] = {"mean": float(values.mean()), "std": spread(values),
                     "min": float(values.min()), "max": float(values.max()), "per_seed": values.tolist()}
     episodes = sum(r["learned"]["episodes"] for r in per_seed)
-    collided = sum(round(r["learned"]["collision_rate"] * r["learned"]["episodes"]) for r in per_seed)
-    out["pooled_collision_rate"] = collided / episodes
-    out["pooled_collision_rate_ci95"] = list(wilson_interval(collided, episodes))
+    failed = sum(round(r["learned"]["failure_rate"] * r["learned"]["episodes"]) for r in per_seed)
+    out["pooled_failure_rate"] = failed / episodes
+    out["pooled_failure_rate_ci95"] = list(wilson_interval(failed, episodes))
     out["J_first_last"] = [[r["J"][0], r["J"][-1]] if r["J"] else [] for r in per_seed]
-    out["seeds_at_most_5pct_collisions"] = int(sum(r["learned"]["collision_rate"] <= 0.05 for r in per_seed))
-    out["rmse_ratio_to_nominal"] = [r["learned"]["tracking_rmse"] / nominal["tracking_rmse"] for r in per_seed]
+    out["seeds_at_most_5pct_failures"] = int(sum(r["learned"]["failure_rate"] <= 0.05 for r in per_seed))
+    task = "tracking_rmse" if "tracking_rmse" in nominal else "final_distance"
+    out[f"{task}_ratio_to_nominal"] = [r["learned"][task] / nominal[task] for r in per_seed]
     return out
 
 
 def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds: list[int], out: Path,
-                 workers: int, log: Callable[[str], None]) -> dict:
-    """Learn from every seed and evaluate; returns the metrics written to ``out/metrics.json``."""
-    jobs = {("nominal", -1): (evaluate_nominal, (scenario, eval_seeds))}
+                 workers: int, log: Callable[[str], None], controller: str | None = None,
+                 options: dict | None = None) -> dict:
+    """Learn from every seed and evaluate; returns the metrics written to ``out/metrics.json``.
+
+    ``controller``: a learnable registered controller (default the scenario's own stochastic
+    CBF-MPC), built with ``options``."""
+    options = dict(options or {})
+    jobs = {("nominal", -1): (evaluate_nominal, (scenario, eval_seeds, controller, options))}
     for s in seeds:
-        jobs[("seed", s)] = (learn_and_evaluate, (scenario, s, rl_steps, eval_seeds, str(out / f"seed-{s}")))
+        jobs[("seed", s)] = (learn_and_evaluate, (scenario, s, rl_steps, eval_seeds, str(out / f"seed-{s}"),
+                                                  controller, options))
     results: dict = {}
     with cf.ProcessPoolExecutor(max(1, workers), mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(fn, *args): key for key, (fn, args) in jobs.items()}
@@ -120,10 +137,11 @@ def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds
             if key[0] == "seed":
                 r = results[key]
                 first_last = f"J {r['J'][0]:.2f} -> {r['J'][-1]:.2f}, " if r["J"] else ""
-                log(f"  seed {key[1]}: {first_last}collision rate {r['learned']['collision_rate']:.3f}, "
-                    f"tracking {r['learned']['tracking_rmse']:.3f}")
+                log(f"  seed {key[1]}: {first_last}failure rate {r['learned']['failure_rate']:.3f}, "
+                    + ", ".join(f"{k.replace('_', ' ')} {r['learned'][k]:.3f}" for k in TASK_KEYS[:1] + TASK_KEYS[-1:]
+                                if k in r["learned"]))
             else:
-                log(f"  nominal: collision rate {results[key]['collision_rate']:.3f}")
+                log(f"  nominal: failure rate {results[key]['failure_rate']:.3f}")
     per_seed = [results[("seed", s)] for s in seeds]
     nominal = results[("nominal", -1)]
     return {"scenario": scenario.name, "learning_seeds": seeds, "rl_steps": rl_steps,

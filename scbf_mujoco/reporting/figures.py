@@ -192,11 +192,11 @@ def layouts_figure(path: Path, scenario: Scenario, footprint: float, nominal: Se
         ep = nominal[i]
         _draw_world(ax, scenario, footprint, {}, obstacles=ep.obstacles, duration=duration)
         ax.plot(ep.poses[:, 0], ep.poses[:, 1], color=NOMINAL_COLOUR, lw=1.2, label="nominal")
-        verdict = f"nominal {'unsafe' if ep.metrics['collided'] else 'safe'}"
+        verdict = f"nominal {'unsafe' if ep.metrics['failed'] else 'safe'}"
         if learned is not None:
             lp = learned[i].poses
             ax.plot(lp[:, 0], lp[:, 1], color=LEARNED_COLOUR, lw=1.6, label="learned")
-            verdict += f", learned {'unsafe' if learned[i].metrics['collided'] else 'safe'}"
+            verdict += f", learned {'unsafe' if learned[i].metrics['failed'] else 'safe'}"
         ax.plot(*scenario.x0[:2], "ko", ms=3)
         _axes_equal(ax, scenario)
         ax.set_xlim(lo[0], hi[0])
