@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from .learning.calibration import FIT_EPISODES, ROUNDS, fit
+from .learning.calibration import FIT_EPISODES, METHODS, ROUNDS, fit
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -31,6 +31,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     f.add_argument("--episodes", type=int, default=FIT_EPISODES, help=f"episodes per round (default {FIT_EPISODES})")
     f.add_argument("--rounds", type=int, default=ROUNDS, help=f"fits under the fitted controller (default {ROUNDS})")
     f.add_argument("--seed", type=int, default=0, help="seed of the calibration episodes (default 0)")
+    f.add_argument("--method", choices=METHODS, default=METHODS[0],
+                   help="frequency: the root of the measured violation frequency (default); quantile: the "
+                        "split-conformal fixed point")
     f.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
     f.add_argument("--out", help="the fit's file (default calibration-<scenario>-eps-<eps>.json)")
     a = parser.parse_args(argv)
@@ -46,7 +49,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(a.out or f"calibration-{sc.name}-eps-{eps:g}.json")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        record = fit(sc, eps, a.episodes, a.rounds, a.seed, a.workers, log=lambda m: print(m, file=sys.stderr))
+        record = fit(sc, eps, a.episodes, a.rounds, a.seed, a.workers, log=lambda m: print(m, file=sys.stderr),
+                     method=a.method)
     except ValueError as err:
         print(f"python -m scbf_mujoco.calibration: {err}", file=sys.stderr)
         return 2

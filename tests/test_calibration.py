@@ -141,8 +141,8 @@ def test_chance_records_are_the_condition_at_the_realised_poses():
 def test_a_fit_is_written_and_the_scenario_names_it(tmp_path):
     """A small fit end to end; the conformal controller reads its beta from the scenario's file,
     and refuses a file fitted at another eps or none at all."""
-    record = calibration.fit("path_planning", 0.3, episodes=8, rounds=2, workers=1, log=print)
-    assert record["eps"] == 0.3 and len(record["rounds"]) == 2
+    record = calibration.fit("path_planning", 0.3, episodes=8, rounds=2, workers=1, log=print, method="quantile")
+    assert record["eps"] == 0.3 and len(record["rounds"]) == 2 and record["method"] == "quantile"
     assert record["rounds"][1]["beta"] == record["rounds"][0]["next_beta"]
     assert record["last_proposal"] == record["rounds"][1]["next_beta"] and np.isfinite(record["beta"])
     assert record["beta"] == calibration.validated_beta(record["rounds"])
@@ -164,9 +164,45 @@ def test_a_fit_is_written_and_the_scenario_names_it(tmp_path):
         StochasticCbfMpc(parse(data, source="x"), **SLOW_OK)
 
 
+def test_the_logistic_model_matches_scipy_and_finds_a_known_root():
+    """Newton's method against scipy's optimiser on the same penalised likelihood, and the root
+    v(beta) = eps recovered from Bernoulli draws of a known model (Monte Carlo)."""
+    from scipy.optimize import minimize
+
+    rng = np.random.default_rng(0)
+    a_true, b_true = 1.0, -2.0                              # v(beta) = 0.1 at beta = (logit(0.1) - 1) / -2
+    betas = np.repeat([0.5, 1.0, 1.5, 2.0], 2000)
+    violated = (rng.random(betas.size) < 1 / (1 + np.exp(-(a_true + b_true * betas)))).astype(float)
+    a, b = calibration.logistic_fit(betas, violated)
+
+    def nll(w):
+        z = w[0] + w[1] * betas
+        return np.sum(np.logaddexp(0, z) - violated * z) + 0.5e-2 * (w @ w)
+    ref = minimize(nll, np.zeros(2), method="BFGS", options={"gtol": 1e-8}).x
+    np.testing.assert_allclose([a, b], ref, atol=1e-4)
+    root = (np.log(0.1 / 0.9) - a) / b
+    assert abs(root - (np.log(0.1 / 0.9) - a_true) / b_true) < 0.05
+    a0, b0 = calibration.logistic_fit(np.full(50, 2.0), np.zeros(50))    # no violation at all: finite
+    assert np.isfinite(a0) and np.isfinite(b0)
+
+
+def test_a_frequency_fit_moves_beta_towards_the_root():
+    """Two small rounds of the default method: each round's beta is the previous proposal, within
+    the step bounds; the fitted beta is finite and in [0, BETA_MAX]."""
+    record = calibration.fit("path_planning", 0.2, episodes=6, rounds=2, workers=1, log=print)
+    assert record["method"] == "frequency" and len(record["rounds"]) == 2
+    first, second = record["rounds"]
+    assert second["beta"] == first["next_beta"]
+    assert first["beta"] / 2 <= first["next_beta"] <= 2 * first["beta"] + 0.5
+    assert 0.0 <= record["beta"] <= calibration.BETA_MAX
+    if np.isfinite(second["root"]):
+        assert record["beta"] == pytest.approx(min(max(second["root"], 0.0), calibration.BETA_MAX))
+
+
 def test_fit_command_rejects_bad_input_with_one_line(capsys):
+    from scbf_mujoco import calibration as command
     with pytest.raises(SystemExit):
-        calibration.main(["fit", "path_planning", "--eps", "1.5"])
+        command.main(["fit", "path_planning", "--eps", "1.5"])
     assert "--eps must be in (0, 1)" in capsys.readouterr().err
 
 

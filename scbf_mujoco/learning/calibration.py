@@ -11,7 +11,14 @@ residual within ``ACTIVE_RESIDUAL``, or its multiplier positive; the same test f
 variant, :meth:`~scbf_mujoco.control.mpc.StochasticCbfMpc.chance_record`). Where it is not
 active the promise holds with room to spare, so the active steps are the tight test.
 
-The conformal back-off (``backoff = "conformal"``): on calibration episodes, on active
+The calibrated back-off (``backoff = "conformal"``, the one-step variance of
+:func:`~scbf_mujoco.control.cbf.condition_std` with a beta measured in MuJoCo) is fitted by one
+of two methods. ``frequency`` (the default, :func:`fit_frequency`): the root of the measured
+violation frequency on active steps, ``v(beta) = eps``, by rounds of calibration episodes and
+a logistic model of ``v`` fitted to every active pair of every round. ``quantile`` (the first
+method, kept for comparison; it was measured to stop short of the diagonal, far below eps at
+small eps and above it at eps = 0.3):
+on calibration episodes, on active
 stage-0 pairs, the score ``s = (planned c_0 - realised c_0) / sigma_0`` (sigma_0 the one-step
 standard deviation, :func:`~scbf_mujoco.control.cbf.condition_std`); beta(eps) is the
 ``ceil((n + 1)(1 - eps))``-th smallest of the n scores (split conformal: coverage between
@@ -52,8 +59,12 @@ import numpy as np
 from ..episodes.seeds import calibration_seeds
 
 EPSILONS = (0.05, 0.1, 0.2, 0.3, 0.4)
-ROUNDS = 4
+ROUNDS = 6
 FIT_EPISODES = 40
+METHODS = ("frequency", "quantile")
+BETA_MAX = 8.0           # a back-off of 8 standard deviations: beyond it the constraint only stalls the robot
+
+
 def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     """Every (step, used obstacle slot) pair with a solved plan, over the episodes: the planned and
     realised (7a), its standard deviation and whether (21d) was active (flat arrays)."""
@@ -96,9 +107,33 @@ def play(scenario, controller: str, seeds: list[int], workers: int, theta: np.nd
         ctrl.close()
 
 
+def logistic_fit(betas: np.ndarray, violated: np.ndarray, ridge: float = 1e-2) -> tuple[float, float]:
+    """(a, b) of P[violation | beta] = 1 / (1 + exp(-(a + b beta))), by Newton's method on the
+    log-likelihood of every active pair, with a small ridge so that a round without a single
+    violation (or without a single kept one) still gives finite coefficients."""
+    X = np.column_stack([np.ones_like(betas), betas])
+    w = np.zeros(2)
+    for _ in range(100):
+        p = 1 / (1 + np.exp(-(X @ w)))
+        grad = X.T @ (violated - p) - ridge * w
+        hess = X.T @ (X * (p * (1 - p))[:, None]) + ridge * np.eye(2)
+        step = np.linalg.solve(hess, grad)
+        w = w + step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    return float(w[0]), float(w[1])
+
+
 def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
-        theta: np.ndarray | None = None, log: Callable[[str], None] = print) -> dict:
-    """Fit the conformal beta of ``scenario`` at ``eps`` (module doc); the fit's record."""
+        theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = "frequency") -> dict:
+    """Fit the beta of ``scenario`` at ``eps`` (module doc); the fit's record.
+
+    ``method="frequency"`` (default): the root of the measured violation frequency on active
+    steps, ``v(beta) = eps``. ``"quantile"``: the split-conformal fixed point."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method == "frequency":
+        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log)
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.scenario import load
@@ -146,10 +181,63 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
             pooled, pooled_violated = np.zeros(0), 0
         beta = proposal
     fitted = validated_beta(history)
-    return {"scenario": sc.name, "eps": eps, "beta": fitted, "last_proposal": beta, "variance": "one_step",
+    return {"scenario": sc.name, "eps": eps, "beta": fitted, "method": "quantile", "last_proposal": beta,
+            "variance": "one_step",
             "episodes_per_round": episodes,
             "rounds": history, "seed": seed, "theta": None if theta is None else [float(v) for v in theta],
             "wall_s": time.perf_counter() - started}
+
+
+def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
+                  workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print) -> dict:
+    """beta with ``v(beta) = eps``, ``v`` the share of active stage-0 pairs whose realised (7a) is
+    negative, measured in MuJoCo under the controller with that beta.
+
+    What a controller with back-off beta does where its constraint is active depends on beta
+    (measured: the scores of the split-conformal fit move with it, so its quantile is not a fixed
+    point), but ``v`` falls with beta. So every round plays ``episodes`` calibration episodes at
+    one beta, a logistic model ``v(beta) = 1 / (1 + exp(-(a + b beta)))`` is fitted to every
+    active pair of every round so far, and the next round plays its root. Round 0 plays the
+    Gaussian quantile; a step is held within [beta / 2, 2 beta + 0.5] and [0, BETA_MAX]. The
+    fitted beta is the root of the model fitted to all rounds."""
+    from ..control import cbf
+    from ..episodes.metrics import wilson_interval
+    from ..problem.scenario import load
+
+    started = time.perf_counter()
+    sc = load(scenario).replace(epsilon=eps)
+    beta = float(cbf.backoff(eps, "gaussian"))
+    target = math.log(eps / (1 - eps))
+    all_betas, all_violated = np.zeros(0), np.zeros(0)
+    history: list[dict] = []
+    root = math.nan
+    for r in range(rounds):
+        pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
+                                  beta=beta))
+        violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
+        all_betas = np.concatenate([all_betas, np.full(violated.size, beta)])
+        all_violated = np.concatenate([all_violated, violated])
+        a, b = logistic_fit(all_betas, all_violated) if all_violated.size else (math.nan, math.nan)
+        root = (target - a) / b if b < 0 else math.nan
+        freq = float(violated.mean()) if violated.size else math.nan
+        if np.isfinite(root):
+            proposal = root
+        elif violated.size and freq > eps:
+            proposal = 2 * beta + 0.5          # no falling trend seen yet: too many violations, more margin
+        else:
+            proposal = beta / 2                # none, or too few: less margin until the constraint binds
+        proposal = float(np.clip(proposal, max(beta / 2, 0.0), min(2 * beta + 0.5, BETA_MAX)))
+        history.append({"round": r, "beta": beta, "active_pairs": int(violated.size),
+                        "violations": int(violated.sum()), "violation_active": freq,
+                        "violation_active_ci95": list(wilson_interval(int(violated.sum()), int(violated.size))),
+                        "logistic": [a, b], "root": root, "next_beta": proposal})
+        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {int(violated.sum())} of {violated.size} "
+            f"active pairs violated; v(beta) = eps at {root:.3f} -> next beta {proposal:.3f}")
+        beta = proposal
+    fitted = float(np.clip(root, 0.0, BETA_MAX)) if np.isfinite(root) else beta
+    return {"scenario": sc.name, "eps": eps, "beta": fitted, "method": "frequency", "variance": "one_step",
+            "episodes_per_round": episodes, "rounds": history, "seed": seed,
+            "theta": None if theta is None else [float(v) for v in theta], "wall_s": time.perf_counter() - started}
 
 
 def validated_beta(history: list[dict]) -> float:
