@@ -295,9 +295,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--episodes, --workers, --calibration-episodes and --fit-episodes must be >= 1")
     calibration = Calibration(epsilons, a.calibration_episodes, a.fit_episodes) \
         if a.calibration or a.calibration_only else None
-    return run(scenario_names, [] if a.calibration_only else controllers, a.episodes, a.seed, Path(a.out), a.workers,
-               learning_seeds, learned_dirs, calibration, a.quiet,
-               calibration_controllers=controllers, backend=a.backend)
+    plan = Plan(scenarios=tuple(scenario_names), controllers=() if a.calibration_only else tuple(controllers),
+                out=Path(a.out), episodes=a.episodes, seed=a.seed, workers=a.workers, backend=a.backend,
+                learning_seeds=tuple(learning_seeds), learned_dirs=tuple(sorted(learned_dirs.items())),
+                calibration=calibration, calibration_controllers=tuple(controllers))
+    return run(plan, quiet=a.quiet)
 
 
 @dataclass(frozen=True)
@@ -309,9 +311,28 @@ class Calibration:
     fit_episodes: int = FIT_EPISODES
 
 
-def run(scenario_names: list[str], controller_names: list[str], episodes: int, seed: int, out: Path, workers: int,
-        learning_seeds: list[int], learned_dirs: dict, calibration: Calibration | None, quiet: bool = False,
-        calibration_controllers: list[str] | None = None, backend: str | None = None) -> int:
+@dataclass(frozen=True)
+class Plan:
+    """What a benchmark run covers: the grid (scenarios x controllers, ``episodes`` held-out
+    episodes of evaluation seed ``seed`` per cell), where it writes, how it runs the episodes,
+    where learned rows take theta from (``learned_dirs``: scenario -> a ``run --seeds`` folder;
+    otherwise the protocol learns from ``learning_seeds``), and the calibration study."""
+
+    scenarios: tuple[str, ...]
+    controllers: tuple[str, ...]
+    out: Path
+    episodes: int = 100
+    seed: int = 0
+    workers: int = 1
+    backend: str | None = None
+    learning_seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
+    learned_dirs: tuple[tuple[str, Path], ...] = ()
+    calibration: Calibration | None = None
+    calibration_controllers: tuple[str, ...] = ()
+
+
+def run(plan: Plan, quiet: bool = False) -> int:
+    """Every cell of the plan (each written as it ends, so a rerun resumes), then the report."""
     from tqdm.auto import tqdm
 
     from .episodes.seeds import evaluation_seeds
@@ -322,6 +343,11 @@ def run(scenario_names: list[str], controller_names: list[str], episodes: int, s
         if not quiet:
             tqdm.write(message, file=sys.stderr)
 
+    scenario_names, controller_names = list(plan.scenarios), list(plan.controllers)
+    out, workers, backend, calibration = plan.out, plan.workers, plan.backend, plan.calibration
+    learning_seeds, learned_dirs = list(plan.learning_seeds), dict(plan.learned_dirs)
+    calibration_controllers = list(plan.calibration_controllers)
+    episodes, seed = plan.episodes, plan.seed
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     seeds = evaluation_seeds(seed, episodes)

@@ -340,7 +340,7 @@ def _write_metrics(opts: Options, out: Path, metrics: dict) -> None:
 def _learn(opts: Options, setup: RunSetup, controller, runner, log: Log):
     """Learning with progress (a bar on a terminal, one line per RL step otherwise); on Ctrl-C
     says how to resume. Writes history.csv; returns the LearningResult."""
-    from .learning import LearningResult, learn, read_checkpoint
+    from .learning import LearningResult, LearningRun, learn, read_checkpoint
     from .learning.checkpoint import history_csv
     from .problem.files import write_atomic
 
@@ -356,8 +356,8 @@ def _learn(opts: Options, setup: RunSetup, controller, runner, log: Log):
                 f"{d['collisions']}/{scenario.learning.episodes_per_step}, {kept}, {d['wall_s']:.1f} s")
 
     try:
-        result = learn(scenario, rl_steps=rl_steps, seed=setup.seed, out_dir=out, resume=bool(opts.resume),
-                       controller=controller, runner=runner, progress=log.tty and not log.quiet, on_step=on_step)
+        result = learn(scenario, LearningRun(rl_steps=rl_steps, seed=setup.seed, out_dir=out, resume=bool(opts.resume)),
+                       controller, runner, on_step=on_step, progress=log.tty and not log.quiet)
     except KeyboardInterrupt:
         done = 0
         try:

@@ -17,6 +17,7 @@ from scbf_mujoco.episodes.seeds import evaluation_seeds
 from scbf_mujoco.learning import (
     CentredExploration,
     LearningError,
+    LearningRun,
     compatible_weights,
     critic,
     learn,
@@ -135,25 +136,25 @@ def test_wilson_interval_matches_scipy():
 def test_checkpoint_resume_gives_identical_theta(tmp_path):
     sc = toy_scenario()
     ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
-    straight = learn(sc, rl_steps=2, seed=3, out_dir=tmp_path / "a", controller=ctrl, progress=False)
-    learn(sc, rl_steps=1, seed=3, out_dir=tmp_path / "b", controller=ctrl, progress=False)
-    resumed = learn(sc, rl_steps=2, seed=3, out_dir=tmp_path / "b", controller=ctrl, progress=False, resume=True)
+    straight = learn(sc, LearningRun(rl_steps=2, seed=3, out_dir=tmp_path / "a"), ctrl, progress=False)
+    learn(sc, LearningRun(rl_steps=1, seed=3, out_dir=tmp_path / "b"), ctrl, progress=False)
+    resumed = learn(sc, LearningRun(rl_steps=2, seed=3, out_dir=tmp_path / "b", resume=True), ctrl, progress=False)
     assert len(resumed.thetas) == 3
     np.testing.assert_array_equal(resumed.theta, straight.theta)
     assert resumed.J == straight.J
     assert not np.array_equal(straight.thetas[0], straight.theta)
     with pytest.raises(LearningError, match="seed"):
-        learn(sc, rl_steps=3, seed=4, out_dir=tmp_path / "b", controller=ctrl, progress=False, resume=True)
+        learn(sc, LearningRun(rl_steps=3, seed=4, out_dir=tmp_path / "b", resume=True), ctrl, progress=False)
 
 
 def test_nan_stops_the_step_without_touching_theta(tmp_path, monkeypatch):
     sc = toy_scenario()
     ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
-    learn(sc, rl_steps=1, seed=0, out_dir=tmp_path, controller=ctrl, progress=False)
+    learn(sc, LearningRun(rl_steps=1, seed=0, out_dir=tmp_path), ctrl, progress=False)
     saved = (tmp_path / "checkpoint.json").read_text()
     monkeypatch.setattr(critic, "lstd_value", lambda *a, **k: np.full(a[0].shape[1], np.nan))
     with pytest.raises(LearningError, match="NaN"):
-        learn(sc, rl_steps=2, seed=0, out_dir=tmp_path, controller=ctrl, progress=False, resume=True)
+        learn(sc, LearningRun(rl_steps=2, seed=0, out_dir=tmp_path, resume=True), ctrl, progress=False)
     assert (tmp_path / "checkpoint.json").read_text() == saved
 
 
@@ -176,7 +177,7 @@ def test_short_learning_run_moves_theta_and_lowers_cost(tmp_path):
     sc = toy_scenario(learn=("R",), learning_rate=0.1, tracking_weight=1.0)
     sc = sc.replace(controller=dataclasses.replace(sc.controller, R=(20.0, 0.5)))
     ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
-    result = learn(sc, rl_steps=4, seed=1, out_dir=tmp_path, controller=ctrl, progress=False)
+    result = learn(sc, LearningRun(rl_steps=4, seed=1, out_dir=tmp_path), ctrl, progress=False)
     lay = ctrl.layout
     r_v = lay.names.index("R_v")
     assert result.theta[r_v] < result.thetas[0][r_v]
@@ -232,7 +233,7 @@ def test_dpg_gradient_points_like_common_random_number_differences():
 def test_short_learning_run_lowers_J_from_several_seeds(tmp_path, seed):
     sc = crawling_toy(learning_rate=0.1)
     ctrl = StochasticCbfMpc(sc, compiled=False)
-    result = learn(sc, rl_steps=3, seed=seed, out_dir=tmp_path, controller=ctrl, progress=False)
+    result = learn(sc, LearningRun(rl_steps=3, seed=seed, out_dir=tmp_path), ctrl, progress=False)
     kept = [d for d in result.diagnostics if d["accepted"]]
     assert kept and all(d["J_after"] <= d["J"] for d in kept)
     env = ScbfEnv(sc)

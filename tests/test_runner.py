@@ -13,7 +13,7 @@ import pytest
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.episodes.evaluation import evaluate
 from scbf_mujoco.episodes.runner import EpisodeJob, ProcessRunner, RunnerError, SerialRunner, make_runner, worker_cores
-from scbf_mujoco.learning import exploring_jobs, learn
+from scbf_mujoco.learning import LearningRun, exploring_jobs, learn
 from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 
@@ -104,8 +104,9 @@ def test_an_episode_that_raises_is_reported_not_retried(controller):
 
 def test_learning_in_parallel_equals_learning_in_series(tmp_path, controller):
     sc = controller.scenario
-    serial = learn(sc, rl_steps=2, seed=2, controller=controller, progress=False, workers=1)
-    parallel = learn(sc, rl_steps=2, seed=2, controller=controller, progress=False, workers=2, backend="process")
+    serial = learn(sc, LearningRun(rl_steps=2, seed=2), controller, progress=False)
+    with make_runner(controller, workers=2, backend="process") as runner:
+        parallel = learn(sc, LearningRun(rl_steps=2, seed=2), controller, runner, progress=False)
     assert serial.J == parallel.J
     np.testing.assert_array_equal(serial.theta, parallel.theta)
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -87,33 +88,47 @@ def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarr
     return new_theta.copy(), diagnostics, episodes
 
 
-def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, out_dir: str | Path | None = None,
-          resume: bool = False, theta0: np.ndarray | None = None, controller: StochasticCbfMpc | None = None,
-          backoff: str | None = None, progress: bool = True,
-          on_step: Callable[[int, LearningResult], None] | None = None, runner: EpisodeRunner | None = None,
-          workers: int = 1, backend: str | None = None, ray_address: str | None = None,
-          **overrides) -> LearningResult:
+@dataclass(frozen=True)
+class LearningRun:
+    """What one learning run does (the settings of :func:`learn`).
+
+    rl_steps: RL steps (default the scenario's ``learning.rl_steps``); seed: the learning seed
+    (every episode's noise and exploration seeds, :mod:`scbf_mujoco.episodes.seeds`); out_dir:
+    receives ``checkpoint.json`` after every RL step (atomically); resume: continue from the
+    checkpoint in ``out_dir`` (same seed and controller); theta0: where to start (default the
+    controller's theta0); overrides: fields of the scenario's ``[learning]`` table, e.g.
+    ``{"learning_rate": 0.05, "episodes_per_step": 8}``.
+    """
+
+    rl_steps: int | None = None
+    seed: int = 0
+    out_dir: str | Path | None = None
+    resume: bool = False
+    theta0: tuple[float, ...] | None = None
+    overrides: tuple[tuple[str, object], ...] = ()
+
+    @classmethod
+    def of(cls, theta0=None, overrides: dict | None = None, **fields) -> LearningRun:
+        """Settings from plain values (an array theta0, a dict of overrides)."""
+        return cls(theta0=None if theta0 is None else tuple(float(v) for v in np.ravel(theta0)),
+                   overrides=tuple(sorted((overrides or {}).items())), **fields)
+
+
+def learn(scenario: str | Scenario, run: LearningRun | None = None, controller: StochasticCbfMpc | None = None,
+          runner: EpisodeRunner | None = None, on_step: Callable[[int, LearningResult], None] | None = None,
+          progress: bool = True) -> LearningResult:
     """Learn theta by DPG (section IV) on MuJoCo rollouts of a scenario.
 
     Args:
         scenario: a scenario name, path or :class:`~scbf_mujoco.problem.scenario.Scenario`.
-        rl_steps: RL steps (default the scenario's ``learning.rl_steps``).
-        seed: the learning seed (noise and exploration seeds of every episode, module doc).
-        out_dir: receives ``checkpoint.json`` after every RL step (atomically).
-        resume: continue from the checkpoint in ``out_dir`` (same seed and controller).
-        theta0: where to start (default the controller's theta0).
-        controller: the MPC to learn with (default one built from the scenario).
-        backoff: the back-off kind when the controller is built here.
-        progress: show a progress bar.
+        run: the run's settings (:class:`LearningRun`; default: the scenario's, seed 0).
+        controller: the controller to learn (a
+            :class:`~scbf_mujoco.control.controller.DifferentiableController`; default the
+            scenario's stochastic CBF-MPC).
+        runner: plays the episodes (default serial, in this process; for parallel episodes
+            :func:`~scbf_mujoco.episodes.runner.make_runner`); the result does not depend on it.
         on_step: ``on_step(step, result)`` after each checkpoint.
-        runner: plays the episodes (default one made from ``workers``, ``backend`` and
-            ``ray_address`` by :func:`~scbf_mujoco.episodes.runner.make_runner`, closed at the end);
-            the result does not depend on it.
-        workers: parallel episodes (1: serial, in this process).
-        backend: "serial", "process" or "ray".
-        ray_address: a Ray cluster (ray backend).
-        **overrides: fields of the scenario's ``[learning]`` table, e.g.
-            ``learning_rate=0.05``, ``episodes_per_step=8``.
+        progress: show a progress bar.
 
     Returns:
         The :class:`~scbf_mujoco.learning.checkpoint.LearningResult` (theta per RL step, J,
@@ -123,6 +138,10 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
         LearningError: an unknown setting, a NaN in the critic or gradient (theta unchanged),
             or a checkpoint that does not fit.
     """
+    run = run or LearningRun()
+    rl_steps, seed, out_dir, resume = run.rl_steps, run.seed, run.out_dir, run.resume
+    theta0 = None if run.theta0 is None else np.array(run.theta0)
+    overrides = dict(run.overrides)
     scenario = load(scenario)
     if overrides:
         try:
@@ -131,13 +150,13 @@ def learn(scenario: str | Scenario, rl_steps: int | None = None, seed: int = 0, 
             raise LearningError(f"unknown learning setting: {err}") from None
     steps = scenario.learning.rl_steps if rl_steps is None else int(rl_steps)
     learning_seed(seed, max(steps - 1, 0), scenario.learning.episodes_per_step - 1)   # in bounds, or a ValueError now
-    controller = controller or StochasticCbfMpc(scenario, backoff=backoff)
+    controller = controller or StochasticCbfMpc(scenario)
     # the world and the controller are the controller's; the learning settings these (with overrides)
     scenario = controller.scenario.replace(learning=scenario.learning)
     controller.prepare_sensitivity()          # compiled once here, then loaded by every worker
     own_runner = runner is None
     if own_runner:
-        runner = make_runner(controller, backend=backend, workers=workers, ray_address=ray_address)
+        runner = make_runner(controller, workers=1)
     lay = controller.layout
     mask = lay.mask(scenario.learning.learn)
     theta = lay.check(controller.theta0 if theta0 is None else theta0)

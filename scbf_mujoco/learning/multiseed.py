@@ -66,13 +66,13 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
     from ..episodes.runner import SerialRunner
     from ..problem.files import write_atomic, write_json
     from ..sim.env import ScbfEnv
-    from . import CHECKPOINT, learn
+    from . import CHECKPOINT, LearningRun, learn
     from .checkpoint import history_csv
 
     out = Path(out_dir)
     controller = _controller(scenario, controller_name, options or {})
-    result = learn(scenario, rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file(),
-                   controller=controller, progress=False)
+    run = LearningRun(rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file())
+    result = learn(scenario, run, controller, progress=False)
     save_json(out / "theta.json", controller.layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
                                                                            "rl_steps": rl_steps})
     write_atomic(out / "history.csv", history_csv(result))
