@@ -17,9 +17,7 @@ Episodes run in parallel worker processes (``--workers``).
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import json
-import multiprocessing as mp
 import sys
 import time
 from pathlib import Path
@@ -95,17 +93,13 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
     for b in range(batches):
         jobs.append(("dpg", b, 0, 0.0, batch_gradient, (scenario, theta, gradcheck_learning_seed(seed, b), 0)))
     started = time.perf_counter()
-    results = {}
     from tqdm.auto import tqdm
-    if workers == 1:
-        for *key, fn, args in tqdm(jobs, desc="gradient check", disable=not progress):
-            results[tuple(key)] = fn(*args)
-    else:
-        with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(fn, *args): key for (*key, fn, args) in jobs}
-            for future in tqdm(cf.as_completed(futures), total=len(futures), desc="gradient check",
-                               disable=not progress):
-                results[tuple(futures[future])] = future.result()
+
+    from .episodes.runner import run_tasks
+
+    with tqdm(total=len(jobs), desc="gradient check", disable=not progress) as bar:
+        results = run_tasks([(tuple(key), fn, args) for (*key, fn, args) in jobs], workers,
+                            on_done=lambda key, value: bar.update(1))
     fd = np.zeros(lay.size)
     if fd_gradient is not None:
         fd[entries] = [fd_gradient[lay.names[i]] for i in entries]

@@ -19,7 +19,6 @@ a new layout every episode).
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import json
 import sys
 import time
@@ -53,12 +52,6 @@ def cases(episodes: int, seed: int, suite: str = "paper") -> list[SoakCase]:
 
 
 _CONTROLLERS: dict = {}
-
-
-def _take_core(cores) -> None:
-    """Pool initializer: this worker stays on the next core of the queue."""
-    from .episodes.runner import stay_on_core
-    stay_on_core(cores.get())
 
 
 def _controller(name: str, clock: str):
@@ -155,22 +148,10 @@ def main(argv: list[str] | None = None) -> int:
             if not record.get("ok"):
                 tqdm.write(f"episode {record['index']}: {record['error']}", file=sys.stderr)
 
-        if a.workers == 1:
-            for case in todo:
-                keep(run_case(case, a.episode_steps, a.clock))
-        else:
-            import multiprocessing as mp
+        from .episodes.runner import run_tasks
 
-            from .episodes.runner import worker_cores
-            ctx = mp.get_context("spawn")
-            cores = ctx.Queue()
-            for core in worker_cores(a.workers):              # a core each, as the episode runner's workers
-                cores.put(core)
-            with cf.ProcessPoolExecutor(a.workers, mp_context=ctx, initializer=_take_core,
-                                        initargs=(cores,)) as pool:
-                futures = [pool.submit(run_case, c, a.episode_steps, a.clock) for c in todo]
-                for future in cf.as_completed(futures):
-                    keep(future.result())
+        run_tasks([(c.index, run_case, (c, a.episode_steps, a.clock)) for c in todo], a.workers,
+                  on_done=lambda index, record: keep(record), pin_cores=True)
     summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
     summary.update(seed=a.seed, suite=a.suite, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
     from .problem.files import write_json
@@ -178,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))
     for e in summary["errors"]:
         print("error:", e, file=sys.stderr)
-    bad = summary["exceptions"] or summary["episodes_with_nan"] or summary["solver_health"]["deadline_misses"]
+    # a deadline binds only under the wall clock; under the other budgets a solve may take longer by design
+    missed = summary["solver_health"]["deadline_misses"] if a.clock == "wall" else 0
+    bad = summary["exceptions"] or summary["episodes_with_nan"] or missed
     return 1 if bad else 0
 
 

@@ -141,3 +141,22 @@ def test_ray_backend_equals_the_process_backend(controller):
             same_episodes(expected, runner.run(jobs))
     finally:
         ray.shutdown()
+
+
+def _square_plus(x: int, y: int) -> int:
+    if x < 0:
+        raise ValueError(f"negative {x}")
+    return x * x + y
+
+
+def test_the_task_pool_gives_the_same_results_here_and_in_processes():
+    """run_tasks: one pool for the protocol, the gradient check and the soak."""
+    from scbf_mujoco.episodes.runner import run_tasks
+
+    tasks = [((i, "k"), _square_plus, (i, 1)) for i in range(5)]
+    seen: list = []
+    here = run_tasks(tasks, 1, on_done=lambda k, v: seen.append(k))
+    assert here == {(i, "k"): i * i + 1 for i in range(5)} and seen == [t[0] for t in tasks]
+    assert run_tasks(tasks, 2) == here == run_tasks(tasks, 1, in_process=False)
+    with pytest.raises(ValueError, match="negative -1"):
+        run_tasks([("bad", _square_plus, (-1, 0))], 2)

@@ -1,4 +1,6 @@
-"""Episodes in parallel: one runner for learning, evaluation and the benchmark.
+"""Work in parallel: one runner for learning, evaluation and the benchmark (episodes), and
+one task pool (:func:`run_tasks`) for the work that is not an episode of one controller: the
+seeds of the multi-seed protocol, the gradient check's measurements, the soak's cases.
 
 A job is one closed-loop episode (:class:`EpisodeJob`: noise seed, theta, the exploration
 that perturbs the input, whether to record d pi / d theta). A runner plays a list of jobs
@@ -412,3 +414,42 @@ def make_runner(controller: Controller, env: ScbfEnv | None = None, backend: str
     if backend == "process":
         return ProcessRunner(spec, workers)
     return RayRunner(spec, workers, ray_address)
+
+
+def _take_core(cores) -> None:
+    """Task-pool initializer: this worker stays on the next core of the queue."""
+    stay_on_core(cores.get())
+
+
+def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: int,
+              on_done: Callable[[Any, Any], None] | None = None, in_process: bool = True,
+              pin_cores: bool = False) -> dict:
+    """``fn(*args)`` for every ``(key, fn, args)`` of ``tasks``; the results by key.
+
+    ``workers`` spawned processes (``fn`` and ``args`` must pickle); with one worker and
+    ``in_process``, here, in order. ``on_done(key, result)`` as each task ends. ``pin_cores``:
+    a core each, as the episode runner's workers. A task's exception is raised here."""
+    results: dict = {}
+    if workers <= 1 and in_process:
+        for key, fn, args in tasks:
+            results[key] = fn(*args)
+            if on_done is not None:
+                on_done(key, results[key])
+        return results
+    import concurrent.futures as cf
+
+    ctx = mp.get_context("spawn")
+    initializer, initargs = None, ()
+    if pin_cores:
+        cores = ctx.Queue()
+        for core in worker_cores(max(1, workers)):
+            cores.put(core)
+        initializer, initargs = _take_core, (cores,)
+    with cf.ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer, initargs=initargs) as pool:
+        futures = {pool.submit(fn, *args): key for key, fn, args in tasks}
+        for future in cf.as_completed(futures):
+            key = futures[future]
+            results[key] = future.result()
+            if on_done is not None:
+                on_done(key, results[key])
+    return results

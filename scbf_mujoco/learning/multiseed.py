@@ -13,8 +13,6 @@ Seeds run in parallel worker processes (``--workers``).
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing as mp
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -123,25 +121,25 @@ def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds
 
     ``controller``: a learnable registered controller (default the scenario's own stochastic
     CBF-MPC), built with ``options``."""
+    from ..episodes.runner import run_tasks
+
     options = dict(options or {})
-    jobs = {("nominal", -1): (evaluate_nominal, (scenario, eval_seeds, controller, options))}
+    tasks = [(("nominal", -1), evaluate_nominal, (scenario, eval_seeds, controller, options))]
     for s in seeds:
-        jobs[("seed", s)] = (learn_and_evaluate, (scenario, s, rl_steps, eval_seeds, str(out / f"seed-{s}"),
-                                                  controller, options))
-    results: dict = {}
-    with cf.ProcessPoolExecutor(max(1, workers), mp_context=mp.get_context("spawn")) as pool:
-        futures = {pool.submit(fn, *args): key for key, (fn, args) in jobs.items()}
-        for future in cf.as_completed(futures):
-            key = futures[future]
-            results[key] = future.result()
-            if key[0] == "seed":
-                r = results[key]
-                first_last = f"J {r['J'][0]:.2f} -> {r['J'][-1]:.2f}, " if r["J"] else ""
-                log(f"  seed {key[1]}: {first_last}failure rate {r['learned']['failure_rate']:.3f}, "
-                    + ", ".join(f"{k.replace('_', ' ')} {r['learned'][k]:.3f}" for k in TASK_KEYS[:1] + TASK_KEYS[-1:]
-                                if k in r["learned"]))
-            else:
-                log(f"  nominal: failure rate {results[key]['failure_rate']:.3f}")
+        tasks.append((("seed", s), learn_and_evaluate, (scenario, s, rl_steps, eval_seeds, str(out / f"seed-{s}"),
+                                                        controller, options)))
+
+    def report(key, r: dict) -> None:
+        if key[0] == "seed":
+            first_last = f"J {r['J'][0]:.2f} -> {r['J'][-1]:.2f}, " if r["J"] else ""
+            log(f"  seed {key[1]}: {first_last}failure rate {r['learned']['failure_rate']:.3f}, "
+                + ", ".join(f"{k.replace('_', ' ')} {r['learned'][k]:.3f}" for k in TASK_KEYS[:1] + TASK_KEYS[-1:]
+                            if k in r["learned"]))
+        else:
+            log(f"  nominal: failure rate {r['failure_rate']:.3f}")
+
+    # every seed in a process of its own, also with one worker: a seed's learning shares nothing
+    results = run_tasks(tasks, workers, on_done=report, in_process=False)
     per_seed = [results[("seed", s)] for s in seeds]
     nominal = results[("nominal", -1)]
     return {"scenario": scenario.name, "learning_seeds": seeds, "rl_steps": rl_steps,
