@@ -1,2 +1,2 @@
 """The simulated world: the MJCF robot among cylinder obstacles (MjSpec), the Gymnasium env,
-the reference trajectory, geometry helpers and the off-screen renderer."""
+geometry helpers (angles, frames) and the off-screen renderer."""
