@@ -112,6 +112,25 @@ def summarise(records: list[dict], wall_s: float) -> dict:
     }
 
 
+def recorded(log: Path) -> dict[int, dict]:
+    """The episodes already in ``log``, by index. A run killed while appending leaves its last
+    line cut short: that line is dropped (its episode runs again) and the file made whole."""
+    done: dict[int, dict] = {}
+    if not log.is_file():
+        return done
+    kept = []
+    for line in log.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        done[record["index"]] = record
+        kept.append(line)
+    from .problem.files import write_atomic
+    write_atomic(log, "".join(f"{line}\n" for line in kept))
+    return done
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.soak", description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=1000, help="episodes in all (default 1000)")
@@ -129,12 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "episodes.jsonl"
-    done = {}
-    if log.is_file():                               # resume: skip the episodes already recorded
-        for line in log.read_text().splitlines():
-            if line.strip():
-                r = json.loads(line)
-                done[r["index"]] = r
+    done = recorded(log)                            # resume: skip the episodes already recorded
     todo = [c for c in cases(a.episodes, a.seed, a.suite) if c.index not in done]
     from tqdm.auto import tqdm
     started = time.perf_counter()

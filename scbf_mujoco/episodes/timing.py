@@ -18,6 +18,7 @@ TIMING_FIELDS = frozenset({
     "wall_s",              # a command's, a cell's or a fit's wall time
     "learning_wall_s",     # a learning seed's wall time (the multi-seed protocol)
     "deadline_misses",     # steps past their deadline on the wall clock
+    "solve_ms",            # a soak record's per-step solve times
 })
 
 
