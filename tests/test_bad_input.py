@@ -143,3 +143,29 @@ def test_act_answers_or_rejects_its_arguments_by_name(planner, pose, t, obstacle
     low, high = planner.scenario.inputs.low, planner.scenario.inputs.high
     tol = 1e-6                              # the solvers' tolerance on the input bounds (21e)
     assert np.all(np.isfinite(u)) and np.all(u >= np.subtract(low, tol)) and np.all(u <= np.add(high, tol))
+
+
+ENV_KWARGS = ("render_mode", "noise", "friction", "episode_steps", "width", "height")
+
+
+@settings(max_examples=CASES, deadline=None)
+@given(st.dictionaries(st.sampled_from(ENV_KWARGS), junk, max_size=3), st.sampled_from(["tracking", "path_planning"]))
+def test_any_env_keyword_is_accepted_or_rejected_by_name(kwargs, scenario):
+    """The env's keyword arguments: built, or a ScenarioError/ValueError/TypeError naming the keyword."""
+    try:
+        env = ScbfEnv(scenario, **kwargs)
+    except (ScenarioError, ValueError, TypeError) as err:
+        named = {"friction": "friction", "episode_steps": "episode_steps", "noise": "noise",
+                 "render_mode": "render_mode", "width": "width", "height": "height"}
+        assert any(named[k] in str(err) for k in kwargs), f"{kwargs}: {err}"
+        return
+    # built: every keyword given was a valid one
+    assert kwargs.get("render_mode") in (None, "rgb_array") and kwargs.get("noise") in (None, True, False, 0, 1)
+    assert all(isinstance(kwargs[k], int) and 16 <= kwargs[k] <= 8192 for k in ("width", "height") if k in kwargs)
+    if kwargs.get("episode_steps") is not None:
+        assert env.scenario.episode_steps == kwargs["episode_steps"] >= 1
+    if kwargs.get("friction") is not None:
+        assert env.scenario.physics.friction == kwargs["friction"] > 0
+    pose, _ = env.reset(seed=0)
+    assert pose.shape == (3,) and np.all(np.isfinite(pose))
+    env.close()

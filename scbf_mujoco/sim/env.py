@@ -109,9 +109,12 @@ class ScbfEnv(gym.Env):
     def __init__(self, scenario: str | Scenario = "tracking", render_mode: str | None = None,
                  noise: bool | None = None, friction: float | None = None, episode_steps: int | None = None,
                  width: int = 480, height: int = 360):
-        self.scenario = with_overrides(load(scenario), noise=noise, friction=friction, episode_steps=episode_steps)
+        for name, size in (("width", width), ("height", height)):
+            if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or not 16 <= size <= 8192:
+                raise ValueError(f"{name} must be an integer number of pixels in 16..8192, got {size!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.scenario = with_overrides(load(scenario), noise=noise, friction=friction, episode_steps=episode_steps)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.scenario.Ts}
         self._renderer: SceneRenderer | None = None
