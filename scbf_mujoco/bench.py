@@ -133,12 +133,13 @@ def throughput(scenario: str = "tracking", workers: int = 2, seed: int = 0,
     Ray with ``workers`` CPUs), side by side on the same episodes; each pool is started (and
     its solvers loaded) before the clock starts, as it is once per run."""
     from .episodes.runner import EpisodeJob, SerialRunner, make_runner
+    from .episodes.seeds import evaluation_seeds
     from .learning import exploring_jobs
 
     controller = StochasticCbfMpc(load(scenario))
     sc = controller.scenario
     learning_jobs = exploring_jobs(sc, controller.theta0, step=0, seed=seed)
-    evaluation_jobs = [EpisodeJob(seed=10**9 + i, theta=controller.theta0) for i in range(len(learning_jobs))]
+    evaluation_jobs = [EpisodeJob(seed=s, theta=controller.theta0) for s in evaluation_seeds(0, len(learning_jobs))]
     batches = (("learning", learning_jobs), ("evaluation", evaluation_jobs))
     serial = SerialRunner(ScbfEnv(sc), controller)
     serial.run(learning_jobs[:1])

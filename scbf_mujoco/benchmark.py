@@ -21,7 +21,7 @@ and spread over seeds). ``scbf-conformal`` is fitted at the scenario's eps where
 under ``--out`` (cached in ``calibration/fits/``).
 
 Seeds: cell episodes use the evaluation seeds of ``--seed`` (``10**9 + 10_000 seed + i``,
-:mod:`scbf_mujoco.episodes.evaluation`), never used in learning; a generated layout comes from its
+:mod:`scbf_mujoco.episodes.seeds`), never used in learning; a generated layout comes from its
 episode's seed, so every controller meets the same layouts.
 """
 
