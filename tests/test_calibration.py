@@ -184,6 +184,18 @@ def test_the_logistic_model_matches_scipy_and_finds_a_known_root():
     assert abs(root - (np.log(0.1 / 0.9) - a_true) / b_true) < 0.05
     a0, b0 = calibration.logistic_fit(np.full(50, 2.0), np.zeros(50))    # no violation at all: finite
     assert np.isfinite(a0) and np.isfinite(b0)
+    # the promise is held at the model's upper bound: a larger beta than the estimate's root, where
+    # the bound meets logit(eps); and the bound's standard error is the one scipy's Hessian gives
+    a, b, cov = calibration.logistic_fit(betas, violated, covariance=True)
+    confident = calibration.confident_root(a, b, cov, 0.1)
+    x = np.array([1.0, confident])
+    assert confident > root
+    assert a + b * confident + np.sqrt(x @ cov @ x) == pytest.approx(np.log(0.1 / 0.9), abs=1e-6)
+    z = a + b * betas
+    weights = np.exp(-np.logaddexp(0, -z)) * np.exp(-np.logaddexp(0, z))        # p (1 - p)
+    information = np.array([[weights.sum(), (weights * betas).sum()],
+                            [(weights * betas).sum(), (weights * betas ** 2).sum()]]) + 1e-2 * np.eye(2)
+    np.testing.assert_allclose(cov, np.linalg.inv(information), rtol=1e-8)
 
 
 def test_a_frequency_fit_moves_beta_towards_the_root():

@@ -63,6 +63,7 @@ ROUNDS = 6
 FIT_EPISODES = 40
 METHODS = ("frequency", "quantile")
 BETA_MAX = 8.0           # a back-off of 8 standard deviations: beyond it the constraint only stalls the robot
+CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84% upper bound, not at its estimate
 
 
 def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
@@ -107,10 +108,12 @@ def play(scenario, controller: str, seeds: list[int], workers: int, theta: np.nd
         ctrl.close()
 
 
-def logistic_fit(betas: np.ndarray, violated: np.ndarray, ridge: float = 1e-2) -> tuple[float, float]:
+def logistic_fit(betas: np.ndarray, violated: np.ndarray, ridge: float = 1e-2,
+                 covariance: bool = False) -> tuple[float, float] | tuple[float, float, np.ndarray]:
     """(a, b) of P[violation | beta] = 1 / (1 + exp(-(a + b beta))), by Newton's method on the
     log-likelihood of every active pair, with a small ridge so that a round without a single
-    violation (or without a single kept one) still gives finite coefficients."""
+    violation (or without a single kept one) still gives finite coefficients; with
+    ``covariance``, also their covariance (the inverse of the penalised information)."""
     X = np.column_stack([np.ones_like(betas), betas])
     w = np.zeros(2)
     for _ in range(100):
@@ -121,7 +124,34 @@ def logistic_fit(betas: np.ndarray, violated: np.ndarray, ridge: float = 1e-2) -
         w = w + step
         if np.max(np.abs(step)) < 1e-10:
             break
-    return float(w[0]), float(w[1])
+    if not covariance:
+        return float(w[0]), float(w[1])
+    p = 1 / (1 + np.exp(-(X @ w)))
+    information = X.T @ (X * (p * (1 - p))[:, None]) + ridge * np.eye(2)
+    return float(w[0]), float(w[1]), np.linalg.inv(information)
+
+
+def confident_root(a: float, b: float, cov: np.ndarray, eps: float, z: float = CONFIDENCE_Z) -> float:
+    """The smallest beta in [0, BETA_MAX] whose upper bound ``a + b beta + z se(beta)`` of the
+    logit of v lies at or below logit(eps) (NaN: none does); se from the coefficients' covariance."""
+    target = math.log(eps / (1 - eps))
+
+    def upper(beta: float) -> float:
+        x = np.array([1.0, beta])
+        return a + b * beta + z * math.sqrt(max(float(x @ cov @ x), 0.0))
+
+    grid = np.linspace(0.0, BETA_MAX, 801)
+    below = [beta for beta in grid if upper(beta) <= target]
+    if not below:
+        return math.nan
+    hi = below[0]
+    lo = max(hi - grid[1], 0.0)
+    if upper(lo) <= target:
+        return float(lo)
+    for _ in range(40):                       # bisection between the last grid point above and the first below
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if upper(mid) <= target else (mid, hi)
+    return float(hi)
 
 
 def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
@@ -197,9 +227,12 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     (measured: the scores of the split-conformal fit move with it, so its quantile is not a fixed
     point), but ``v`` falls with beta. So every round plays ``episodes`` calibration episodes at
     one beta, a logistic model ``v(beta) = 1 / (1 + exp(-(a + b beta)))`` is fitted to every
-    active pair of every round so far, and the next round plays its root. Round 0 plays the
-    Gaussian quantile; a step is held within [beta / 2, 2 beta + 0.5] and [0, BETA_MAX]. The
-    fitted beta is the root of the model fitted to all rounds."""
+    active pair of every round so far, and the next round plays the smallest beta at which the
+    model's one-sided upper bound (``CONFIDENCE_Z`` standard errors) on v is eps: a promise made
+    from a few hundred Bernoulli pairs is held at its upper bound, not at its estimate (measured:
+    held at the estimate, 9 of 48 held-out active pairs were violated at eps = 0.1). Round 0
+    plays the Gaussian quantile; a step is held within [beta / 2, 2 beta + 0.5] and
+    [0, BETA_MAX]. The fitted beta is that bound's root for the model of all rounds."""
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.scenario import load
@@ -207,7 +240,6 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     started = time.perf_counter()
     sc = load(scenario).replace(epsilon=eps)
     beta = float(cbf.backoff(eps, "gaussian"))
-    target = math.log(eps / (1 - eps))
     all_betas, all_violated = np.zeros(0), np.zeros(0)
     history: list[dict] = []
     root = math.nan
@@ -217,8 +249,12 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
         violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
         all_betas = np.concatenate([all_betas, np.full(violated.size, beta)])
         all_violated = np.concatenate([all_violated, violated])
-        a, b = logistic_fit(all_betas, all_violated) if all_violated.size else (math.nan, math.nan)
-        root = (target - a) / b if b < 0 else math.nan
+        if all_violated.size and np.unique(all_betas).size > 1:
+            a, b, cov = logistic_fit(all_betas, all_violated, covariance=True)
+            root = confident_root(a, b, cov, eps) if b < 0 else math.nan
+        else:                                  # one beta seen: no slope to fit yet
+            a = b = math.nan
+            root = math.nan
         freq = float(violated.mean()) if violated.size else math.nan
         if np.isfinite(root):
             proposal = root
