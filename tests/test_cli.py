@@ -189,7 +189,7 @@ def test_seeds_protocol_writes_per_seed_and_aggregate_metrics(tmp_path):
         assert a["learned"]["closed_loop_cost"] == b["learned"]["closed_loop_cost"]
 
 
-@pytest.mark.parametrize("command", ["benchmark", "soak", "calibration", "bench", "gradcheck"])
+@pytest.mark.parametrize("command", ["benchmark", "soak", "calibration", "solverbench", "gradcheck"])
 def test_scbf_mujoco_runs_every_command_as_a_subcommand(command, capsys):
     from scbf_mujoco.run import cli
     with pytest.raises(SystemExit) as done:
@@ -204,3 +204,9 @@ def test_seeds_with_the_ray_backend_is_refused_not_run_locally(tmp_path, capsys)
         cli(["tracking", "--seeds", "1-2", "--backend", "ray", "--out", str(tmp_path / "o")])
     assert done.value.code == 2 and "--backend ray" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_solver_bench_answers_to_its_former_name_too():
+    from scbf_mujoco import bench, solverbench
+    from scbf_mujoco.run import SUBCOMMANDS
+    assert bench.main is solverbench.main and {"bench", "solverbench"} <= set(SUBCOMMANDS)

@@ -14,7 +14,8 @@ PACKAGE = Path(__file__).resolve().parents[1] / "scbf_mujoco"
 
 # From the ground up: a room may import itself and the rooms before it, never one after it.
 ROOMS = ("problem", "sim", "control", "controllers", "episodes", "learning", "reporting")
-COMMANDS = ("run", "benchmark", "soak", "bench", "gradcheck", "calibration")
+COMMANDS = ("run", "benchmark", "soak", "solverbench", "bench", "gradcheck", "calibration")
+ALIASES = {"scbf_mujoco.bench": "scbf_mujoco.solverbench"}   # a command's former name, for users' scripts
 
 
 def room_of(module: str) -> str:
@@ -71,7 +72,7 @@ def test_imports_run_downwards(module):
             pytest.fail(f"the package's __init__ imports {target}: importing scbf_mujoco must stay cheap")
         if there in COMMANDS:
             assert here not in ROOMS, f"{module} (room {here}) imports the command {target}"
-            assert here == there, f"the command {module} imports the command {target}"
+            assert here == there or ALIASES.get(module) == target, f"the command {module} imports the command {target}"
             continue
         assert there in ROOMS, f"{module} imports {target}, which is in no room"
         if here in ROOMS:

@@ -172,7 +172,7 @@ def test_the_nearest_obstacles_fill_the_slots_and_unused_ones_are_inactive():
 def fixed_and_padded():
     # these tests check solutions, not timing: a deadline that a loaded machine cannot miss
     fixed = StochasticCbfMpc("tracking", compiled=False, deadline_ms=5000.0, isolate=False)
-    from scbf_mujoco.bench import with_slots
+    from scbf_mujoco.solverbench import with_slots
     padded = StochasticCbfMpc(with_slots("tracking", 6), compiled=False, deadline_ms=5000.0, isolate=False)
     return fixed, padded
 
