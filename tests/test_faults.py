@@ -3,7 +3,6 @@ same files as a run that was never interrupted (apart from the timing fields).""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -14,24 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scbf_mujoco.episodes.timing import csv_without_timing, without_timing
+from scbf_mujoco.episodes.timing import run_results
 
 RNG = np.random.default_rng(20261215)          # the moments of the kills, fixed so a failure repeats
-
-
-def results(folder: Path) -> dict:
-    """Every file of results a command writes, timing fields dropped (a soak's records by index)."""
-    files = {}
-    for path in sorted(folder.rglob("*")):
-        name = str(path.relative_to(folder))
-        if path.suffix == ".json" and path.name != "checkpoint.json":
-            files[name] = without_timing(json.loads(path.read_text()))
-        elif path.suffix == ".csv":
-            files[name] = csv_without_timing(path.read_text())
-        elif path.suffix == ".jsonl":
-            records = [without_timing(json.loads(line)) for line in path.read_text().splitlines()]
-            files[name] = sorted(records, key=lambda r: r["index"])
-    return files
 
 
 def start(args: list[str]) -> subprocess.Popen:
@@ -73,6 +57,6 @@ def test_a_command_killed_at_a_random_moment_finishes_with_the_same_files(tmp_pa
     whole, resumed = tmp_path / "whole", tmp_path / "resumed"
     killed_and_rerun([*command, "--out", str(resumed)], resumed, marker)
     finish([*command, "--out", str(whole)])
-    expected = results(whole)
+    expected = run_results(whole)
     assert expected, "the command wrote no results"
-    assert results(resumed) == expected
+    assert run_results(resumed) == expected

@@ -9,11 +9,10 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
-from scbf_mujoco.episodes.timing import TIMING_FIELDS, csv_without_timing, without_timing
+from scbf_mujoco.episodes.timing import TIMING_FIELDS, run_results, without_timing
 
 SHORT = ["--rl-steps", "1", "--episode-steps", "15", "--eval-episodes", "2", "-q"]
 BURN = "import time\nend = time.time() + 600\nwhile time.time() < end: pass\n"
@@ -23,18 +22,6 @@ def command(args: list[str], compiled: bool) -> None:
     env = {**os.environ, "SCBF_MUJOCO_COMPILE": "1" if compiled else "0"}
     done = subprocess.run([sys.executable, "-m", *args], env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-
-
-def outputs(folder: Path) -> dict:
-    """Every file a run writes that holds results, timing fields dropped."""
-    files = {}
-    for path in sorted(folder.rglob("*")):
-        name = str(path.relative_to(folder))
-        if path.suffix == ".json" and path.name != "checkpoint.json":
-            files[name] = without_timing(json.loads(path.read_text()))
-        elif path.suffix == ".csv":
-            files[name] = csv_without_timing(path.read_text())
-    return files
 
 
 def busy(n: int) -> list[subprocess.Popen]:
@@ -63,7 +50,7 @@ def test_the_main_command_gives_the_same_files_on_a_slow_and_a_busy_machine(tmp_
         finally:
             for b in burners:
                 b.kill()
-        files[name] = outputs(tmp_path / name)
+        files[name] = run_results(tmp_path / name)
     assert {"metrics.json", "theta.json", "history.csv"} <= set(files["compiled"])
     for name in runs:
         assert files[name] == files["compiled"], name
@@ -78,7 +65,7 @@ def test_a_benchmark_cell_and_two_learning_seeds_are_the_same_compiled_and_inter
                  "--episodes", "2", "--workers", "2", "-q", "--out", str(tmp_path / name / "bench")], compiled)
         command(["scbf_mujoco.run", "tracking", *SHORT, "--seeds", "1-2", "--workers", "2",
                  "--out", str(tmp_path / name / "seeds")], compiled)
-    compiled, interpreted = outputs(tmp_path / "compiled"), outputs(tmp_path / "interpreted")
+    compiled, interpreted = run_results(tmp_path / "compiled"), run_results(tmp_path / "interpreted")
     assert any(k.startswith("bench/cells/") for k in compiled) and any(k.startswith("seeds/seed-2") for k in compiled)
     assert compiled == interpreted
 
@@ -104,3 +91,13 @@ def test_compiled_and_interpreted_solves_and_derivatives_agree_to_the_last_bit()
         assert ok_c == ok_i, k
         np.testing.assert_array_equal(jc, ji)
         pose, _, _, _, info = env.step(u + rng.normal(0, [0.05, 0.15]))
+
+
+def test_run_results_reads_every_kind_of_result_file_without_timing(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "m.json").write_text(json.dumps({"x": 1, "wall_s": 2.0}))
+    (tmp_path / "checkpoint.json").write_text("{}")
+    (tmp_path / "h.csv").write_text("rl_step,J,solve_ms_mean\n1,2.5,3.1\n")
+    (tmp_path / "e.jsonl").write_text('{"index": 1, "solve_ms": [1.0]}\n{"index": 0, "ok": true}\n')
+    assert run_results(tmp_path) == {"a/m.json": {"x": 1}, "e.jsonl": [{"index": 0, "ok": True}, {"index": 1}],
+                                     "h.csv": [{"rl_step": "1", "J": "2.5"}]}

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import csv
 import io
+import json
+from pathlib import Path
 from typing import Any
 
 TIMING_FIELDS = frozenset({
@@ -39,3 +41,22 @@ def without_timing(value: Any) -> Any:
 def csv_without_timing(text: str) -> list[dict[str, str]]:
     """The rows of a CSV text (``history.csv``) without the columns of TIMING_FIELDS."""
     return [{k: v for k, v in row.items() if not is_timing(k)} for row in csv.DictReader(io.StringIO(text))]
+
+
+def run_results(folder: str | Path) -> dict[str, Any]:
+    """Every file of results a command wrote under ``folder``, timing fields dropped, by path:
+    JSON files (not the checkpoint, which records progress), CSV tables, and JSON-lines logs
+    (records in the order of their ``index``, which is the order of a run's cases, not of their
+    completion). Two runs of a command gave the same numbers when these are equal."""
+    folder = Path(folder)
+    files: dict[str, Any] = {}
+    for path in sorted(folder.rglob("*")):
+        name = str(path.relative_to(folder))
+        if path.suffix == ".json" and path.name != "checkpoint.json":
+            files[name] = without_timing(json.loads(path.read_text()))
+        elif path.suffix == ".csv":
+            files[name] = csv_without_timing(path.read_text())
+        elif path.suffix == ".jsonl":
+            records = [without_timing(json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
+            files[name] = sorted(records, key=lambda r: r.get("index", 0))
+    return files
