@@ -338,6 +338,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
     from .episodes.seeds import evaluation_seeds
     from .problem.files import write_atomic, write_json
     from .problem.scenario import load
+    from .problem.versions import software_versions
 
     def log(message: str) -> None:
         if not quiet:
@@ -415,6 +416,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
         calibration_figure(out / "figures" / "calibration.png", table)
         markdown += "\n" + calibration_table(table)
     report["wall_s"] = time.perf_counter() - started
+    report["versions"] = software_versions()
     write_json(out / "benchmark.json", report)
     write_atomic(out / "benchmark.md", markdown)
     if not quiet:

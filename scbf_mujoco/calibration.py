@@ -22,6 +22,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .episodes.runner import usable_cores
     from .problem.files import write_json
     from .problem.scenario import ScenarioError, load
+    from .problem.versions import software_versions
 
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.calibration", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -54,7 +55,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         print(f"python -m scbf_mujoco.calibration: {err}", file=sys.stderr)
         return 2
-    write_json(out, record)
+    write_json(out, {**record, "versions": software_versions()})
     print(out)
     return 0
 

@@ -287,6 +287,7 @@ def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log,
     """Learning (unless a theta is given), evaluation, metrics, figures: the body of :func:`run`."""
     from .control.theta import save_json
     from .episodes.seeds import evaluation_seeds
+    from .problem.versions import software_versions
 
     scenario, out = setup.scenario, setup.out
     result = _learn(opts, setup, controller, runner, log) if setup.rl_steps > 0 else None
@@ -310,6 +311,7 @@ def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log,
         # a generated layout is drawn from its episode's seed (problem.layouts): these are the held-out layouts
         "layout_seeds": [seeds[0], seeds[-1]] if scenario.layout is not None else None,
         "wall_s": time.perf_counter() - started,
+        "versions": software_versions(),
     }
     _write_metrics(opts, out, metrics)
     if opts.render:

@@ -169,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
     summary.update(seed=a.seed, suite=a.suite, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
     from .problem.files import write_json
-    write_json(out / "soak.json", summary)
+    from .problem.versions import software_versions
+    write_json(out / "soak.json", {**summary, "versions": software_versions()})
     print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))
     for e in summary["errors"]:
         print("error:", e, file=sys.stderr)

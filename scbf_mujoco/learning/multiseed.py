@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..problem.scenario import Scenario
+from ..problem.versions import software_versions
 
 AGGREGATED = ("failure_rate", "unsafe_step_rate", "closed_loop_cost", "min_clearance", "solve_ms_median", "fallbacks")
 TASK_KEYS = ("tracking_rmse", "tracking_error_cvar10", "success_rate", "time_to_goal", "final_distance")
@@ -144,4 +145,5 @@ def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds
     nominal = results[("nominal", -1)]
     return {"scenario": scenario.name, "learning_seeds": seeds, "rl_steps": rl_steps,
             "evaluation_seeds": [eval_seeds[0], eval_seeds[-1]], "episodes_per_seed": len(eval_seeds),
-            "nominal": nominal, "per_seed": per_seed, "aggregate": aggregate(per_seed, nominal)}
+            "nominal": nominal, "per_seed": per_seed, "aggregate": aggregate(per_seed, nominal),
+            "versions": software_versions()}
