@@ -40,6 +40,7 @@ import numpy as np
 
 from .episodes.metrics import over_seeds
 from .learning.calibration import EPSILONS, FIT_EPISODES
+from .problem.files import reports_os_errors
 
 SCBF = ("scbf-cantelli", "scbf-gaussian")      # the paper's back-offs
 LEARNED_SUFFIX = "@learned"                     # a row: a learnable controller with theta learned per seed
@@ -245,6 +246,8 @@ def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
 # ----------------------------------------------------------------------------- command
 
 
+@reports_os_errors("python -m scbf_mujoco.benchmark",
+                   resume="the same command resumes from them")
 def main(argv: Sequence[str] | None = None) -> int:
     from .episodes.runner import BACKENDS, usable_cores
     from .problem.scenario import available, group

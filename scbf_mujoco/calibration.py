@@ -16,8 +16,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .learning.calibration import FIT_EPISODES, METHODS, ROUNDS, fit
+from .problem.files import reports_os_errors
 
 
+@reports_os_errors("python -m scbf_mujoco.calibration")
 def main(argv: Sequence[str] | None = None) -> int:
     from .episodes.runner import usable_cores
     from .problem.files import write_json

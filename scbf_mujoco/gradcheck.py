@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .episodes.seeds import finite_difference_seeds, gradcheck_learning_seed
+from .problem.files import reports_os_errors
 from .problem.scenario import Scenario, load
 
 _CACHE: dict = {}
@@ -131,6 +132,7 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
     }
 
 
+@reports_os_errors("python -m scbf_mujoco.gradcheck")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.gradcheck", description=__doc__.split("\n\n")[0])
     parser.add_argument("scenario", nargs="?", default="tracking")

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .episodes.runner import BACKENDS, RAY_ADDRESS_ENV, import_ray, usable_cores
+from .problem.files import reports_os_errors
 from .problem.scenario import BACKOFF_KINDS
 
 if TYPE_CHECKING:
@@ -509,6 +510,8 @@ def cli(argv: Sequence[str] | None = None) -> int:
     return main(argv)
 
 
+@reports_os_errors("python -m scbf_mujoco.run",
+                   resume="to continue, run it again with --resume OUT, or with --seeds the same command")
 def main(argv: Sequence[str] | None = None) -> int:
     opts = parse_args(argv)
     try:

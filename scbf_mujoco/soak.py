@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .control.controller import HEALTH_KEYS
+from .problem.files import reports_os_errors
 from .problem.scenario import BUDGETS
 
 SUITES = {"paper": (1.0, 2.0, 3.0), "layouts": (1.0, 3.0)}     # scenario tag -> noise scales
@@ -131,6 +132,8 @@ def recorded(log: Path) -> dict[int, dict]:
     return done
 
 
+@reports_os_errors("python -m scbf_mujoco.soak",
+                   resume="the same command resumes from them")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.soak", description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=1000, help="episodes in all (default 1000)")

@@ -17,6 +17,7 @@ import numpy as np
 
 from .control.mpc import StochasticCbfMpc
 from .control.straightforward import StraightforwardMpc
+from .problem.files import reports_os_errors
 from .problem.scenario import load
 from .sim.env import ScbfEnv
 
@@ -165,6 +166,7 @@ def throughput(scenario: str = "tracking", workers: int = 2, seed: int = 0,
     return out
 
 
+@reports_os_errors("python -m scbf_mujoco.solverbench")
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.solverbench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--scenario", default="tracking")

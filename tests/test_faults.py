@@ -1,8 +1,11 @@
 """Faults anywhere: a command killed with SIGKILL at a random moment, then run again, leaves the
-same files as a run that was never interrupted (apart from the timing fields)."""
+same files as a run that was never interrupted (apart from the timing fields); a full disk or a
+read-only output folder stops a run with one line, and loses nothing."""
 
 from __future__ import annotations
 
+import errno
+import json
 import os
 import signal
 import subprocess
@@ -14,6 +17,7 @@ import numpy as np
 import pytest
 
 from scbf_mujoco.episodes.timing import run_results
+from scbf_mujoco.problem.files import EXIT_IO_ERROR
 
 RNG = np.random.default_rng(20261215)          # the moments of the kills, fixed so a failure repeats
 
@@ -60,3 +64,71 @@ def test_a_command_killed_at_a_random_moment_finishes_with_the_same_files(tmp_pa
     expected = run_results(whole)
     assert expected, "the command wrote no results"
     assert run_results(resumed) == expected
+
+
+def _mount_tmpfs(where: Path, size: str) -> bool:
+    where.mkdir(parents=True, exist_ok=True)
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
+                          capture_output=True).returncode == 0
+
+
+def _fill(disk: Path) -> None:
+    """Write to ``disk`` until it has no byte left."""
+    with open(disk / "filler", "wb", buffering=0) as f:
+        for chunk in (1 << 20, 1 << 12, 1):
+            try:
+                while True:
+                    f.write(b"\0" * chunk)
+            except OSError as err:
+                assert err.errno == errno.ENOSPC, err
+
+
+RUN = ["scbf_mujoco.run", "tracking", "--rl-steps", "3", "--episode-steps", "10", "--eval-episodes", "2", "-q"]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_run(tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("whole") / "run"
+    finish([*RUN, "--out", str(out)])
+    return run_results(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("fault", ["full disk", "read-only folder"])
+def test_a_full_disk_or_a_read_only_folder_stops_a_run_with_one_line_and_loses_nothing(tmp_path, fault,
+                                                                                       uninterrupted_run):
+    """In the middle of learning the output folder's disk fills up, or becomes read-only: the run
+    stops with one line naming the file, the last checkpoint is complete and no partial file is
+    left; with the fault gone, --resume finishes with the files of an uninterrupted run."""
+    disk = tmp_path / "disk"
+    if not _mount_tmpfs(disk, "16m"):
+        pytest.skip("mounting a small tmpfs needs root (CI runs as root)")
+    try:
+        out = disk / "run"
+        proc = start([*RUN, "--out", str(out)])
+        checkpoint = out / "checkpoint.json"
+        deadline = time.monotonic() + 600
+        while not checkpoint.is_file() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before the fault: nothing was tested"
+        if fault == "full disk":
+            _fill(disk)
+        else:
+            subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
+        _, err = proc.communicate(timeout=600)
+        message = err.decode().strip().splitlines()
+        assert proc.returncode == EXIT_IO_ERROR, err.decode()[-2000:]
+        assert len(message) == 1 and "Traceback" not in message[0], message
+        assert str(out) in message[0] and "--resume" in message[0], message[0]
+        saved = json.loads(checkpoint.read_text())
+        assert saved["next_step"] >= 1
+        assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+
+        if fault == "full disk":
+            (disk / "filler").unlink()
+        else:
+            subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
+        finish([*RUN, "--resume", str(out)])
+        assert run_results(out) == uninterrupted_run
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], capture_output=True)

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +29,11 @@ def atomic_path(path: str | Path, suffix: str = ".tmp") -> Iterator[Path]:
     tmp = path.with_name(path.name + suffix)
     try:
         yield tmp
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException as err:
+        with contextlib.suppress(OSError):     # on a read-only folder: keep the error that matters
+            tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError) and not err.filename:        # a full disk names no file
+            raise OSError(err.errno, err.strerror, str(path)) from err
         raise
     os.replace(tmp, path)
 
@@ -55,3 +60,27 @@ def write_atomic(path: str | Path, content: str | bytes) -> Path:
 def write_json(path: str | Path, data: Any, indent: int | None = 2) -> Path:
     """``data`` as JSON (``indent=None`` for one compact line), written atomically."""
     return write_atomic(path, json.dumps(data, indent=indent) + "\n")
+
+
+EXIT_IO_ERROR = 74       # EX_IOERR of sysexits.h
+
+
+def reports_os_errors(prog: str, resume: str = "") -> Callable[[Callable[..., int]], Callable[..., int]]:
+    """For a command's ``main(argv)``: an ``OSError`` (a full disk, a read-only output folder, a
+    file that cannot be read) ends the command with one line on stderr naming the file, and exit
+    status EXIT_IO_ERROR, instead of a traceback. Every file is written atomically, so what was
+    written before (the last checkpoint, finished cells) is complete; ``resume`` says how the
+    command continues from it."""
+    def wrap(main: Callable[..., int]) -> Callable[..., int]:
+        @functools.wraps(main)
+        def guarded(argv=None) -> int:
+            try:
+                return main(argv)
+            except OSError as err:
+                where = f": {err.filename}" if err.filename else ""
+                then = f"; {resume}" if resume else ""
+                print(f"{prog}: stopped: {err.strerror or err}{where} (the files written before are complete{then})",
+                      file=sys.stderr)
+                return EXIT_IO_ERROR
+        return guarded
+    return wrap
