@@ -127,7 +127,7 @@ def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, the
 
     started = time.perf_counter()
     controller = build_controller(controller_name, scenario, **options)
-    env = ScbfEnv(scenario)
+    env = ScbfEnv(controller.scenario)       # the oracle's scenario tells the true radii
     try:
         with make_runner(controller, env, backend=backend, workers=workers) as runner:
             row, _ = evaluate(runner, controller.theta0 if theta is None else theta, seeds)

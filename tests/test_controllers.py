@@ -100,3 +100,29 @@ def test_an_installed_package_registers_its_controller_through_the_entry_point_g
     done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split() == ["Straight", "0.2", "['straight']"]
+
+
+@pytest.mark.parametrize("scenario", ["tracking", "sidewalk"])
+def test_the_oracle_is_told_the_true_radii_of_the_same_layouts(scenario):
+    """The oracle meets the layouts every other controller meets (drawn from the same seeds), is
+    told their true radii where the others are told the believed ones, and plans with them."""
+    from scbf_mujoco.problem.scenario import load
+    from scbf_mujoco.sim.env import ScbfEnv
+
+    oracle = controllers.make("oracle", scenario)
+    try:
+        assert oracle.scenario == controllers.told_true_radii(scenario)
+        for seed in (3, 4):
+            told, truth = ScbfEnv(load(scenario)), ScbfEnv(oracle.scenario)
+            _, believed_info = told.reset(seed=seed)
+            _, oracle_info = truth.reset(seed=seed)
+            layout = [[(o.center, o.radius, o.velocity) for o in env.obstacles] for env in (told, truth)]
+            assert layout[0] == layout[1] and layout[0]
+            true_radii = [o.radius for o in told.obstacles]
+            assert oracle_info["obstacles"][:, 4].tolist() == true_radii
+            assert believed_info["obstacles"][:, 4].tolist() == [o.believed_radius for o in told.obstacles]
+            assert believed_info["obstacles"][:, 4].tolist() != true_radii       # the others are told wrong
+            circles = oracle.believed_circles(oracle.theta0, oracle_info["obstacles"])
+            assert [r - oracle.footprint for *_, r in circles] == pytest.approx(true_radii)
+    finally:
+        oracle.close()

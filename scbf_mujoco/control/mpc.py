@@ -74,7 +74,7 @@ PAD_DISTANCE = 10.0     # m: where an unused slot's (inactive) obstacle is put, 
 
 def fixed_obstacles(scenario: Scenario, t: float) -> np.ndarray:
     """The scenario's fixed obstacles at time t, as the controller is told them (n, 5)."""
-    return perceived_obstacles(scenario.obstacles, t)
+    return perceived_obstacles(scenario.obstacles, t, scenario.controller.radii)
 
 
 def obstacle_slots(perceived: np.ndarray, pose: np.ndarray, slots: int, keep_order: bool = False) -> np.ndarray:

@@ -110,6 +110,25 @@ def _mpc(**fixed) -> Callable[..., Controller]:
     return factory
 
 
+def told_true_radii(scenario):
+    """The scenario with the controller told the true obstacle radii (and, as always, the true
+    motion): what the oracle sees. The env built from it reports them (``controller.radii``)."""
+    from dataclasses import replace
+
+    from ..problem.scenario import load
+
+    scenario = load(scenario)
+    # a fixed layout's radii are also theta's initial values (control/theta.py): those too
+    fixed = tuple(replace(o, believed_radius=o.radius) for o in scenario.obstacles)
+    return replace(scenario, obstacles=fixed, controller=replace(scenario.controller, radii="true"))
+
+
+def _oracle(scenario, **options) -> Controller:
+    from ..control.mpc import StochasticCbfMpc
+
+    return StochasticCbfMpc(told_true_radii(scenario), **{"backoff": "cantelli", "variance": "paper", **options})
+
+
 def _cbf_qp(scenario, **options) -> Controller:
     from ..control.cbf_qp import CbfQp
 
@@ -130,6 +149,8 @@ def _builtins() -> None:
     register("scbf-conformal", _mpc(backoff="conformal"), "variance of (7a) itself, back-off fitted in MuJoCo",
              chance_constrained=True, learnable=True)
     register("cbf-qp", _cbf_qp, "one-step CBF-QP filter over the LQR law")
+    register("oracle", _oracle, "the paper's controller told the true radii: the yardstick for learning",
+             chance_constrained=True)
     for point in entry_points(group=ENTRY_POINT_GROUP):
         if point.name not in _REGISTRY:          # a built-in keeps its name
             register(point.name, _entry_point_factory(point), f"entry point {point.value}")

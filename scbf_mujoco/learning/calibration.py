@@ -102,7 +102,7 @@ def play(scenario, controller: str, seeds: list[int], workers: int, theta: np.nd
     ctrl = make(controller, scenario, **options)
     try:
         theta = ctrl.theta0 if theta is None else theta
-        with make_runner(ctrl, ScbfEnv(scenario), workers=workers) as runner:
+        with make_runner(ctrl, ScbfEnv(ctrl.scenario), workers=workers) as runner:
             return runner.run([EpisodeJob(seed=s, theta=theta) for s in seeds])
     finally:
         ctrl.close()

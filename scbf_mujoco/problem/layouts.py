@@ -33,10 +33,11 @@ LAYOUT_RESTARTS = 10          # further attempts at a whole layout after one run
 PERCEIVED_FIELDS = ("cx", "cy", "vx", "vy", "believed_radius")   # an obstacle as the controller is told it
 
 
-def perceived_obstacles(obstacles: tuple[Obstacle, ...], t: float) -> np.ndarray:
-    """What the controller is told of obstacles at time t: rows [cx, cy, vx, vy, believed radius] (n, 5)."""
-    return np.array([(*o.center_at(t), *o.velocity, o.believed_radius) for o in obstacles],
-                    dtype=float).reshape(-1, len(PERCEIVED_FIELDS))
+def perceived_obstacles(obstacles: tuple[Obstacle, ...], t: float, radii: str = "believed") -> np.ndarray:
+    """What the controller is told of obstacles at time t: rows [cx, cy, vx, vy, radius] (n, 5),
+    the radius the believed one, or with ``radii="true"`` the true one (the oracle's)."""
+    return np.array([(*o.center_at(t), *o.velocity, o.radius if radii == "true" else o.believed_radius)
+                     for o in obstacles], dtype=float).reshape(-1, len(PERCEIVED_FIELDS))
 
 
 def episode_obstacles(scenario: Scenario, seed: int | None) -> tuple[Obstacle, ...]:

@@ -33,6 +33,9 @@ VARIANCES = ("paper", "one_step")   # of the condition (7a): (18b) as in the pap
 # What bounds a solve: "iterations" (each solver's max_iter: the same work on every machine, so the
 # same numbers), "cpu" (the solvers' CPU time) or "wall" (real time, what a robot needs).
 BUDGETS = ("iterations", "cpu", "wall")
+# The obstacle radii the controller is told: the believed ones (the paper's setting), or the true
+# ones (the benchmark's oracle: the best the controller family does with perfect knowledge).
+RADII = ("believed", "true")
 TASK_KINDS = ("tracking", "goal")
 THETA_SHARING = ("per_obstacle", "shared")   # theta per obstacle of a fixed layout, or one set for all
 PHYSICS_MARGIN_MS = 10.0   # of each control period, kept for the physics step and the rest of the loop
@@ -161,6 +164,7 @@ class ControllerConfig:
     fatrop_max_iter: int = 200    # the iteration budget of the first-choice solver
     ipopt_max_iter: int = 300     # and of the fallback
     net_ms: float = 3000.0        # "iterations": CPU time after which a solve is cut anyway (FATROP can loop)
+    radii: str = "believed"       # RADII: the radii the controller is told (the env's info["obstacles"])
 
 
 @dataclass(frozen=True)
@@ -436,6 +440,7 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
         fatrop_max_iter=r.integer("fatrop_max_iter", d.fatrop_max_iter, ge=1),
         ipopt_max_iter=r.integer("ipopt_max_iter", d.ipopt_max_iter, ge=1),
         net_ms=r.number("net_ms", d.net_ms, gt=0.0),
+        radii=r.string("radii", d.radii, choices=RADII),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")

@@ -26,7 +26,8 @@ gets the layout of the episode's seed at every ``reset(seed=...)``
 (a few milliseconds, see the README), and the renderer follows. A moving obstacle is a
 mocap body set at every physics step to ``center + velocity t``. ``info["obstacles"]`` (reset
 and step) is what the controller is told of them at that time, rows ``[cx, cy, vx, vy,
-believed radius]``; ``env.obstacles`` the true ones of the episode.
+believed radius]`` (the true radius when the scenario's ``controller.radii`` is "true": the
+benchmark's oracle); ``env.obstacles`` the true ones of the episode.
 """
 
 from __future__ import annotations
@@ -116,6 +117,7 @@ class ScbfEnv(gym.Env):
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.scenario = with_overrides(load(scenario), noise=noise, friction=friction, episode_steps=episode_steps)
         self.render_mode = render_mode
+        self._radii = self.scenario.controller.radii
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.scenario.Ts}
         self._renderer: SceneRenderer | None = None
         self._use_world(build_world(self.scenario))
@@ -214,7 +216,7 @@ class ScbfEnv(gym.Env):
         mujoco.mj_forward(self.model, self.data)
         self.step_count = 0
         self.overlay = Overlay()
-        return self.pose(), {"t": 0.0, "obstacles": perceived_obstacles(self.obstacles, 0.0),
+        return self.pose(), {"t": 0.0, "obstacles": perceived_obstacles(self.obstacles, 0.0, self._radii),
                              "layout_seed": self.layout_seed}
 
     def wheel_speeds(self, v: float, omega: float) -> np.ndarray:
@@ -285,7 +287,7 @@ class ScbfEnv(gym.Env):
             "unsafe": 1.0 if unsafe else 0.0,
             "collision": collision,
             "h_true": h_true,
-            "obstacles": perceived_obstacles(self.obstacles, self.time),
+            "obstacles": perceived_obstacles(self.obstacles, self.time, self._radii),
             "min_clearance": float(min_gap),
             "disturbance": np.array([d1, d2]),
             "applied_input": applied,
