@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -138,7 +137,7 @@ def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, the
 
 
 def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: list[int], out: Path, workers: int,
-                   log, options: dict | None = None) -> dict:
+                   log, options: dict | None = None, rl_steps: int | None = None) -> dict:
     """theta per learning seed of ``controller``: read from a ``run --seeds`` folder
     (``seed-<s>/theta.json``), or learned now by the same protocol into
     ``out/learned/<scenario>/`` (the paper's controller) or ``out/learned/<scenario>-<controller>/``
@@ -155,109 +154,49 @@ def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: l
         from .learning.multiseed import run_protocol
 
         log(f"learning {scenario.name} from seeds {', '.join(map(str, seeds))} (the 5-seed protocol) into {folder}")
-        run_protocol(scenario, seeds, scenario.learning.rl_steps, evaluation_seeds(0, 1), folder, workers, log,
-                     controller=controller, options=options or {})
+        run_protocol(scenario, seeds, rl_steps or scenario.learning.rl_steps, evaluation_seeds(0, 1), folder, workers,
+                     log, controller=controller, options=options or {})
     lay = theta_layout(scenario)
     return {s: load_json(folder / f"seed-{s}" / "theta.json", lay) for s in seeds}
 
 
-# ----------------------------------------------------------------------------- report
-
-
-def _fmt_rate(row: dict, key: str) -> str:
-    lo, hi = row[f"{key}_ci95"] if f"{key}_ci95" in row else (None, None)
-    text = f"{100 * row[key]:.0f}%"
-    if f"{key}_std" in row:
-        text += f" ± {100 * row[f'{key}_std']:.0f}%"
-    elif lo is not None:
-        text += f" ({100 * lo:.0f}-{100 * hi:.0f}%)"
-    return text
-
-
-def _fmt(row: dict, key: str, digits: int = 3) -> str:
-    value = row.get(key, float("nan"))
-    text = "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
-    if f"{key}_std" in row and text != "-":
-        text += f" ± {row[f'{key}_std']:.{digits}f}"
-    return text
-
-
-def leaderboard(results: dict, scenarios: dict) -> str:
-    """benchmark.md: a table per scenario, controllers as rows."""
-    lines = ["# Leaderboard", "",
-             "Failure: episodes with any contact or h_true < 0 (Wilson 95% interval; for `scbf-learned` the mean "
-             "± std over learning seeds). CVaR: mean of the worst 10% of per-step tracking errors. Solve ms: "
-             "per control step. Fallbacks: steps where the first-choice solver failed; failed: steps where no "
-             "solver converged (the shifted previous plan was applied).", ""]
-    for name, cells in results.items():
-        sc = scenarios[name]
-        goal = sc.task.kind == "goal"
-        lines += [f"## {name}", "", sc.description, ""]
-        task_cols = ["success", "time to goal (s)"] if goal else ["tracking RMSE (m)", "CVaR10 error (m)"]
-        header = ["controller", "failure", "unsafe steps/ep", *task_cols, "RL cost", "solve ms median", "p95",
-                  "fallbacks", "failed", "episodes"]
-        lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-        for controller, row in cells.items():
-            task = ([_fmt_rate(row, "success_rate"), _fmt(row, "time_to_goal", 1)] if goal
-                    else [_fmt(row, "tracking_rmse"), _fmt(row, "tracking_error_cvar10")])
-            cells_text = [controller, _fmt_rate(row, "failure_rate"), _fmt(row, "unsafe_steps_per_episode", 1),
-                          *task, _fmt(row, "closed_loop_cost", 1), _fmt(row, "solve_ms_median", 2),
-                          _fmt(row, "solve_ms_p95", 2), _fmt(row, "fallbacks", 0), _fmt(row, "failed_solves", 0),
-                          str(row["episodes"])]
-            lines.append("| " + " | ".join(cells_text) + " |")
-        lines.append("")
-    return "\n".join(lines)
-
-
-def pareto_figure(path: Path, results: dict, scenarios: dict) -> Path:
-    """Failure rate against tracking RMSE (time to goal for goal tasks), a point per controller."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(results)
-    fig, axes = plt.subplots(1, n, figsize=(4.8 * n, 3.8), squeeze=False)
-    markers = dict(zip(controller_names(), "osD^vPX*"))
-    for ax, (name, cells) in zip(axes[0], results.items()):
-        goal = scenarios[name].task.kind == "goal"
-        key = "time_to_goal" if goal else "tracking_rmse"
-        unplotted = [c for c, row in cells.items() if not np.isfinite(row.get(key, float("nan")))]
-        if unplotted:
-            ax.text(0.02, 0.02, f"not shown (never reached the goal): {', '.join(unplotted)}", transform=ax.transAxes,
-                    fontsize=7)
-        for controller, row in cells.items():
-            x = row.get(key, float("nan"))
-            y = 100 * row["failure_rate"]
-            xerr = row.get(f"{key}_std")
-            yerr = 100 * row["failure_rate_std"] if "failure_rate_std" in row else None
-            ax.errorbar([x], [y], xerr=None if xerr is None else [xerr], yerr=None if yerr is None else [yerr],
-                        marker=markers.get(controller, "o"), ls="none", ms=8, capsize=3, label=controller)
-        ax.set_xlabel("time to goal (s, successful episodes)" if goal else "tracking RMSE (m)")
-        ax.set_ylabel("failure rate (%)")
-        ax.set_title(name)
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
 # ----------------------------------------------------------------------------- command
+
+# Named sizes of the whole benchmark. "full": every controller on every scenario, learned rows from
+# 5 seeds, the calibration of every scbf variant (the leaderboard in docs/). "quick": the same
+# tables at small size (2 learning seeds of 2 RL steps, 4 episodes of 40 steps, two eps), a first
+# look in minutes, not results. Options given on the command line override a preset's.
+SCBF_VARIANTS = "scbf-cantelli,scbf-gaussian,scbf-onestep,scbf-conformal"
+PRESETS: dict[str, dict] = {
+    "full": dict(scenarios="all", controllers="all", episodes=50, learning_seeds="1-5", calibration=True,
+                 calibration_controllers=SCBF_VARIANTS, calibration_episodes=100),
+    "quick": dict(scenarios="all", controllers="all", episodes=4, learning_seeds="1-2", rl_steps=2,
+                  episode_steps=40, calibration=True, calibration_controllers="scbf-cantelli,scbf-conformal",
+                  epsilons="0.1,0.3", calibration_episodes=4, fit_episodes=4),
+}
+DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, learning_seeds="1-5", rl_steps=None,
+                episode_steps=None, calibration=False, calibration_controllers=None,
+                epsilons=",".join(f"{e:g}" for e in EPSILONS), calibration_episodes=100, fit_episodes=FIT_EPISODES)
 
 
 @reports_os_errors("python -m scbf_mujoco.benchmark",
                    resume="the same command resumes from them")
 def main(argv: Sequence[str] | None = None) -> int:
+    import shlex
+
     from .episodes.runner import BACKENDS, usable_cores
     from .problem.scenario import available, group
 
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenarios", default="paper",
-                        help="comma list of scenario names or tags (paper, layouts), or all (default: paper)")
-    parser.add_argument("--controllers", default="all",
-                        help=f"comma list of {', '.join(controller_names())}, module:function, or all")
-    parser.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell (default 50)")
+    parser.add_argument("--preset", choices=tuple(PRESETS),
+                        help="a named size: full (the docs' leaderboard) or quick (the same tables, small)")
+    parser.add_argument("--scenarios", help="comma list of scenario names or tags (paper, layouts), or all "
+                        "(default: paper)")
+    parser.add_argument("--controllers", help=f"comma list of {', '.join(controller_names())}, NAME@learned, "
+                        "module:function, or all (default: all)")
+    parser.add_argument("--episodes", type=int, help="held-out episodes per cell (default 50)")
+    parser.add_argument("--episode-steps", type=int, help="shorten every episode (default: the scenarios')")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
     parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
     parser.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
@@ -265,27 +204,38 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "more than one worker)")
     parser.add_argument("--learned", action="append", default=[], metavar="SCENARIO=DIR",
                         help="scbf-learned: a `run --seeds` folder of that scenario (default: learn now)")
-    parser.add_argument("--learning-seeds", default="1-5", help="learning seeds of scbf-learned (default 1-5)")
-    parser.add_argument("--calibration", action="store_true", help="also calibrate epsilon (calibration.py)")
+    parser.add_argument("--learning-seeds", help="learning seeds of the learned rows (default 1-5)")
+    parser.add_argument("--rl-steps", type=int, help="RL steps of the learned rows (default: the scenarios')")
+    parser.add_argument("--calibration", action="store_true", default=None,
+                        help="also calibrate epsilon (calibration.py)")
     parser.add_argument("--calibration-only", action="store_true", help="the calibration study alone (no grid)")
-    parser.add_argument("--epsilons", default=",".join(f"{e:g}" for e in EPSILONS),
-                        help="eps of the calibration study (comma list)")
-    parser.add_argument("--calibration-episodes", type=int, default=100,
-                        help="episodes per calibration cell (default 100)")
-    parser.add_argument("--fit-episodes", type=int, default=FIT_EPISODES,
+    parser.add_argument("--calibration-controllers",
+                        help="the chance-constrained controllers to calibrate (default: those of --controllers)")
+    parser.add_argument("--epsilons", help="eps of the calibration study (comma list)")
+    parser.add_argument("--calibration-episodes", type=int, help="episodes per calibration cell (default 100)")
+    parser.add_argument("--fit-episodes", type=int,
                         help=f"episodes per round of a conformal fit (default {FIT_EPISODES})")
+    parser.add_argument("--docs", metavar="DIR", help="also write the leaderboard to DIR/leaderboard.md, "
+                        "its figures to DIR/leaderboard/")
+    parser.add_argument("--readme", metavar="FILE", help="also replace FILE's generated headline block "
+                        "('<!-- begin generated: headline -->' ... '<!-- end generated: headline -->')")
     parser.add_argument("-q", "--quiet", action="store_true")
     a = parser.parse_args(argv)
+    given = {k: v for k, v in vars(a).items() if k in DEFAULTS and v is not None}
+    opt = {**DEFAULTS, **PRESETS.get(a.preset or "", {}), **given}
     from .learning.multiseed import parse_seeds
 
     try:
-        expanded = [n for p in a.scenarios.split(",") for n in (group(p.strip()) or [p.strip()])]   # tags -> names
-        scenario_names = parse_names("all" if a.scenarios == "all" else ",".join(expanded), available(), "scenario")
-        controllers = parse_names(a.controllers, controller_names(), "controller")
-        learning_seeds = parse_seeds(a.learning_seeds)
-        epsilons = [float(e) for e in a.epsilons.split(",") if e.strip()]
+        expanded = [n for p in opt["scenarios"].split(",") for n in (group(p.strip()) or [p.strip()])]
+        scenario_names = parse_names("all" if opt["scenarios"] == "all" else ",".join(expanded), available(),
+                                     "scenario")
+        controllers = parse_names(opt["controllers"], controller_names(), "controller")
+        calibrated = (parse_names(opt["calibration_controllers"], controller_names(), "controller")
+                      if opt["calibration_controllers"] else controllers)
+        learning_seeds = parse_seeds(opt["learning_seeds"])
+        epsilons = [float(e) for e in opt["epsilons"].split(",") if e.strip()]
         if not epsilons or not all(0 < e < 1 for e in epsilons):
-            raise ValueError(f"--epsilons must be numbers in (0, 1), got {a.epsilons!r}")
+            raise ValueError(f"--epsilons must be numbers in (0, 1), got {opt['epsilons']!r}")
         learned_dirs = {}
         for item in a.learned:
             name, sep, folder = item.partition("=")
@@ -294,14 +244,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             learned_dirs[name] = Path(folder)
     except ValueError as err:
         parser.error(str(err))
-    if a.episodes < 1 or a.workers < 1 or a.calibration_episodes < 1 or a.fit_episodes < 1:
+    if min(opt["episodes"], a.workers, opt["calibration_episodes"], opt["fit_episodes"]) < 1:
         parser.error("--episodes, --workers, --calibration-episodes and --fit-episodes must be >= 1")
-    calibration = Calibration(epsilons, a.calibration_episodes, a.fit_episodes) \
-        if a.calibration or a.calibration_only else None
+    for key in ("rl_steps", "episode_steps"):
+        if opt[key] is not None and opt[key] < 1:
+            parser.error(f"--{key.replace('_', '-')} must be >= 1")
+    calibration = Calibration(tuple(epsilons), opt["calibration_episodes"], opt["fit_episodes"]) \
+        if opt["calibration"] or a.calibration_only else None
     plan = Plan(scenarios=tuple(scenario_names), controllers=() if a.calibration_only else tuple(controllers),
-                out=Path(a.out), episodes=a.episodes, seed=a.seed, workers=a.workers, backend=a.backend,
+                out=Path(a.out), episodes=opt["episodes"], seed=a.seed, workers=a.workers, backend=a.backend,
                 learning_seeds=tuple(learning_seeds), learned_dirs=tuple(sorted(learned_dirs.items())),
-                calibration=calibration, calibration_controllers=tuple(controllers))
+                calibration=calibration, calibration_controllers=tuple(calibrated), rl_steps=opt["rl_steps"],
+                episode_steps=opt["episode_steps"],
+                command=" ".join(["python -m scbf_mujoco.benchmark", *map(shlex.quote, argv)]),
+                docs=Path(a.docs) if a.docs else None, readme=Path(a.readme) if a.readme else None)
     return run(plan, quiet=a.quiet)
 
 
@@ -309,7 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 class Calibration:
     """What the calibration study of a benchmark covers (:mod:`scbf_mujoco.calibration`)."""
 
-    epsilons: tuple[float, ...] | list[float] = EPSILONS
+    epsilons: tuple[float, ...] = EPSILONS
     episodes: int = 100
     fit_episodes: int = FIT_EPISODES
 
@@ -317,9 +273,11 @@ class Calibration:
 @dataclass(frozen=True)
 class Plan:
     """What a benchmark run covers: the grid (scenarios x controllers, ``episodes`` held-out
-    episodes of evaluation seed ``seed`` per cell), where it writes, how it runs the episodes,
-    where learned rows take theta from (``learned_dirs``: scenario -> a ``run --seeds`` folder;
-    otherwise the protocol learns from ``learning_seeds``), and the calibration study."""
+    episodes of evaluation seed ``seed`` per cell, ``episode_steps`` shortening them), where it
+    writes, how it runs the episodes, where learned rows take theta from (``learned_dirs``:
+    scenario -> a ``run --seeds`` folder; otherwise the protocol learns from ``learning_seeds``,
+    ``rl_steps`` each, default the scenario's), the calibration study, the command line that
+    made it (for the report) and where else the report goes (``docs``, ``readme``)."""
 
     scenarios: tuple[str, ...]
     controllers: tuple[str, ...]
@@ -332,16 +290,78 @@ class Plan:
     learned_dirs: tuple[tuple[str, Path], ...] = ()
     calibration: Calibration | None = None
     calibration_controllers: tuple[str, ...] = ()
+    rl_steps: int | None = None
+    episode_steps: int | None = None
+    command: str = "python -m scbf_mujoco.benchmark"
+    docs: Path | None = None
+    readme: Path | None = None
+
+    def cell_identity(self) -> dict:
+        """What every cell of ``out`` depends on besides its scenario and controller: a rerun into
+        the same ``out`` must agree on it, or its cells would mix two plans."""
+        cal = self.calibration
+        return {"episodes": self.episodes, "seed": self.seed, "episode_steps": self.episode_steps,
+                "rl_steps": self.rl_steps, "learning_seeds": list(self.learning_seeds),
+                "learned_dirs": {k: str(v) for k, v in self.learned_dirs},
+                "calibration_episodes": None if cal is None else cal.episodes,
+                "fit_episodes": None if cal is None else cal.fit_episodes}
+
+
+def _check_identity(out: Path, plan: Plan) -> None:
+    """``out/plan.json``: the plan's cell identity, written by the first run into ``out``; a later
+    run with another refuses to mix its cells in (a calibration-only run, which has no grid,
+    may add a calibration to a grid's folder, and vice versa)."""
+    from .problem.files import write_json
+
+    path = out / "plan.json"
+    mine = plan.cell_identity()
+    if path.is_file():
+        theirs = json.loads(path.read_text())
+        differ = [k for k in mine if k in theirs and mine[k] != theirs[k] and mine[k] is not None
+                  and theirs[k] is not None]
+        if differ:
+            raise SystemExit(f"python -m scbf_mujoco.benchmark: {out} holds a benchmark of another plan ("
+                             + ", ".join(f"{k} {theirs[k]} there, {mine[k]} here" for k in differ)
+                             + "); give another --out")
+        mine = {k: theirs.get(k) if mine[k] is None else mine[k] for k in mine}
+        if mine == theirs:
+            return
+    write_json(path, mine)
+
+
+def _pending(plan: Plan, scenarios: dict) -> int:
+    """How many cells (grid cells, learned seeds' cells, calibration cells) are not on disk yet."""
+    out = plan.out
+    n = 0
+    for s in plan.scenarios:
+        for c in plan.controllers:
+            if not cell_path(out, s, c).is_file():
+                n += 1
+    if plan.calibration is not None:
+        for s in plan.scenarios:
+            for c in _calibrated(plan):
+                for eps in plan.calibration.epsilons:
+                    if not (out / "calibration" / s / f"{c}-eps-{eps:g}.json").is_file():
+                        n += 1
+    return n
+
+
+def _calibrated(plan: Plan) -> list[str]:
+    from .controllers import entry
+
+    return [c for c in (plan.calibration_controllers or plan.controllers) if not row_controller(c)[1]
+            and entry(row_controller(c)[0]).chance_constrained]
 
 
 def run(plan: Plan, quiet: bool = False) -> int:
     """Every cell of the plan (each written as it ends, so a rerun resumes), then the report."""
     from tqdm.auto import tqdm
 
+    from .episodes.runner import usable_cores
     from .episodes.seeds import evaluation_seeds
     from .problem.files import write_atomic, write_json
     from .problem.scenario import load
-    from .problem.versions import software_versions
+    from .problem.versions import code_version, software_versions
 
     def log(message: str) -> None:
         if not quiet:
@@ -350,15 +370,32 @@ def run(plan: Plan, quiet: bool = False) -> int:
     scenario_names, controller_names = list(plan.scenarios), list(plan.controllers)
     out, workers, backend, calibration = plan.out, plan.workers, plan.backend, plan.calibration
     learning_seeds, learned_dirs = list(plan.learning_seeds), dict(plan.learned_dirs)
-    calibration_controllers = list(plan.calibration_controllers)
     episodes, seed = plan.episodes, plan.seed
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
+    _check_identity(out, plan)
     seeds = evaluation_seeds(seed, episodes)
     scenarios = {name: load(name) for name in scenario_names}
+    if plan.episode_steps is not None:
+        scenarios = {name: sc.replace(episode_steps=plan.episode_steps) for name, sc in scenarios.items()}
+    version = code_version()
+    pending = _pending(plan, scenarios)
+    if pending == 0 and (out / "benchmark.json").is_file():
+        report = json.loads((out / "benchmark.json").read_text())
+        if report.get("plan") == _plan_record(plan):
+            log(f"nothing to do: every cell of this plan is in {out} (delete a cell's file to run it again)")
+            _publish(plan, report, scenarios)
+            print(out)
+            return 0
+    total_cells = len(scenario_names) * len(controller_names) + (
+        len(scenario_names) * len(_calibrated(plan)) * len(calibration.epsilons) if calibration else 0)
+    log(f"{pending} of {total_cells} cells to run (the rest are in {out})")
     grid = [(s, c) for s in scenario_names for c in controller_names]
     results: dict = {s: {} for s in scenario_names}
-    with tqdm(total=len(grid), desc="benchmark", unit="cell", disable=quiet or not grid) as bar:
+    # one bar for the whole run: grid and calibration cells, with the time left estimated from the
+    # cells run so far in this invocation
+    bar = tqdm(total=total_cells, desc="benchmark", unit="cell", disable=quiet, smoothing=0.0)
+    try:
         for scenario_name, controller in grid:
             sc = scenarios[scenario_name]
             path = cell_path(out, scenario_name, controller)
@@ -377,7 +414,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
                                              FIT_EPISODES, workers, log)["beta"]
             if learned:
                 thetas = learned_thetas(sc, base, learned_dirs.get(scenario_name), learning_seeds, out, workers, log,
-                                        options)
+                                        options, plan.rl_steps)
                 rows = []
                 for s, theta in thetas.items():
                     seed_path = path.with_name(f"{controller}-seed-{s}.json")
@@ -386,46 +423,101 @@ def run(plan: Plan, quiet: bool = False) -> int:
                     else:
                         row = run_cell(sc, controller, seeds, workers, theta, backend, **options)
                         row["learning_seed"] = s
+                        row["code_version"] = version
                         write_json(seed_path, row)
                     rows.append(row)
                 row = over_seeds(rows)
+                row["code_version"] = version
             else:
                 row = run_cell(sc, controller, seeds, workers, backend=backend, **options)
+                row["code_version"] = version
             write_json(path, row)
             results[scenario_name][controller] = row
             log(f"{scenario_name} / {controller}: failure {100 * row['failure_rate']:.0f}%, "
                 f"solve median {row['solve_ms_median']:.2f} ms, {row.get('wall_s', 0):.0f} s")
             bar.update(1)
-    report: dict = {"scenarios": scenario_names, "controllers": controller_names, "episodes": episodes,
-                    "evaluation_seeds": [seeds[0], seeds[-1]], "learning_seeds": learning_seeds, "cells": results}
-    markdown = leaderboard(results, scenarios) if grid else ""
-    (out / "figures").mkdir(exist_ok=True)
-    if grid:
-        pareto_figure(out / "figures" / "pareto.png", results, scenarios)
-    if calibration is not None:
-        from .controllers import entry
-        from .learning.calibration import study
-        from .reporting.calibration import calibration_figure, calibration_table
+        report: dict = {"scenarios": scenario_names, "controllers": controller_names, "episodes": episodes,
+                        "evaluation_seeds": [seeds[0], seeds[-1]], "learning_seeds": learning_seeds,
+                        "goal_tasks": {n: sc.task.kind == "goal" for n, sc in scenarios.items()},
+                        "cells": results}
+        if calibration is not None:
+            from .learning.calibration import study
 
-        chance = [c for c in (calibration_controllers or controller_names) if not row_controller(c)[1]
-                  and entry(c).chance_constrained]
-        if not chance:
-            raise SystemExit("--calibration: none of --controllers promises the chance constraint (12)")
-        total = len(scenario_names) * len(chance) * len(calibration.epsilons)
-        with tqdm(total=total, desc="calibration", unit="cell", disable=quiet) as bar:
-            table = study(out, scenario_names, chance, calibration.epsilons, calibration.episodes, seed, workers,
-                          calibration.fit_episodes, log, on_cell=lambda: bar.update(1))
-        report["calibration"] = table
-        calibration_figure(out / "figures" / "calibration.png", table)
-        markdown += "\n" + calibration_table(table)
-    report["wall_s"] = time.perf_counter() - started
-    report["versions"] = software_versions()
+            chance = _calibrated(plan)
+            if not chance:
+                raise SystemExit("--calibration: none of the controllers promises the chance constraint (12)")
+            report["calibration"] = study(out, [scenarios[n] for n in scenario_names], chance, calibration.epsilons,
+                                          calibration.episodes, seed, workers, calibration.fit_episodes, log,
+                                          on_cell=lambda: bar.update(1), code_version=version)
+    finally:
+        bar.close()
+    report.update(plan=_plan_record(plan), command=plan.command, code_version=version,
+                  cell_code_versions=_cell_versions(report), computed_cells=pending, total_cells=total_cells,
+                  cores=usable_cores(), wall_s=time.perf_counter() - started, versions=software_versions())
+    (out / "figures").mkdir(exist_ok=True)
+    _figures(out / "figures", report, scenarios)
     write_json(out / "benchmark.json", report)
+    markdown = _document(report, scenarios, "figures/")
     write_atomic(out / "benchmark.md", markdown)
+    _publish(plan, report, scenarios)
     if not quiet:
         print(markdown, file=sys.stderr)
     print(out)
     return 0
+
+
+def _plan_record(plan: Plan) -> dict:
+    """The plan as benchmark.json records it (what a rerun is compared with)."""
+    cal = plan.calibration
+    return {"scenarios": list(plan.scenarios), "controllers": list(plan.controllers), **plan.cell_identity(),
+            "calibration": None if cal is None else {"epsilons": list(cal.epsilons),
+                                                      "controllers": list(plan.calibration_controllers)}}
+
+
+def _cell_versions(report: dict) -> dict[str, int]:
+    """How many cells each code version made (one key when the whole report is of one version)."""
+    versions: dict[str, int] = {}
+    rows = [r for cells in report["cells"].values() for r in cells.values()] + report.get("calibration", [])
+    for row in rows:
+        v = row.get("code_version", "unknown")
+        versions[v] = versions.get(v, 0) + 1
+    return versions
+
+
+def _figures(folder: Path, report: dict, scenarios: dict) -> None:
+    from .reporting.calibration import calibration_figure
+    from .reporting.leaderboard import pareto_figure
+
+    folder.mkdir(parents=True, exist_ok=True)
+    if any(report["cells"].values()):
+        pareto_figure(folder / "pareto.png", report["cells"], scenarios)
+    if report.get("calibration"):
+        calibration_figure(folder / "calibration.png", report["calibration"])
+
+
+def _document(report: dict, scenarios: dict, figures: str) -> str:
+    from .reporting.calibration import calibration_table
+    from .reporting.leaderboard import document
+
+    text = document(report, scenarios, calibration_table(report["calibration"]) if report.get("calibration") else "")
+    return text.replace("](figures/", f"]({figures}")
+
+
+def _publish(plan: Plan, report: dict, scenarios: dict) -> None:
+    """The leaderboard into ``plan.docs`` and the headline table into ``plan.readme``, from the report."""
+    from .problem.files import write_atomic
+    from .reporting.leaderboard import headline_table, replace_block
+
+    if plan.docs is not None:
+        _figures(plan.docs / "leaderboard", report, scenarios)
+        write_atomic(plan.docs / "leaderboard.md", _document(report, scenarios, "leaderboard/"))
+    if plan.readme is not None:
+        text = plan.readme.read_text(encoding="utf-8")
+        try:
+            text = replace_block(text, "headline", headline_table(report))
+        except ValueError as err:
+            raise SystemExit(f"python -m scbf_mujoco.benchmark: --readme {plan.readme}: {err}") from None
+        write_atomic(plan.readme, text)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from scbf_mujoco.control.cbf_qp import CbfQp
 from scbf_mujoco.control.controller import Controller
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import save_json, theta_layout
+from scbf_mujoco.episodes.metrics import wilson_interval
 from scbf_mujoco.episodes.rollout import run_episode
 from scbf_mujoco.learning.calibration import fit_path
 from scbf_mujoco.problem.scenario import load, parse, to_dict
@@ -161,3 +162,72 @@ def test_the_protocol_learns_the_named_controller(tmp_path):
     with pytest.raises(ValueError, match="cannot be learned"):
         from scbf_mujoco.learning.multiseed import learn_and_evaluate
         learn_and_evaluate(sc, 1, 1, evaluation_seeds(0, 1), str(tmp_path / "x"), controller_name="cbf-qp")
+
+
+def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(tmp_path, capsys):
+    """--preset quick (cut down further here) runs grid and calibration, writes the leaderboard
+    document with the command that made it, replaces the README's generated block; the same
+    command again runs nothing and says so; a deleted cell is run again, and only it."""
+    out, docs, readme = tmp_path / "bench", tmp_path / "docs", tmp_path / "README.md"
+    readme.write_text("# x\n\n<!-- begin generated: headline -->\nold\n<!-- end generated: headline -->\nend\n")
+    args = ["--preset", "quick", "--scenarios", "tracking", "--controllers", "distance,scbf-cantelli,oracle",
+            "--calibration-controllers", "scbf-cantelli", "--epsilons", "0.3", "--episodes", "1",
+            "--episode-steps", "5", "--calibration-episodes", "1", "--out", str(out), "--workers", "1",
+            "--docs", str(docs), "--readme", str(readme), "-q"]
+    assert benchmark.main(args) == 0
+    report = json.loads((out / "benchmark.json").read_text())
+    assert report["plan"]["episode_steps"] == 5 and report["plan"]["calibration"]["epsilons"] == [0.3]
+    assert report["command"] == "python -m scbf_mujoco.benchmark " + " ".join(args)
+    assert all(row["episodes"] == 1 for row in report["cells"]["tracking"].values())
+    assert [r["controller"] for r in report["calibration"]] == ["scbf-cantelli"]
+    assert report["cell_code_versions"] == {report["code_version"]: 4}
+    text = (docs / "leaderboard.md").read_text()
+    assert f"Made by `{report['command']}` at code version `{report['code_version']}`" in text
+    assert "| oracle |" in text and "## Calibration of epsilon" in text
+    assert (docs / "leaderboard" / "pareto.png").stat().st_size > 10_000
+    assert (docs / "leaderboard" / "calibration.png").stat().st_size > 10_000
+    block = readme.read_text()
+    assert block.startswith("# x\n\n<!-- begin generated: headline -->\n| scenario |") and block.endswith(
+        "<!-- end generated: headline -->\nend\n")
+    assert "| tracking |" in block and "old" not in block
+
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*.json")}
+    capsys.readouterr()
+    assert benchmark.main(args[:-1]) == 0                                   # without -q: it says so
+    assert "nothing to do: every cell of this plan is in" in capsys.readouterr().err
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.json")} == stamps
+
+    (out / "cells" / "tracking" / "distance.json").unlink()
+    assert benchmark.main(args) == 0
+    rerun = {p: p.stat().st_mtime_ns for p in out.rglob("*.json")}
+    assert rerun[out / "cells" / "tracking" / "oracle.json"] == stamps[out / "cells" / "tracking" / "oracle.json"]
+    assert rerun[out / "calibration" / "tracking" / "scbf-cantelli-eps-0.3.json"] == \
+        stamps[out / "calibration" / "tracking" / "scbf-cantelli-eps-0.3.json"]
+    assert json.loads((out / "benchmark.json").read_text())["computed_cells"] == 1
+
+    with pytest.raises(SystemExit, match="holds a benchmark of another plan .*episodes 1 there, 2 here"):
+        benchmark.main([*args, "--episodes", "2"])
+
+
+def test_the_report_says_whether_learning_beats_the_best_baseline_and_how_far_the_oracle_is():
+    from scbf_mujoco.reporting.leaderboard import comparison, replace_block
+
+    def row(rate, n, rmse):
+        failures = round(rate * n)
+        return {"failure_rate": rate, "failure_rate_ci95": list(wilson_interval(failures, n)), "tracking_rmse": rmse,
+                "episodes": n}
+
+    learned = {**row(0.02, 100, 0.50), "failure_rate_std": 0.01, "failure_rate_pooled": 0.02,
+               "failure_rate_pooled_ci95": list(wilson_interval(2, 100))}
+    cells = {"cbf": row(0.30, 100, 0.48), "distance": row(0.50, 100, 0.40), "scbf-learned": learned,
+             "oracle": row(0.0, 100, 0.30)}
+    text = comparison("sidewalk", cells, goal=False)
+    assert "`scbf-learned` beats the best non-learned controller, `cbf`" in text
+    assert "the intervals do not overlap" in text and "(1.04x)" in text
+    assert "learned/oracle tracking RMSE 1.67x, more than 1.2x" in text
+    slower = {**cells, "scbf-learned": {**learned, "tracking_rmse": 0.60}}
+    assert "does not beat the best non-learned controller, `cbf` (its tracking RMSE is 1.25x)" in \
+        comparison("sidewalk", slower, goal=False)
+    assert comparison("sidewalk", {"cbf": cells["cbf"]}, goal=False) is None        # no learned row
+    with pytest.raises(ValueError, match="found 0"):
+        replace_block("no markers", "headline", "x")

@@ -82,7 +82,8 @@ def summarise(episodes: Sequence) -> dict:
 
 def over_seeds(rows: list[dict]) -> dict:
     """A learned controller's row: the mean of every figure over its learning seeds, the
-    standard deviation next to it (``<key>_std``), and the per-seed rows."""
+    standard deviation next to it (``<key>_std``), the per-seed rows, and the failure rate of
+    all seeds' episodes pooled (``failure_rate_pooled`` and its Wilson interval)."""
     out: dict = {"learning_seeds": [r["learning_seed"] for r in rows], "per_seed": rows}
     for key, value in rows[0].items():
         if isinstance(value, (int, float)) and not isinstance(value, bool) and key != "learning_seed":
@@ -90,4 +91,8 @@ def over_seeds(rows: list[dict]) -> dict:
             out[key] = float(np.mean(values))
             out[f"{key}_std"] = spread(values)
     out["episodes"] = int(sum(r["episodes"] for r in rows))
+    if all("failure_rate" in r for r in rows):      # every seed's episodes together, with its interval
+        failures = int(sum(round(r["failure_rate"] * r["episodes"]) for r in rows))
+        out["failure_rate_pooled"] = failures / out["episodes"]
+        out["failure_rate_pooled_ci95"] = list(wilson_interval(failures, out["episodes"]))
     return out

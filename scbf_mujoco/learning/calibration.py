@@ -330,22 +330,25 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
     return record
 
 
-def study(out: Path, scenarios: Sequence[str], controllers: Sequence[str], epsilons: Sequence[float], episodes: int,
+def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: Sequence[float], episodes: int,
           seed: int, workers: int, fit_episodes: int = FIT_EPISODES, log: Callable[[str], None] = print,
-          on_cell: Callable[[], None] | None = None) -> list[dict]:
+          on_cell: Callable[[], None] | None = None, code_version: str | None = None) -> list[dict]:
     """Every (controller, scenario, eps) cell, one atomic file each under ``out/calibration/``
-    (resumable); the conformal controller's fits are cached beside them."""
+    (resumable); the conformal controller's fits are cached beside them. ``scenarios``: names or
+    :class:`~scbf_mujoco.problem.scenario.Scenario` objects (e.g. with shortened episodes);
+    ``code_version`` is written into each new cell."""
     from ..episodes.seeds import evaluation_seeds
     from ..problem.files import write_json
+    from ..problem.scenario import load
 
     folder = out / "calibration"
     folder.mkdir(parents=True, exist_ok=True)
     seeds = evaluation_seeds(seed, episodes)
     rows = []
-    for scenario in scenarios:
+    for scenario in map(load, scenarios):
         for controller in controllers:
             for eps in epsilons:
-                path = folder / scenario / f"{controller}-eps-{eps:g}.json"
+                path = folder / scenario.name / f"{controller}-eps-{eps:g}.json"
                 if path.is_file():
                     rows.append(json.loads(path.read_text()))
                 else:
@@ -353,9 +356,12 @@ def study(out: Path, scenarios: Sequence[str], controllers: Sequence[str], epsil
                     if controller == "scbf-conformal":
                         beta = cached_fit(out, scenario, eps, fit_episodes, workers, log)["beta"]
                     row = study_cell(scenario, controller, eps, seeds, workers, beta)
+                    if code_version is not None:
+                        row["code_version"] = code_version
                     path.parent.mkdir(parents=True, exist_ok=True)
                     write_json(path, row)
-                    log(f"calibration {scenario} / {controller} eps = {eps:g}: {100 * row['violation_active']:.1f}% "
+                    log(f"calibration {scenario.name} / {controller} eps = {eps:g}: "
+                        f"{100 * row['violation_active']:.1f}% "
                         f"of {row['active_pairs']} active pairs violated "
                         f"({100 * row['violation_active_ci95'][0]:.1f}-{100 * row['violation_active_ci95'][1]:.1f}%), "
                         f"failures {100 * row['failure_rate']:.0f}%")

@@ -19,6 +19,22 @@ def software_versions() -> dict[str, str]:
     return versions
 
 
+def code_version() -> str:
+    """``git describe --always --dirty`` of the checkout this package runs from, else its version."""
+    import subprocess
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    try:
+        done = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
+                              capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        done = None
+    if done is not None and done.returncode == 0 and done.stdout.strip():
+        return done.stdout.strip()
+    return metadata.version("scbf-mujoco")
+
+
 def pinned_versions() -> dict[str, str]:
     """The exact versions this package's metadata requires (``name==version``), by name."""
     pins = {}
