@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .episodes.metrics import over_seeds
-from .learning.calibration import EPSILONS, FIT_EPISODES
+from .learning.calibration import EPSILONS, FIT_EPISODES, ROUNDS
 from .problem.files import reports_os_errors
 
 SCBF = ("scbf-cantelli", "scbf-gaussian")      # the paper's back-offs
@@ -164,19 +164,21 @@ def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: l
 
 # Named sizes of the whole benchmark. "full": every controller on every scenario, learned rows from
 # 5 seeds, the calibration of every scbf variant (the leaderboard in docs/). "quick": the same
-# tables at small size (2 learning seeds of 2 RL steps, 4 episodes of 40 steps, two eps), a first
+# tables (leaderboard with learned and oracle rows, calibration) on the paper's two scenarios at
+# small size (2 learning seeds of 2 RL steps, 4 episodes a cell, two eps, 3 fit rounds), a first
 # look in minutes, not results. Options given on the command line override a preset's.
 SCBF_VARIANTS = "scbf-cantelli,scbf-gaussian,scbf-onestep,scbf-conformal"
 PRESETS: dict[str, dict] = {
     "full": dict(scenarios="all", controllers="all", episodes=50, learning_seeds="1-5", calibration=True,
                  calibration_controllers=SCBF_VARIANTS, calibration_episodes=100),
-    "quick": dict(scenarios="all", controllers="all", episodes=4, learning_seeds="1-2", rl_steps=2,
-                  episode_steps=40, calibration=True, calibration_controllers="scbf-cantelli,scbf-conformal",
-                  epsilons="0.1,0.3", calibration_episodes=4, fit_episodes=4),
+    "quick": dict(scenarios="paper", controllers="all", episodes=4, learning_seeds="1-2", rl_steps=2,
+                  calibration=True, calibration_controllers="scbf-cantelli,scbf-conformal", epsilons="0.1,0.3",
+                  calibration_episodes=4, fit_episodes=4, fit_rounds=3),
 }
 DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, learning_seeds="1-5", rl_steps=None,
                 episode_steps=None, calibration=False, calibration_controllers=None,
-                epsilons=",".join(f"{e:g}" for e in EPSILONS), calibration_episodes=100, fit_episodes=FIT_EPISODES)
+                epsilons=",".join(f"{e:g}" for e in EPSILONS), calibration_episodes=100, fit_episodes=FIT_EPISODES,
+                fit_rounds=ROUNDS)
 
 
 @reports_os_errors("python -m scbf_mujoco.benchmark",
@@ -215,6 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--calibration-episodes", type=int, help="episodes per calibration cell (default 100)")
     parser.add_argument("--fit-episodes", type=int,
                         help=f"episodes per round of a conformal fit (default {FIT_EPISODES})")
+    parser.add_argument("--fit-rounds", type=int, help=f"rounds of a conformal fit (default {ROUNDS})")
     parser.add_argument("--docs", metavar="DIR", help="also write the leaderboard to DIR/leaderboard.md, "
                         "its figures to DIR/leaderboard/")
     parser.add_argument("--readme", metavar="FILE", help="also replace FILE's generated headline block "
@@ -244,12 +247,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             learned_dirs[name] = Path(folder)
     except ValueError as err:
         parser.error(str(err))
-    if min(opt["episodes"], a.workers, opt["calibration_episodes"], opt["fit_episodes"]) < 1:
-        parser.error("--episodes, --workers, --calibration-episodes and --fit-episodes must be >= 1")
+    if min(opt["episodes"], a.workers, opt["calibration_episodes"], opt["fit_episodes"], opt["fit_rounds"]) < 1:
+        parser.error("--episodes, --workers, --calibration-episodes, --fit-episodes and --fit-rounds must be >= 1")
     for key in ("rl_steps", "episode_steps"):
         if opt[key] is not None and opt[key] < 1:
             parser.error(f"--{key.replace('_', '-')} must be >= 1")
-    calibration = Calibration(tuple(epsilons), opt["calibration_episodes"], opt["fit_episodes"]) \
+    calibration = Calibration(tuple(epsilons), opt["calibration_episodes"], opt["fit_episodes"], opt["fit_rounds"]) \
         if opt["calibration"] or a.calibration_only else None
     plan = Plan(scenarios=tuple(scenario_names), controllers=() if a.calibration_only else tuple(controllers),
                 out=Path(a.out), episodes=opt["episodes"], seed=a.seed, workers=a.workers, backend=a.backend,
@@ -268,6 +271,7 @@ class Calibration:
     epsilons: tuple[float, ...] = EPSILONS
     episodes: int = 100
     fit_episodes: int = FIT_EPISODES
+    fit_rounds: int = ROUNDS
 
 
 @dataclass(frozen=True)
@@ -304,7 +308,8 @@ class Plan:
                 "rl_steps": self.rl_steps, "learning_seeds": list(self.learning_seeds),
                 "learned_dirs": {k: str(v) for k, v in self.learned_dirs},
                 "calibration_episodes": None if cal is None else cal.episodes,
-                "fit_episodes": None if cal is None else cal.fit_episodes}
+                "fit_episodes": None if cal is None else cal.fit_episodes,
+                "fit_rounds": None if cal is None else cal.fit_rounds}
 
 
 def _check_identity(out: Path, plan: Plan) -> None:
@@ -411,7 +416,8 @@ def run(plan: Plan, quiet: bool = False) -> int:
                 from .learning.calibration import cached_fit
 
                 options["beta"] = cached_fit(out, sc, sc.epsilon, calibration.fit_episodes if calibration else
-                                             FIT_EPISODES, workers, log)["beta"]
+                                             FIT_EPISODES, workers, log,
+                                             calibration.fit_rounds if calibration else ROUNDS)["beta"]
             if learned:
                 thetas = learned_thetas(sc, base, learned_dirs.get(scenario_name), learning_seeds, out, workers, log,
                                         options, plan.rl_steps)
@@ -448,7 +454,8 @@ def run(plan: Plan, quiet: bool = False) -> int:
                 raise SystemExit("--calibration: none of the controllers promises the chance constraint (12)")
             report["calibration"] = study(out, [scenarios[n] for n in scenario_names], chance, calibration.epsilons,
                                           calibration.episodes, seed, workers, calibration.fit_episodes, log,
-                                          on_cell=lambda: bar.update(1), code_version=version)
+                                          on_cell=lambda: bar.update(1), code_version=version,
+                                          fit_rounds=calibration.fit_rounds)
     finally:
         bar.close()
     report.update(plan=_plan_record(plan), command=plan.command, code_version=version,

@@ -315,7 +315,8 @@ def fit_path(out: Path, scenario: str, eps: float) -> Path:
     return out / "calibration" / "fits" / f"{scenario}-eps-{eps:g}.json"
 
 
-def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log: Callable[[str], None]) -> dict:
+def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log: Callable[[str], None],
+               rounds: int = ROUNDS) -> dict:
     """The conformal fit of (scenario, eps) under ``out``, fitted now when there is none."""
     from ..problem.files import write_json
     from ..problem.scenario import load
@@ -324,7 +325,7 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
     path = fit_path(out, sc.name, eps)
     if path.is_file():
         return json.loads(path.read_text())
-    record = fit(sc, eps, episodes=episodes, workers=workers, log=log)
+    record = fit(sc, eps, episodes=episodes, rounds=rounds, workers=workers, log=log)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_json(path, record)
     return record
@@ -332,7 +333,8 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
 
 def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: Sequence[float], episodes: int,
           seed: int, workers: int, fit_episodes: int = FIT_EPISODES, log: Callable[[str], None] = print,
-          on_cell: Callable[[], None] | None = None, code_version: str | None = None) -> list[dict]:
+          on_cell: Callable[[], None] | None = None, code_version: str | None = None,
+          fit_rounds: int = ROUNDS) -> list[dict]:
     """Every (controller, scenario, eps) cell, one atomic file each under ``out/calibration/``
     (resumable); the conformal controller's fits are cached beside them. ``scenarios``: names or
     :class:`~scbf_mujoco.problem.scenario.Scenario` objects (e.g. with shortened episodes);
@@ -354,7 +356,7 @@ def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: 
                 else:
                     beta = None
                     if controller == "scbf-conformal":
-                        beta = cached_fit(out, scenario, eps, fit_episodes, workers, log)["beta"]
+                        beta = cached_fit(out, scenario, eps, fit_episodes, workers, log, fit_rounds)["beta"]
                     row = study_cell(scenario, controller, eps, seeds, workers, beta)
                     if code_version is not None:
                         row["code_version"] = code_version

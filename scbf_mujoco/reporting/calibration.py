@@ -32,8 +32,10 @@ def calibration_table(rows: list[dict]) -> str:
                              f"{r['time_to_goal']:.1f}")
             else:
                 task_text = f"{r['tracking_rmse']:.3f}"
-            lines.append(f"| {r['controller']} | {r['eps']:g} | {beta} | {100 * r['violation_active']:.1f}% "
-                         f"({100 * alo:.1f}-{100 * ahi:.1f}%) | {r['active_pairs']} | {100 * r['violation_all']:.2f}% "
+            active = (f"{100 * r['violation_active']:.1f}% ({100 * alo:.1f}-{100 * ahi:.1f}%)" if r["active_pairs"]
+                      else "no active pair")
+            lines.append(f"| {r['controller']} | {r['eps']:g} | {beta} | {active} | {r['active_pairs']} | "
+                         f"{100 * r['violation_all']:.2f}% "
                          f"({100 * lo:.2f}-{100 * hi:.2f}%) | {100 * r['failure_rate']:.0f}% ({100 * flo:.0f}-"
                          f"{100 * fhi:.0f}%) | {task_text} |")
         lines.append("")

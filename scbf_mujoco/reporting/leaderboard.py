@@ -17,6 +17,7 @@ LEARNED_ALIASES = ("scbf-learned",)          # the paper's controller, learned (
 ORACLE = "oracle"
 TASK_SLACK = 1.10        # "without losing more than 10% on the task metric"
 FAR_FROM_ORACLE = 1.20   # a task metric this much worse than the oracle's is called out
+SAFE_RATE = 0.05         # a failure rate called safe (as the paper's "after learning it is safe")
 
 
 def is_learned(row_name: str) -> bool:
@@ -147,8 +148,11 @@ def comparison(name: str, cells: dict, goal: bool) -> str | None:
         o_ratio = task / o_task if np.isfinite(task) and np.isfinite(o_task) and o_task > 0 else float("nan")
         text += (f" The oracle: failures {_pct(o_rate)} ({100 * o_lo:.0f}-{100 * o_hi:.0f}%), {what} "
                  f"{_fmt(oracle, key, 2)}; learned/oracle {what} {o_ratio:.2f}x")
-        text += (f", more than {FAR_FROM_ORACLE:.1f}x: safe but far from the best this controller can do."
-                 if np.isfinite(o_ratio) and o_ratio > FAR_FROM_ORACLE else ".")
+        if np.isfinite(o_ratio) and o_ratio > FAR_FROM_ORACLE:
+            text += f", more than {FAR_FROM_ORACLE:.1f}x"
+            if rate <= max(o_rate, SAFE_RATE):
+                text += ": safe, but far from the best this controller can do"
+        text += "."
     return text
 
 
@@ -207,9 +211,9 @@ def document(report: dict, scenarios: dict, calibration_text: str = "") -> str:
     sentences = [comparison(name, cells, scenarios[name].task.kind == "goal")
                  for name, cells in report["cells"].items()]
     sentences = [s for s in sentences if s]
-    body = ["## Learning against the best non-learned controller and the oracle", "", *sentences, ""] \
+    body = ["## Learning against the best non-learned controller and the oracle", "", "\n\n".join(sentences), ""] \
         if sentences else []
-    figures = ["![failure rate against the task metric](figures/pareto.png)", ""]
+    figures = ["![failure rate against the task metric](figures/pareto.png)", "", ""]
     grid = any(report["cells"].values())
     text = "\n".join(header + body + (figures if grid else []))
     if grid:
