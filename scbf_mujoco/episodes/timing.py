@@ -2,7 +2,9 @@
 
 With the "iterations" budget (``[controller] budget``, the default) every solve does the same
 work on any machine, so two runs of a command with the same seeds give the same numbers in
-every file they write, except the fields named here, which measure time on the clock. The
+every file they write, except the fields named here, which measure time on the clock (and two
+that describe the invocation, not its numbers: the command line, and how many of a benchmark's
+cells it ran, fewer when it resumed). The
 CPU-time net that ends a looping solver is the one thing left that could make two runs
 differ; it is counted (``solver_health.net_cuts``), not hidden.
 """
@@ -21,6 +23,9 @@ TIMING_FIELDS = frozenset({
     "learning_wall_s",     # a learning seed's wall time (the multi-seed protocol)
     "deadline_misses",     # steps past their deadline on the wall clock
     "solve_ms",            # a soak record's per-step solve times
+    # not timings, but of the invocation rather than of the numbers (benchmark.json):
+    "command",             # the command line as typed (its --out differs between two runs compared)
+    "computed_cells",      # how many cells this invocation ran (fewer when it resumed)
 })
 
 
