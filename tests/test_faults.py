@@ -86,49 +86,49 @@ def _fill(disk: Path) -> None:
 RUN = ["scbf_mujoco.run", "tracking", "--rl-steps", "3", "--episode-steps", "10", "--eval-episodes", "2", "-q"]
 
 
-@pytest.fixture(scope="module")
-def uninterrupted_run(tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("whole") / "run"
-    finish([*RUN, "--out", str(out)])
-    return run_results(out)
+def _stopped_by(proc: subprocess.Popen, out: Path, fault: str, disk: Path) -> None:
+    """Wait until ``proc`` has written a checkpoint newer than the one it started from, put the
+    fault on its disk, and check that it stops with one line and loses nothing."""
+    checkpoint = out / "checkpoint.json"
+    before = checkpoint.read_text() if checkpoint.is_file() else None
+    deadline = time.monotonic() + 600
+    while proc.poll() is None and time.monotonic() < deadline and (
+            not checkpoint.is_file() or checkpoint.read_text() == before):
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before the fault: nothing was tested"
+    if fault == "full disk":
+        _fill(disk)
+    else:
+        subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
+    _, err = proc.communicate(timeout=600)
+    message = err.decode().strip().splitlines()
+    assert proc.returncode == EXIT_IO_ERROR, err.decode()[-2000:]
+    assert len(message) == 1 and "Traceback" not in message[0], message
+    assert str(out) in message[0] and "--resume" in message[0], message[0]
+    assert json.loads(checkpoint.read_text())["next_step"] >= 1          # the last checkpoint is whole
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+    if fault == "full disk":
+        (disk / "filler").unlink()
+    else:
+        subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fault", ["full disk", "read-only folder"])
-def test_a_full_disk_or_a_read_only_folder_stops_a_run_with_one_line_and_loses_nothing(tmp_path, fault,
-                                                                                       uninterrupted_run):
-    """In the middle of learning the output folder's disk fills up, or becomes read-only: the run
-    stops with one line naming the file, the last checkpoint is complete and no partial file is
-    left; with the fault gone, --resume finishes with the files of an uninterrupted run."""
+def test_a_full_disk_or_a_read_only_folder_stops_a_run_with_one_line_and_loses_nothing(tmp_path):
+    """In the middle of learning the output folder's disk fills up; after --resume it becomes
+    read-only: each time the run stops with one line naming the file, the last checkpoint is
+    complete and no partial file is left; with the fault gone, --resume finishes with the files
+    of an uninterrupted run."""
     disk = tmp_path / "disk"
     if not _mount_tmpfs(disk, "16m"):
         pytest.skip("mounting a small tmpfs needs root (CI runs as root)")
     try:
         out = disk / "run"
-        proc = start([*RUN, "--out", str(out)])
-        checkpoint = out / "checkpoint.json"
-        deadline = time.monotonic() + 600
-        while not checkpoint.is_file() and proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert proc.poll() is None, "the run ended before the fault: nothing was tested"
-        if fault == "full disk":
-            _fill(disk)
-        else:
-            subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
-        _, err = proc.communicate(timeout=600)
-        message = err.decode().strip().splitlines()
-        assert proc.returncode == EXIT_IO_ERROR, err.decode()[-2000:]
-        assert len(message) == 1 and "Traceback" not in message[0], message
-        assert str(out) in message[0] and "--resume" in message[0], message[0]
-        saved = json.loads(checkpoint.read_text())
-        assert saved["next_step"] >= 1
-        assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
-
-        if fault == "full disk":
-            (disk / "filler").unlink()
-        else:
-            subprocess.run(["mount", "-o", "remount,rw", str(disk)], check=True)
+        _stopped_by(start([*RUN, "--out", str(out)]), out, "full disk", disk)
+        _stopped_by(start([*RUN, "--resume", str(out)]), out, "read-only folder", disk)
         finish([*RUN, "--resume", str(out)])
-        assert run_results(out) == uninterrupted_run
+        whole = tmp_path / "whole"
+        finish([*RUN, "--out", str(whole)])
+        assert run_results(out) == run_results(whole)
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
