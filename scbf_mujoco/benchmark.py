@@ -91,6 +91,26 @@ def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
     return names
 
 
+def scenario_sources(text: str, names: Sequence[str], group, suite) -> list[str]:
+    """The scenarios of ``--scenarios``: shipped names, tags (their groups), ``.toml`` paths and
+    suite folders (every ``.toml`` in them), or ``all`` (the shipped ones); each once, in order."""
+    if text == "all":
+        return list(names)
+    sources: list[str] = []
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        if part.endswith(".toml"):
+            found = [part]
+        else:
+            found = group(part) or suite(part) or [part]
+        for source in found:
+            if source not in names and not source.endswith(".toml"):
+                raise ValueError(f"unknown scenario {source!r}; choose from {', '.join(names)}, a tag, a .toml "
+                                 "file, a folder of them, or all")
+            if source not in sources:
+                sources.append(source)
+    return sources
+
+
 def _check_controller_row(name: str, choices: Sequence[str]) -> None:
     """A row outside ``choices``: ``module:function``, or ``NAME@learned`` of a learnable NAME."""
     from .controllers import entry
@@ -166,11 +186,15 @@ def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: l
 # 5 seeds, the calibration of every scbf variant (the leaderboard in docs/). "quick": the same
 # tables (leaderboard with learned and oracle rows, calibration) on the paper's two scenarios at
 # small size (2 learning seeds of 2 RL steps, 4 episodes a cell, two eps, 3 fit rounds), a first
-# look in minutes, not results. Options given on the command line override a preset's.
+# look in minutes, not results. "heldout": the learner on the suite no default was tuned on
+# (scenarios/heldout/), nominal, learned from 3 seeds and oracle, 30 episodes a cell. Options
+# given on the command line override a preset's.
 SCBF_VARIANTS = "scbf-cantelli,scbf-gaussian,scbf-onestep,scbf-conformal"
 PRESETS: dict[str, dict] = {
     "full": dict(scenarios="all", controllers="all", episodes=50, learning_seeds="1-5", calibration=True,
                  calibration_controllers=SCBF_VARIANTS, calibration_episodes=100),
+    "heldout": dict(scenarios="heldout", controllers="scbf-cantelli,scbf-learned,oracle", episodes=30,
+                    learning_seeds="1-3"),
     "quick": dict(scenarios="paper", controllers="all", episodes=4, learning_seeds="1-2", rl_steps=2,
                   calibration=True, calibration_controllers="scbf-cantelli,scbf-conformal", epsilons="0.1,0.3",
                   calibration_episodes=4, fit_episodes=4, fit_rounds=3),
@@ -187,14 +211,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     import shlex
 
     from .episodes.runner import BACKENDS, usable_cores
-    from .problem.scenario import available, group
+    from .problem.scenario import available, group, suite
 
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=tuple(PRESETS),
-                        help="a named size: full (the docs' leaderboard) or quick (the same tables, small)")
-    parser.add_argument("--scenarios", help="comma list of scenario names or tags (paper, layouts), or all "
-                        "(default: paper)")
+                        help="full (the docs' leaderboard), quick (the same tables, small), heldout (the learner "
+                        "from scratch on the held-out suite scenarios/heldout/)")
+    parser.add_argument("--scenarios", help="comma list of scenario names, tags (paper, layouts), .toml files, "
+                        "suite folders (heldout, or a folder of yours), or all (default: paper)")
     parser.add_argument("--controllers", help=f"comma list of {', '.join(controller_names())}, NAME@learned, "
                         "module:function, or all (default: all)")
     parser.add_argument("--episodes", type=int, help="held-out episodes per cell (default 50)")
@@ -229,9 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .learning.multiseed import parse_seeds
 
     try:
-        expanded = [n for p in opt["scenarios"].split(",") for n in (group(p.strip()) or [p.strip()])]
-        scenario_names = parse_names("all" if opt["scenarios"] == "all" else ",".join(expanded), available(),
-                                     "scenario")
+        scenario_names = scenario_sources(opt["scenarios"], available(), group, suite)
         controllers = parse_names(opt["controllers"], controller_names(), "controller")
         calibrated = (parse_names(opt["calibration_controllers"], controller_names(), "controller")
                       if opt["calibration_controllers"] else controllers)
@@ -334,16 +357,16 @@ def _check_identity(out: Path, plan: Plan) -> None:
     write_json(path, mine)
 
 
-def _pending(plan: Plan, scenarios: dict) -> int:
-    """How many cells (grid cells, learned seeds' cells, calibration cells) are not on disk yet."""
+def _pending(plan: Plan, scenario_names: list[str]) -> int:
+    """How many cells (grid cells, calibration cells) are not on disk yet."""
     out = plan.out
     n = 0
-    for s in plan.scenarios:
+    for s in scenario_names:
         for c in plan.controllers:
             if not cell_path(out, s, c).is_file():
                 n += 1
     if plan.calibration is not None:
-        for s in plan.scenarios:
+        for s in scenario_names:
             for c in _calibrated(plan):
                 for eps in plan.calibration.epsilons:
                     if not (out / "calibration" / s / f"{c}-eps-{eps:g}.json").is_file():
@@ -372,7 +395,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
         if not quiet:
             tqdm.write(message, file=sys.stderr)
 
-    scenario_names, controller_names = list(plan.scenarios), list(plan.controllers)
+    controller_names = list(plan.controllers)
     out, workers, backend, calibration = plan.out, plan.workers, plan.backend, plan.calibration
     learning_seeds, learned_dirs = list(plan.learning_seeds), dict(plan.learned_dirs)
     episodes, seed = plan.episodes, plan.seed
@@ -380,11 +403,15 @@ def run(plan: Plan, quiet: bool = False) -> int:
     out.mkdir(parents=True, exist_ok=True)
     _check_identity(out, plan)
     seeds = evaluation_seeds(seed, episodes)
-    scenarios = {name: load(name) for name in scenario_names}
+    loaded = [load(source) for source in plan.scenarios]          # names or files: keyed by their names
+    scenario_names = [sc.name for sc in loaded]
+    if len(set(scenario_names)) < len(scenario_names):
+        raise SystemExit(f"python -m scbf_mujoco.benchmark: two scenarios share a name ({', '.join(scenario_names)})")
+    scenarios = dict(zip(scenario_names, loaded))
     if plan.episode_steps is not None:
         scenarios = {name: sc.replace(episode_steps=plan.episode_steps) for name, sc in scenarios.items()}
     version = code_version()
-    pending = _pending(plan, scenarios)
+    pending = _pending(plan, scenario_names)
     if pending == 0 and (out / "benchmark.json").is_file():
         report = json.loads((out / "benchmark.json").read_text())
         if report.get("plan") == _plan_record(plan):

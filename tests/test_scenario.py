@@ -93,3 +93,66 @@ def load_text(text: str):
     from scbf_mujoco.problem.scenario import parse, tomllib
 
     return parse(tomllib.loads(text), source="t.toml")
+
+
+def test_the_held_out_suite_is_shipped_with_the_defaults_and_is_runnable(tmp_path):
+    """Six fixed layouts, both tasks, 1-5 obstacles, radii under-, over- and exactly told, eps
+    0.05-0.3, and no [controller] or [learning] table (the learner runs with its defaults); each
+    builds the nominal controller, which plans around its obstacles."""
+    from scbf_mujoco.benchmark import scenario_sources
+    from scbf_mujoco.control.mpc import StochasticCbfMpc
+    from scbf_mujoco.problem.scenario import group, suite, tomllib
+
+    files = suite("heldout")
+    assert len(files) == 6 and set(available()).isdisjoint(Path(f).stem for f in files)
+    assert scenario_sources("heldout", available(), group, suite) == files
+    scenarios = [load(f) for f in files]
+    kinds = {s.task.kind for s in scenarios}
+    told = {("under" if o.believed_radius < o.radius else "over" if o.believed_radius > o.radius else "exact")
+            for s in scenarios for o in s.obstacles}
+    assert kinds == {"tracking", "goal"} and told == {"under", "over", "exact"}
+    assert {len(s.obstacles) for s in scenarios} == {1, 2, 3, 4, 5}
+    assert min(s.epsilon for s in scenarios) == 0.05 and max(s.epsilon for s in scenarios) == 0.3
+    for path, sc in zip(files, scenarios):
+        table = tomllib.loads(Path(path).read_text())
+        assert "controller" not in table and "learning" not in table, path
+        assert sc.tags == ("heldout",)
+        controller = StochasticCbfMpc(sc, compiled=False, isolate=False)
+        try:
+            u = controller.act(sc.x0, 0.0)
+            assert controller.last_stats.success and u[0] >= 0.0, (sc.name, controller.last_stats)
+        finally:
+            controller.close()
+
+
+def test_where_a_file_says_nothing_the_learner_takes_the_shipped_scenarios_settings():
+    """The derived defaults are the settings tuned on the shipped scenarios of the same task: equal
+    to tracking's and sidewalk's tables, and to the goal tasks' but for the proximity margin (sized
+    from the obstacles) and path planning's smaller batch; a file without [learning] gets them,
+    a file with part of one gets them for the rest; small eps grows the batch."""
+    import dataclasses
+
+    from scbf_mujoco.problem.scenario import derived_learning, parse, to_dict, tomllib
+
+    for name in ("tracking", "sidewalk"):
+        sc = load(name)
+        assert derived_learning(sc.task, sc.obstacles, sc.layout, sc.epsilon) == sc.learning, name
+    for name in ("path_planning", "forest_sparse", "forest_dense", "crossing"):
+        sc = load(name)
+        derived = dataclasses.asdict(derived_learning(sc.task, sc.obstacles, sc.layout, sc.epsilon))
+        shipped = dataclasses.asdict(sc.learning)
+        differ = {k for k in derived if derived[k] != shipped[k]}
+        assert differ <= {"proximity_margin", "episodes_per_step", "learn", "rl_steps"}, (name, differ)
+        assert abs(derived["proximity_margin"] - shipped["proximity_margin"]) <= 0.011, name
+    data = to_dict(load("path_planning"))
+    del data["learning"]
+    bare = parse(data, source="bare.toml")
+    assert bare.learning == derived_learning(bare.task, bare.obstacles, bare.layout, bare.epsilon)
+    assert bare.learning.proximity_penalty == 200.0 and bare.learning.tracking_weight == 0.1
+    data["learning"] = {"rl_steps": 7}
+    part = parse(data, source="part.toml")
+    assert part.learning == dataclasses.replace(bare.learning, rl_steps=7)
+    data["epsilon"] = 0.05
+    del data["learning"]
+    assert parse(data, source="rare.toml").learning.episodes_per_step == 2 * bare.learning.episodes_per_step
+    assert "learning" not in tomllib.loads((scenario_dir() / "heldout" / "goal4_exact.toml").read_text())

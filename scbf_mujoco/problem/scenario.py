@@ -453,8 +453,38 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
     return c
 
 
-def _parse_learning(r: _Reader) -> LearningConfig:
+RARE_EPS = 0.1            # below this eps, contacts are rare enough to need a larger batch
+
+
+def derived_learning(task: Task, obstacles: tuple[Obstacle, ...], layout: LayoutConfig | None,
+                     epsilon: float) -> LearningConfig:
+    """The learner's settings where a scenario file says nothing: those tuned on the shipped
+    scenarios of the same task, in the scale of this scenario's obstacles and eps.
+
+    Tracking (``tracking``, ``sidewalk``): the tracking error dominates the RL cost and contacts
+    last many steps, so Monte Carlo advantage targets (``critic_lambda = 1``), wide exploration of
+    the heading rate, 6 episodes a step. Goal tasks (``path_planning``, the forests, ``crossing``):
+    rare grazes are invisible to a small batch unless the RL cost sees the clearance, so a
+    proximity term with a margin of 15% of the obstacles' median radius (0.05 m on the shipped
+    ones), a low tracking weight, 4 episodes a step. Both: 30 RL steps at a learning rate of 0.05.
+    Where eps < RARE_EPS the batch grows as RARE_EPS / eps (rarer violations need more episodes
+    to be seen at all)."""
     d = LearningConfig()
+    radii = [o.radius for o in obstacles] or ([sum(layout.radius) / 2] if layout is not None else [0.3])
+    radius = sorted(radii)[len(radii) // 2]
+    batch = 6 if task.kind == "tracking" else 4
+    batch = int(math.ceil(batch * max(1.0, RARE_EPS / epsilon)))
+    common = dict(rl_steps=30, episodes_per_step=batch, learning_rate=0.05, discount=0.97, exploration_decay=0.97,
+                  input_weight=0.01, collision_penalty=50.0, violation_penalty=50.0)
+    if task.kind == "tracking":
+        return dataclasses.replace(d, **common, tracking_weight=1.0, exploration_std=(0.05, 0.3), critic_lambda=1.0)
+    return dataclasses.replace(d, **common, tracking_weight=0.1, exploration_std=(0.05, 0.15),
+                   proximity_margin=round(0.15 * radius, 3), proximity_penalty=200.0)
+
+
+def _parse_learning(r: _Reader, d: LearningConfig | None = None) -> LearningConfig:
+    """The [learning] table; a key it does not name takes ``d`` (default :class:`LearningConfig`)."""
+    d = LearningConfig() if d is None else d
     learn = r.raw("learn", list(d.learn))
     if not isinstance(learn, list) or not learn or not all(isinstance(s, str) for s in learn):
         raise r.fail("learn", f"must be a non-empty list of parameter groups, got {learn!r}")
@@ -518,7 +548,7 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     ir.finish()
     layout = _parse_layout(top.sub("layout")) if top.has("layout") else None
     controller = _parse_controller(top.sub("controller"), Ts, len(obstacles), layout)
-    learning = _parse_learning(top.sub("learning"))
+    learning = _parse_learning(top.sub("learning"), derived_learning(task, obstacles, layout, epsilon))
     br = top.sub("baselines")
     baselines = BaselinesConfig(cbf_gamma=br.number("cbf_gamma", controller.kappa[0], gt=0.0, le=1.0),
                                 qp_gamma=br.number("qp_gamma", controller.kappa[0], gt=0.0, le=1.0))
@@ -551,6 +581,16 @@ def scenario_dir() -> Traversable:
 def available() -> list[str]:
     """Names of the scenarios shipped in ``scenarios/``."""
     return sorted(p.name.removesuffix(".toml") for p in scenario_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def suite(name_or_path: str | Path) -> list[str]:
+    """The scenario files of a suite folder, sorted: a folder shipped in ``scenarios/`` by name
+    (``heldout``: the learner's held-out suite) or a folder of the user's; [] when it is neither."""
+    shipped = scenario_dir() / str(name_or_path)
+    folder = shipped if shipped.is_dir() else Path(name_or_path)
+    if not folder.is_dir():
+        return []
+    return sorted(str(p) for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
 def group(tag: str) -> list[str]:
