@@ -20,6 +20,9 @@ from scbf_mujoco.sim.geometry import reference_error
 
 SLOW_OK = {"compiled": False, "deadline_ms": 5000.0, "isolate": False}   # solutions, not timing
 DRAWS = 10_000
+# path planning as far as past both obstacles (x = 1.8 and 3.5 m; the goal is at 5 m): where the
+# chance constraint is active, at half the episode
+PASSING = load("path_planning").replace(episode_steps=60)
 
 
 def closed_loop_step(ctrl: StochasticCbfMpc) -> ca.Function:
@@ -141,7 +144,7 @@ def test_chance_records_are_the_condition_at_the_realised_poses():
 def test_a_fit_is_written_and_the_scenario_names_it(tmp_path):
     """A small fit end to end; the conformal controller reads its beta from the scenario's file,
     and refuses a file fitted at another eps or none at all."""
-    record = calibration.fit("path_planning", 0.3, episodes=8, rounds=2, workers=1, log=print, method="quantile")
+    record = calibration.fit(PASSING, 0.3, episodes=8, rounds=2, workers=1, log=print, method="quantile")
     assert record["eps"] == 0.3 and len(record["rounds"]) == 2 and record["method"] == "quantile"
     assert record["rounds"][1]["beta"] == record["rounds"][0]["next_beta"]
     assert record["last_proposal"] == record["rounds"][1]["next_beta"] and np.isfinite(record["beta"])
@@ -201,7 +204,7 @@ def test_the_logistic_model_matches_scipy_and_finds_a_known_root():
 def test_a_frequency_fit_moves_beta_towards_the_root():
     """Two small rounds of the default method: each round's beta is the previous proposal, within
     the step bounds; the fitted beta is finite and in [0, BETA_MAX]."""
-    record = calibration.fit("path_planning", 0.2, episodes=6, rounds=2, workers=1, log=print)
+    record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=print)
     assert record["method"] == "frequency" and len(record["rounds"]) == 2
     first, second = record["rounds"]
     assert second["beta"] == first["next_beta"]
