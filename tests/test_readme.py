@@ -29,3 +29,12 @@ def test_nothing_in_the_repository_points_outside_it():
     if found.returncode == 128:          # not a git checkout (an unpacked sdist): nothing to check against
         return
     assert found.stdout.strip() == "", found.stdout
+
+
+def test_the_readme_has_the_block_the_benchmark_generates():
+    """`benchmark --preset full --readme README.md` replaces exactly one block."""
+    from scbf_mujoco.reporting.leaderboard import replace_block
+
+    replaced = replace_block(README, "headline", "| table |\n")
+    assert "| table |\n<!-- end generated: headline -->" in replaced
+    assert replaced.replace("| table |\n", "") != README          # the old content was taken out
