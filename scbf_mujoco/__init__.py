@@ -19,6 +19,11 @@ if _os.environ.get("MUJOCO_GL") in ("egl", "osmesa"):
 
 try:  # MuJoCo starts its GL backend when imported; say plainly what to do when that fails
     import mujoco as _mujoco  # noqa: E402,F401
+except ModuleNotFoundError as _err:
+    if _err.name != "mujoco":
+        raise
+    raise ImportError("scbf_mujoco needs MuJoCo, which is not installed in this Python "
+                      "(pip install scbf-mujoco, or pip install -e . in a checkout)") from _err
 except Exception as _err:  # PyOpenGL raises AttributeError, OSError or ImportError here
     raise ImportError(
         f"MuJoCo could not start its GL backend MUJOCO_GL={_os.environ.get('MUJOCO_GL')!r} "

@@ -156,3 +156,13 @@ def test_missing_gl_backend_gives_a_clear_message():
     assert "libosmesa6" in text and "MUJOCO_GL" in text, text
     last = proc.stderr.strip().splitlines()[-1] if proc.returncode else out
     assert "libosmesa6" in last, last
+
+
+def test_a_python_without_mujoco_is_told_to_install_it_not_to_fix_its_gl():
+    import subprocess
+    import sys
+    code = "import sys\nsys.modules['mujoco'] = None\nimport scbf_mujoco\n"       # as if not installed
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "needs MuJoCo, which is not installed" in last, proc.stderr
+    assert "GL backend" not in last
