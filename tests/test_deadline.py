@@ -346,3 +346,18 @@ def test_a_bounded_solve_gives_back_the_cores_it_pinned_to(planner):
     within(30, planner.act, np.array([0.5, 0.0, 0.0]), 0.0)
     assert planner.last_stats.attempts                 # a solver was asked (answered or cut off)
     assert os.sched_getaffinity(0) == before           # the solve pinned the parent and let it go
+
+
+def test_a_replacement_solver_process_is_warmed_and_kept_while_it_warms(realtime_planner):
+    """A killed child's replacement first solves the warm-up request; an attempt that runs out
+    of time meanwhile is a timeout that keeps it (killing it would fork another as cold), and the
+    next attempt is answered by that same, now warm, process."""
+    fatrop = realtime_planner.solvers["fatrop"]
+    p = realtime_planner.parameters(np.zeros(3), 0.0, realtime_planner.theta0)
+    guess = np.asarray(realtime_planner.ocp.initial_guess(p)).ravel()
+    fatrop._kill(wait=False)
+    early = fatrop.solve(guess, p, 1e-4)
+    assert early.outcome == "timeout" and "warm-up" in early.status, early
+    warming = fatrop._process.pid
+    later = within(30, fatrop.solve, guess, p, 5.0)
+    assert later.success and fatrop._process.pid == warming

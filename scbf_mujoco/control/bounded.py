@@ -231,11 +231,15 @@ class BoundedSolver:
         self._cpu_clock = None
         self._warm_up = warm_up
         self._dead: list = []            # killed children, reaped when the next one starts
+        self._started = 0.0              # when the current child was forked
 
     # ------------------------------------------------------------------ the child
     def _start(self, warm: bool = False) -> None:
-        """Fork a child; with ``warm`` it first solves the warm-up request (not on restarts:
-        there it would compete for the cores with the solver that takes over)."""
+        """Fork a child; with ``warm`` it first solves the warm-up request. Replacements are
+        warmed too: a fresh child's first solve pays for copying the parent's memory on write
+        (measured: more than the first-choice limit with a 3 GB parent), and a cold replacement
+        cut off in that first solve was killed and replaced by another as cold, so one late
+        step became many. A warming child that runs out of an attempt's time is kept."""
         if self._buffers is None:
             self._buffers = _Buffers(self._n_w, self._n_p, self._n_g)
         for process in self._dead:
@@ -249,6 +253,7 @@ class BoundedSolver:
         process.start()
         child.close()
         self._process, self._conn, self._ready = process, parent, not (warm and self._warm_up is not None)
+        self._started = time.perf_counter()
         self._cpu_clock = _cpu_clock_of(process.pid)
         self._finalizer = weakref.finalize(self, _kill, process, parent)
 
@@ -320,12 +325,16 @@ class BoundedSolver:
         if not self.bounded:
             return self._solve_here(x0, p, start)
         if self._process is None:
-            self._start()
+            self._start(warm=True)
         elif not self._process.is_alive():          # died between requests
             self.restarts += 1
             self._kill(wait=False)
-            self._start()
+            self._start(warm=True)
         reply, ready = None, self._wait_ready(time_limit_s - (time.perf_counter() - start))
+        if not ready and self._process.is_alive() and time.perf_counter() - self._started < WARM_UP_LIMIT_S:
+            # still in its warm-up solve: out of time for this attempt, but kept, warm for the next
+            return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the new solver "
+                           "process is still in its warm-up solve", 0, 1000 * (time.perf_counter() - start))
         cpu0 = cpu1 = float("nan")
         if ready:
             a = self._buffers.arrays
@@ -343,8 +352,6 @@ class BoundedSolver:
                 reply, ready = None, True                 # the child died under the solve
             finally:
                 released()
-        elif self._process.is_alive():
-            ready = False                                 # still warming up: out of time
         ms = 1000 * (time.perf_counter() - start)
         cpu_ms = 1000 * (cpu1 - cpu0)
         if reply is None:
