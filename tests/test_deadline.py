@@ -15,7 +15,6 @@ import pytest
 
 from scbf_mujoco.control.controller import solver_health
 from scbf_mujoco.control.mpc import StochasticCbfMpc, fixed_obstacles, obstacle_slots
-from scbf_mujoco.episodes.rollout import run_episode
 from scbf_mujoco.problem.scenario import ScenarioError
 from scbf_mujoco.sim.env import ScbfEnv
 
@@ -233,16 +232,36 @@ def realtime_planner():
     ctrl.close()
 
 
-def test_episode_counts_solver_health(realtime_planner):
-    planner = realtime_planner
-    env = ScbfEnv("path_planning", episode_steps=15)
-    ep = within(300, run_episode, env, planner, seed=3)
-    h = ep.metrics["solver_health"]
+REALTIME_EPISODE = """
+import json
+from scbf_mujoco.control.mpc import StochasticCbfMpc
+from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.sim.env import ScbfEnv
+planner = StochasticCbfMpc("path_planning", budget="wall")
+ep = run_episode(ScbfEnv("path_planning", episode_steps=15), planner, seed=3)
+print(json.dumps({"health": ep.metrics["solver_health"], "deadline_ms": planner.deadline_ms,
+                  "steps": [(round(s.solve_ms, 1), s.attempts) for s in ep.stats]}))
+planner.close()
+"""
+
+
+def test_episode_counts_solver_health():
+    """The real-time configuration in a process of its own, as a robot's controller runs: every
+    step within its deadline, and the solver health counts every solve. (Not in the test
+    process: after a hundred tests it holds gigabytes, and forking a solver process from it, or
+    a killed one's exit, costs tens of milliseconds; see the replacement test below.)"""
+    import json
+    import subprocess
+    import sys
+
+    done = within(300, subprocess.run, [sys.executable, "-c", REALTIME_EPISODE], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    h, steps = result["health"], result["steps"]
     assert h["solves"] == 15
     assert h["first_choice_ok"] + h["first_choice_failed"] == 15
-    steps = [(round(s.solve_ms, 1), s.attempts) for s in ep.stats]
     assert h["deadline_misses"] == 0, steps
-    assert all(s.solve_ms <= planner.deadline_ms for s in ep.stats), steps
+    assert all(ms <= result["deadline_ms"] for ms, _ in steps), steps
 
 
 def test_unbounded_mode_still_solves():
