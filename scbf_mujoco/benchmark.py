@@ -40,9 +40,9 @@ import numpy as np
 from .episodes.metrics import over_seeds
 from .learning.calibration import EPSILONS, FIT_EPISODES, ROUNDS
 from .problem.files import reports_os_errors
+from .reporting.leaderboard import LEARNED_SUFFIX  # a row: a learnable controller with theta learned per seed
 
 SCBF = ("scbf-cantelli", "scbf-gaussian")      # the paper's back-offs
-LEARNED_SUFFIX = "@learned"                     # a row: a learnable controller with theta learned per seed
 ALIASES = {"scbf-learned": "scbf-cantelli@learned"}   # the paper's controller, learned (the row's old name)
 
 
@@ -91,9 +91,12 @@ def parse_names(text: str, choices: Sequence[str], what: str) -> list[str]:
     return names
 
 
-def scenario_sources(text: str, names: Sequence[str], group, suite) -> list[str]:
+def scenario_sources(text: str) -> list[str]:
     """The scenarios of ``--scenarios``: shipped names, tags (their groups), ``.toml`` paths and
     suite folders (every ``.toml`` in them), or ``all`` (the shipped ones); each once, in order."""
+    from .problem.scenario import available, group, suite
+
+    names = available()
     if text == "all":
         return list(names)
     sources: list[str] = []
@@ -211,7 +214,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     import shlex
 
     from .episodes.runner import BACKENDS, usable_cores
-    from .problem.scenario import available, group, suite
 
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
@@ -254,7 +256,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .learning.multiseed import parse_seeds
 
     try:
-        scenario_names = scenario_sources(opt["scenarios"], available(), group, suite)
+        scenario_names = scenario_sources(opt["scenarios"])
         controllers = parse_names(opt["controllers"], controller_names(), "controller")
         calibrated = (parse_names(opt["calibration_controllers"], controller_names(), "controller")
                       if opt["calibration_controllers"] else controllers)

@@ -101,11 +101,11 @@ def test_the_held_out_suite_is_shipped_with_the_defaults_and_is_runnable(tmp_pat
     builds the nominal controller, which plans around its obstacles."""
     from scbf_mujoco.benchmark import scenario_sources
     from scbf_mujoco.control.mpc import StochasticCbfMpc
-    from scbf_mujoco.problem.scenario import group, suite, tomllib
+    from scbf_mujoco.problem.scenario import suite, tomllib
 
     files = suite("heldout")
     assert len(files) == 6 and set(available()).isdisjoint(Path(f).stem for f in files)
-    assert scenario_sources("heldout", available(), group, suite) == files
+    assert scenario_sources("heldout") == files
     scenarios = [load(f) for f in files]
     kinds = {s.task.kind for s in scenarios}
     told = {("under" if o.believed_radius < o.radius else "over" if o.believed_radius > o.radius else "exact")
