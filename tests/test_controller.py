@@ -240,6 +240,18 @@ def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
     np.testing.assert_array_equal(a.lam_g, b.lam_g)
 
 
+def test_native_code_is_cached_per_processor_and_portable_code_is_not(monkeypatch):
+    from scbf_mujoco.control import codegen
+    native, portable = codegen.DEFAULT_CFLAGS.split(), codegen.PORTABLE_CFLAGS.split()
+    here = codegen.cache_key(b"int f;", native)
+    assert here == codegen.cache_key(b"int f;", native) != codegen.cache_key(b"int g;", native)
+    assert here != codegen.cache_key(b"int f;", portable)
+    portable_here = codegen.cache_key(b"int f;", portable)
+    monkeypatch.setattr(codegen, "processor_identity", lambda: "model name : another processor")
+    assert codegen.cache_key(b"int f;", native) != here                  # another processor, another library
+    assert codegen.cache_key(b"int f;", portable) == portable_here       # portable code is shared
+
+
 def test_in_place_evaluation_equals_a_keyword_call():
     x, y = ca.SX.sym("x", 3), ca.SX.sym("y", 2)
     f = ca.Function("f", [x, y], [ca.vertcat(ca.horzcat(x[0] * y[0], ca.sin(x[1])), ca.horzcat(x[2], y[1] ** 2)),

@@ -6,13 +6,16 @@ hash of the source, and later solvers load the library instead of interpreting
 the expression graph (about 2x faster here). Set ``SCBF_MUJOCO_COMPILE=0`` to
 switch compilation off, ``SCBF_MUJOCO_CACHE`` to move the cache (default
 ``~/.cache/scbf_mujoco``), ``SCBF_MUJOCO_CFLAGS`` to change the optimisation flags
-(default ``DEFAULT_CFLAGS``; the flags are part of the cache key).
+(default ``DEFAULT_CFLAGS``; the flags, and with ``-march=native`` the processor, are part
+of the cache key).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -31,12 +34,37 @@ def enabled() -> bool:
     return shutil.which(os.environ.get("CC", "gcc")) is not None
 
 
-DEFAULT_CFLAGS = "-O1"
+# -march=native: the callbacks in this processor's instructions (a Hessian call 0.098 -> 0.062 ms
+# here); -ffp-contract=off: no fused multiply-adds, so the same numbers to the last bit as
+# plain -O1 and as the interpreted callbacks; -O1: compiling takes 18-21 s, -O2 and -O3 55-63 s.
+DEFAULT_CFLAGS = "-O1 -march=native -ffp-contract=off"
+PORTABLE_CFLAGS = "-O1"      # where the compiler does not know -march=native
 
 
 def compiler_flags() -> list[str]:
     """The optimisation flags for generated code (``SCBF_MUJOCO_CFLAGS`` or the default)."""
     return os.environ.get("SCBF_MUJOCO_CFLAGS", DEFAULT_CFLAGS).split()
+
+
+@functools.cache
+def processor_identity() -> str:
+    """What -march=native compiles for: the processor's model and instruction-set flags (Linux), or
+    what the platform module says. A cache shared by machines of other processors never hands one
+    of them a library with instructions it lacks."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    wanted = [line for line in lines if line.split(":")[0].strip() in ("model name", "flags", "Features", "CPU part")]
+    described = sorted(set(wanted)) or [platform.machine(), platform.processor()]
+    return "\n".join(described)
+
+
+def cache_key(source: bytes, flags: list[str]) -> str:
+    """The library's name in the cache: its source, its flags and, for native code, the processor."""
+    native = any(flag.startswith(("-march=native", "-mcpu=native", "-mtune=native")) for flag in flags)
+    identity = processor_identity().encode() if native else b""
+    return hashlib.sha256(source + " ".join(flags).encode() + identity).hexdigest()[:20]
 
 
 def cache_dir() -> Path:
@@ -57,17 +85,27 @@ def _cached_build(prefix: str, write_source, quiet: bool) -> Path:
             os.chdir(cwd)
         source = Path(tmp) / f"{prefix}.c"
         flags = compiler_flags()
-        digest = hashlib.sha256(source.read_bytes() + " ".join(flags).encode()).hexdigest()[:20]
-        library = directory / f"{prefix}_{digest}.so"
+        library = directory / f"{prefix}_{cache_key(source.read_bytes(), flags)}.so"
         if not library.exists():
             if not quiet:
                 print(f"scbf_mujoco: compiling {prefix} once ({source.stat().st_size // 1024} KiB of C); "
                       f"cached in {directory}", file=sys.stderr, flush=True)
             # One temporary name per process: two may compile the same library at once.
             with atomic_path(library, suffix=f".{os.getpid()}.tmp") as partial:   # never half-written
-                subprocess.run([os.environ.get("CC", "gcc"), *flags, "-shared", "-fPIC", str(source), "-o",
-                                str(partial)], check=True, capture_output=True)
+                _compile(source, partial, flags)
     return library
+
+
+def _compile(source: Path, library: Path, flags: list[str]) -> None:
+    command = [os.environ.get("CC", "gcc"), "-shared", "-fPIC", str(source), "-o", str(library)]
+    try:
+        subprocess.run(command[:1] + flags + command[1:], check=True, capture_output=True)
+    except subprocess.CalledProcessError:
+        if " ".join(flags) != DEFAULT_CFLAGS:
+            raise                            # flags the user asked for: their error is theirs to see
+        # A compiler without -march=native (some clang and cross compilers): the portable flags,
+        # the same numbers, slower callbacks.
+        subprocess.run(command[:1] + PORTABLE_CFLAGS.split() + command[1:], check=True, capture_output=True)
 
 
 def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:

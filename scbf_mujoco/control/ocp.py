@@ -257,12 +257,7 @@ def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footpri
             else:
                 C = cbf.cbf_gradient(xs, x_next, c_k, safe_radius, th.kappa[i], c_next)  # eq. (20)
                 std = cbf.paper_std(C, Sigma)                                        # (18b)
-            if __import__("os").environ.get("SCBF_FORM") == "square":
-                wv = value + slack
-                var = std ** 2 if variance == "one_step" else ca.mtimes([C, Sigma, C.T])
-                row = wv * ca.fabs(wv) - beta ** 2 * var
-            else:
-                row = value + slack - beta * std                                         # eq. (21d) >= 0
+            row = value + slack - beta * std                                             # eq. (21d) >= 0
             conditions.append(value)
             stds.append(std)
             given.append(cbf.cbf(xs, x_given, c_k, safe_radius, th.kappa[i], c_next))
