@@ -52,14 +52,24 @@ def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) 
     """The learner's DPG estimate from one RL step's batch of exploring episodes, and the step
     the learner takes with it (its line search on J included; zero when it rejects)."""
     from .episodes.runner import SerialRunner
-    from .learning import TrustRegion, batch_J, dpg_gradient, exploration_std, exploring_episodes, line_search
+    from .learning import (
+        TrustRegion,
+        batch_J,
+        contact_steps,
+        dpg_gradient,
+        exploration_std,
+        exploring_episodes,
+        line_search,
+    )
     env, ctrl = _setup(scenario)
     runner = SerialRunner(env, ctrl)
     mask = ctrl.layout.mask(scenario.learning.learn)
     episodes = exploring_episodes(runner, scenario, theta, step, seed)
     grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
     J = batch_J(episodes, scenario.learning.discount)
-    new_theta = line_search(runner, ctrl, theta, grad, J, TrustRegion.for_scenario(scenario), mask, step, seed)[0]
+    contacts = contact_steps(episodes) if scenario.learning.guard_contacts else None
+    new_theta = line_search(runner, ctrl, theta, grad, J, TrustRegion.for_scenario(scenario), mask, step, seed,
+                            contacts=contacts).theta
     return grad, new_theta - theta
 
 

@@ -242,3 +242,34 @@ def test_short_learning_run_lowers_J_from_several_seeds(tmp_path, seed):
     after, _ = evaluate(SerialRunner(env, ctrl), result.theta, seeds)
     print(f"seed {seed}: held-out closed-loop cost {before['closed_loop_cost']:.3f} -> {after['closed_loop_cost']:.3f}")
     assert after["closed_loop_cost"] < before["closed_loop_cost"]
+
+
+def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
+    """Tracking without contact penalties, believed radii 0.40 m (true 0.35): shrinking them
+    shortens the detour, so J falls, and brings the robot into contact. Unguarded, the line
+    search keeps that step; guarded (the default), it refuses it on the same episodes."""
+    sc = load("tracking")
+    sc = sc.replace(episode_steps=80, learning=dataclasses.replace(
+        sc.learning, collision_penalty=0.0, violation_penalty=0.0, episodes_per_step=2))
+    assert sc.learning.guard_contacts
+    ctrl = StochasticCbfMpc(sc, isolate=False)
+    try:
+        runner = SerialRunner(ScbfEnv(sc), ctrl)
+        mask = ctrl.layout.mask(["radius"])
+        theta = ctrl.theta0.copy()
+        theta[mask] = 0.40
+        batch = learning.exploring_episodes(runner, sc, theta, 0, 7, sensitivities=False)
+        J, contacts = learning.batch_J(batch, sc.learning.discount), learning.contact_steps(batch)
+        assert contacts == 0
+        grad = mask.astype(float)                  # descent shrinks both radii
+        free = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(0.6, 0.01, 1.0), mask, 0, 7, sc)
+        assert free.accepted and free.J < J and np.all(free.theta[mask] < 0.40)
+        replay = learning.exploring_episodes(runner, sc, free.theta, 0, 7, sensitivities=False)
+        assert learning.contact_steps(replay) > contacts and free.contacts is None
+        guarded = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(0.6, 0.01, 1.0), mask, 0,
+                                       7, sc, contacts=contacts)
+        assert not guarded.accepted and guarded.refused_for_contacts >= 1
+        np.testing.assert_array_equal(guarded.theta, theta)
+        assert guarded.J == J and guarded.contacts == contacts
+    finally:
+        ctrl.close()

@@ -20,11 +20,19 @@ from .critic import (
 from .dpg import LearningRun, learn, rl_step
 from .errors import LearningError
 from .exploration import CentredExploration, exploration_std, exploring_episodes, exploring_jobs
-from .optimiser import TrustRegion, batch_J, discounted_cost, line_search, parameter_scale
+from .optimiser import (
+                     LineSearchResult,
+                     TrustRegion,
+                     batch_J,
+                     contact_steps,
+                     discounted_cost,
+                     line_search,
+                     parameter_scale,
+)
 
 __all__ = [
-    "CHECKPOINT", "Batch", "CentredExploration", "LearningError", "LearningResult", "LearningRun", "TrustRegion",
-    "advantage_targets", "batch_J", "batch_from_episodes", "compatible_weights", "discounted_cost",
-    "dpg_gradient", "exploration_std", "exploring_episodes", "exploring_jobs", "learn", "line_search", "lstd_value",
-    "parameter_scale", "policy_gradient", "read_checkpoint", "rl_step", "value_features",
+    "CHECKPOINT", "Batch", "CentredExploration", "LearningError", "LearningResult", "LearningRun", "LineSearchResult",
+    "TrustRegion", "advantage_targets", "batch_J", "batch_from_episodes", "compatible_weights", "contact_steps",
+    "discounted_cost", "dpg_gradient", "exploration_std", "exploring_episodes", "exploring_jobs", "learn",
+    "line_search", "lstd_value", "parameter_scale", "policy_gradient", "read_checkpoint", "rl_step", "value_features",
 ]

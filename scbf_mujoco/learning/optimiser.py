@@ -1,5 +1,6 @@
 """The update (28): a step along the estimated gradient in scaled coordinates, kept only
-where J, re-measured on common random numbers, falls (a trust region with a line search)."""
+where J, re-measured on common random numbers, falls and the contacts do not rise (a trust
+region with a line search)."""
 
 from __future__ import annotations
 
@@ -79,24 +80,54 @@ def batch_J(episodes: list[Episode], gamma: float) -> float:
     return float(np.mean([discounted_cost(ep.costs, gamma) for ep in episodes]))
 
 
+def contact_steps(episodes: list[Episode]) -> int:
+    """Steps in contact with an obstacle, summed over a batch (MuJoCo's contacts, not the model's)."""
+    return int(sum(ep.metrics["collision_steps"] for ep in episodes))
+
+
+@dataclass(frozen=True)
+class LineSearchResult:
+    """What the line search kept: theta (the old one when rejected), its J, the tries, the step
+    length (0 when rejected), the kept theta's contact steps on the common random numbers (None
+    unguarded), and how many tries lowered J but were refused for more contact steps."""
+
+    theta: np.ndarray
+    J: float
+    tries: int
+    length: float
+    contacts: int | None
+    refused_for_contacts: int
+
+    @property
+    def accepted(self) -> bool:
+        return self.length != 0.0
+
+
 def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, grad: np.ndarray, J: float,
                 region: TrustRegion, mask: np.ndarray, step: int, seed: int,
-                scenario: Scenario | None = None) -> tuple[np.ndarray, float, int, float]:
+                scenario: Scenario | None = None, contacts: int | None = None) -> LineSearchResult:
     """The update (28) along the scaled gradient, kept only where J, re-measured on RL step
-    ``step``'s noise and exploration seeds (common random numbers), falls below the batch's J.
-
-    Returns the new theta (theta itself when rejected), its J, the tries and the step length
-    taken (0 when rejected); updates the trust region."""
+    ``step``'s noise and exploration seeds (common random numbers), falls below the batch's J,
+    and, given ``contacts`` (the batch's contact steps at theta), where the candidate has no more
+    contact steps on those episodes: a lower J bought with contact (a cheaper path that grazes)
+    is not a step a safety-critical learner keeps. Updates the trust region."""
     scenario = scenario or controller.scenario
     gamma = scenario.learning.discount
     direction = region.direction(grad, parameter_scale(controller.theta0))
     direction[~mask] = 0.0
-    tries = 0
+    tries = refused = 0
     for tries, t in enumerate(region.line(), start=1):
         candidate = controller.layout.project(theta - t * direction)
-        J_candidate = batch_J(exploring_episodes(runner, scenario, candidate, step, seed, sensitivities=False), gamma)
-        if J_candidate < J:
-            region.accepted(first_try=tries == 1)
-            return candidate, J_candidate, tries, t
+        episodes = exploring_episodes(runner, scenario, candidate, step, seed, sensitivities=False)
+        J_candidate = batch_J(episodes, gamma)
+        if J_candidate >= J:
+            continue
+        candidate_contacts = contact_steps(episodes)
+        if contacts is not None and candidate_contacts > contacts:
+            refused += 1
+            continue
+        region.accepted(first_try=tries == 1)
+        return LineSearchResult(candidate, J_candidate, tries, t, None if contacts is None else candidate_contacts,
+                                refused)
     region.rejected()
-    return theta, J, tries, 0.0
+    return LineSearchResult(theta, J, tries, 0.0, contacts, refused)
