@@ -3,9 +3,9 @@
 One closed-loop tracking episode in MuJoCo solved by the structured controller
 (:class:`~scbf_mujoco.control.mpc.StochasticCbfMpc`: covariance in the stage state, FATROP,
 compiled callbacks) and, in the same run, by a straightforward formulation of the
-same scheme (21) the way a first implementation writes it: ``casadi.Opti``, an MX
-graph, the covariance eliminated (Sigma_k an expression of all earlier states and
-inputs), IPOPT. Prints median and p95 ms per solve, the ratio and failure counts.
+same scheme (21) the way a careful first implementation writes it: ``casadi.Opti``
+expanded to SX, the covariance eliminated (Sigma_k an expression of all earlier states
+and inputs), IPOPT. Prints median and p95 ms per solve, the ratio and failure counts.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def _row(times: list[float], stats: list) -> dict:
 
 BOUNDED = "structured, bounded (FATROP in a child process, deadline)"
 IN_PROCESS = "structured, in-process (no time limit)"
-STRAIGHTFORWARD = "straightforward (IPOPT, Opti/MX, Sigma eliminated)"
+STRAIGHTFORWARD = "straightforward (IPOPT, Opti expanded to SX, Sigma eliminated)"
 
 
 def run_benchmark(scenario: str = "tracking", seed: int = 0, steps: int | None = None,

@@ -1,6 +1,6 @@
-"""A straightforward formulation of the same scheme (21), the way a first implementation
-writes it: ``casadi.Opti``, an MX graph, the covariance eliminated (Sigma_k an expression
-of all earlier states and inputs), IPOPT in-process. The benchmark's reference for what
+"""A straightforward formulation of the same scheme (21), the way a careful first implementation
+writes it: ``casadi.Opti``, the covariance eliminated (Sigma_k an expression of all earlier
+states and inputs), the graph expanded to SX (``expand=True``), IPOPT in-process. The benchmark's reference for what
 the structured controller (:mod:`scbf_mujoco.control.mpc`) gains; a
 :class:`~scbf_mujoco.control.controller.Controller` like every other."""
 
@@ -20,7 +20,7 @@ from .ocp import split_theta
 
 
 class StraightforwardMpc:
-    """Scheme (21) with the covariance eliminated, in Opti/MX, solved by IPOPT (the baseline)."""
+    """Scheme (21) with the covariance eliminated, in Opti expanded to SX, solved by IPOPT (the baseline)."""
 
     def __init__(self, reference_controller: StochasticCbfMpc):
         ref = reference_controller
@@ -74,7 +74,7 @@ class StraightforwardMpc:
         cost += sc.controller.gamma ** N * (eN.T @ ca.diag(th.P) @ eN)
         opti.subject_to(ca.vec(D) >= 0)
         opti.minimize(cost)
-        opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-6, "max_iter": 500})
+        opti.solver("ipopt", {"print_time": False, "expand": True}, {"print_level": 0, "sb": "yes", "tol": 1e-6, "max_iter": 500})
         self.opti, self.X, self.U, self.D, self.P = opti, X, U, D, P
         self.K_theta = K_theta
         self.previous = None
