@@ -55,10 +55,10 @@ def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) 
     from .learning import (
         TrustRegion,
         batch_J,
-        contact_steps,
         dpg_gradient,
         exploration_std,
         exploring_episodes,
+        failed_episodes,
         line_search,
     )
     env, ctrl = _setup(scenario)
@@ -67,9 +67,9 @@ def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) 
     episodes = exploring_episodes(runner, scenario, theta, step, seed)
     grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
     J = batch_J(episodes, scenario.learning.discount)
-    contacts = contact_steps(episodes) if scenario.learning.guard_contacts else None
+    failures = failed_episodes(episodes) if scenario.learning.guard_failures else None
     new_theta = line_search(runner, ctrl, theta, grad, J, TrustRegion.for_scenario(scenario), mask, step, seed,
-                            contacts=contacts).theta
+                            failures=failures).theta
     return grad, new_theta - theta
 
 

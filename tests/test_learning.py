@@ -251,7 +251,7 @@ def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
     sc = load("tracking")
     sc = sc.replace(episode_steps=80, learning=dataclasses.replace(
         sc.learning, collision_penalty=0.0, violation_penalty=0.0, episodes_per_step=2))
-    assert sc.learning.guard_contacts
+    assert sc.learning.guard_failures
     ctrl = StochasticCbfMpc(sc, isolate=False)
     try:
         runner = SerialRunner(ScbfEnv(sc), ctrl)
@@ -259,17 +259,17 @@ def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
         theta = ctrl.theta0.copy()
         theta[mask] = 0.40
         batch = learning.exploring_episodes(runner, sc, theta, 0, 7, sensitivities=False)
-        J, contacts = learning.batch_J(batch, sc.learning.discount), learning.contact_steps(batch)
-        assert contacts == 0
+        J, failures = learning.batch_J(batch, sc.learning.discount), learning.failed_episodes(batch)
+        assert failures == 0
         grad = mask.astype(float)                  # descent shrinks both radii
         free = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(0.6, 0.01, 1.0), mask, 0, 7, sc)
         assert free.accepted and free.J < J and np.all(free.theta[mask] < 0.40)
         replay = learning.exploring_episodes(runner, sc, free.theta, 0, 7, sensitivities=False)
-        assert learning.contact_steps(replay) > contacts and free.contacts is None
+        assert learning.failed_episodes(replay) > failures and free.failures is None
         guarded = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(0.6, 0.01, 1.0), mask, 0,
-                                       7, sc, contacts=contacts)
-        assert not guarded.accepted and guarded.refused_for_contacts >= 1
+                                       7, sc, failures=failures)
+        assert not guarded.accepted and guarded.refused_for_failures >= 1
         np.testing.assert_array_equal(guarded.theta, theta)
-        assert guarded.J == J and guarded.contacts == contacts
+        assert guarded.J == J and guarded.failures == failures
     finally:
         ctrl.close()

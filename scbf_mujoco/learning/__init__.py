@@ -24,15 +24,15 @@ from .optimiser import (
                      LineSearchResult,
                      TrustRegion,
                      batch_J,
-                     contact_steps,
                      discounted_cost,
+                     failed_episodes,
                      line_search,
                      parameter_scale,
 )
 
 __all__ = [
     "CHECKPOINT", "Batch", "CentredExploration", "LearningError", "LearningResult", "LearningRun", "LineSearchResult",
-    "TrustRegion", "advantage_targets", "batch_J", "batch_from_episodes", "compatible_weights", "contact_steps",
+    "TrustRegion", "advantage_targets", "batch_J", "batch_from_episodes", "compatible_weights", "failed_episodes",
     "discounted_cost", "dpg_gradient", "exploration_std", "exploring_episodes", "exploring_jobs", "learn",
     "line_search", "lstd_value", "parameter_scale", "policy_gradient", "read_checkpoint", "rl_step", "value_features",
 ]

@@ -17,9 +17,8 @@ One RL step:
      steepest descent in coordinates scaled per parameter, projected onto theta's
      bounds, by the length of a trust region (:class:`TrustRegion`);
   4. keep the step only if J, re-measured at the new theta on the same noise and
-     exploration seeds (common random numbers), falls, and (``[learning] guard_contacts``,
-     the default) the steps in contact with an obstacle on those episodes do not rise: a
-     line search along the estimate's axis (:class:`TrustRegion`), rejecting the step when
+     exploration seeds (common random numbers), falls, and (``[learning] guard_failures``,
+     the default) no more of those episodes fail: a line search along the estimate's axis (:class:`TrustRegion`), rejecting the step when
      no point on it passes. Why: measured with ``python -m scbf_mujoco.gradcheck``, the estimate
      from one RL step's batch has a cosine of about +-0.3 with the finite-difference
      gradient and a sign that flips from batch to batch; Adam, which normalised every
@@ -55,7 +54,7 @@ from .checkpoint import LearningResult, resumed_state, write_checkpoint
 from .critic import dpg_gradient
 from .errors import LearningError
 from .exploration import exploration_std, exploring_episodes
-from .optimiser import TrustRegion, batch_J, contact_steps, line_search
+from .optimiser import TrustRegion, batch_J, failed_episodes, line_search
 
 
 def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion,
@@ -73,16 +72,15 @@ def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarr
     except LearningError as err:
         raise LearningError(f"RL step {step}: {err}") from None
     J = batch_J(episodes, gamma)
-    contacts = contact_steps(episodes)
+    failures = failed_episodes(episodes)
     kept = line_search(runner, controller, theta, grad, J, region, mask, step, seed, scenario,
-                       contacts=contacts if scenario.learning.guard_contacts else None)
+                       failures=failures if scenario.learning.guard_failures else None)
     new_theta = kept.theta
     diagnostics = {
         "step": step, "J": J, "J_after": kept.J, "accepted": kept.accepted, "tries": kept.tries,
         "step_length": float(kept.length), "trust_radius": region.radius,
-        "collisions": int(sum(ep.metrics["failed"] for ep in episodes)),
-        "contact_steps": contacts, "contact_steps_after": kept.contacts if kept.accepted else contacts,
-        "refused_for_contacts": kept.refused_for_contacts,
+        "collisions": failures, "collisions_after": kept.failures if kept.accepted else failures,
+        "refused_for_failures": kept.refused_for_failures,
         **critic,
         "grad_norm": float(np.linalg.norm(grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
         "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),

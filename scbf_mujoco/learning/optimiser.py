@@ -1,5 +1,5 @@
 """The update (28): a step along the estimated gradient in scaled coordinates, kept only
-where J, re-measured on common random numbers, falls and the contacts do not rise (a trust
+where J, re-measured on common random numbers, falls and no more episodes fail (a trust
 region with a line search)."""
 
 from __future__ import annotations
@@ -80,23 +80,23 @@ def batch_J(episodes: list[Episode], gamma: float) -> float:
     return float(np.mean([discounted_cost(ep.costs, gamma) for ep in episodes]))
 
 
-def contact_steps(episodes: list[Episode]) -> int:
-    """Steps in contact with an obstacle, summed over a batch (MuJoCo's contacts, not the model's)."""
-    return int(sum(ep.metrics["collision_steps"] for ep in episodes))
+def failed_episodes(episodes: list[Episode]) -> int:
+    """Episodes of a batch that failed: a contact in MuJoCo or a true clearance of zero."""
+    return int(sum(ep.metrics["failed"] for ep in episodes))
 
 
 @dataclass(frozen=True)
 class LineSearchResult:
     """What the line search kept: theta (the old one when rejected), its J, the tries, the step
-    length (0 when rejected), the kept theta's contact steps on the common random numbers (None
-    unguarded), and how many tries lowered J but were refused for more contact steps."""
+    length (0 when rejected), the kept theta's failed episodes on the common random numbers (None
+    unguarded), and how many tries lowered J but were refused for more failed episodes."""
 
     theta: np.ndarray
     J: float
     tries: int
     length: float
-    contacts: int | None
-    refused_for_contacts: int
+    failures: int | None
+    refused_for_failures: int
 
     @property
     def accepted(self) -> bool:
@@ -105,12 +105,14 @@ class LineSearchResult:
 
 def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, grad: np.ndarray, J: float,
                 region: TrustRegion, mask: np.ndarray, step: int, seed: int,
-                scenario: Scenario | None = None, contacts: int | None = None) -> LineSearchResult:
+                scenario: Scenario | None = None, failures: int | None = None) -> LineSearchResult:
     """The update (28) along the scaled gradient, kept only where J, re-measured on RL step
     ``step``'s noise and exploration seeds (common random numbers), falls below the batch's J,
-    and, given ``contacts`` (the batch's contact steps at theta), where the candidate has no more
-    contact steps on those episodes: a lower J bought with contact (a cheaper path that grazes)
-    is not a step a safety-critical learner keeps. Updates the trust region."""
+    and, given ``failures`` (the batch's failed episodes at theta), where no more of those
+    episodes fail: a lower J bought with contact (a cheaper path that grazes) is not a step a
+    safety-critical learner keeps. Fewer contact steps in episodes that fail anyway are not
+    asked for: in a batch that touches in every episode, J (its contact and depth costs) is the
+    better guide. Updates the trust region."""
     scenario = scenario or controller.scenario
     gamma = scenario.learning.discount
     direction = region.direction(grad, parameter_scale(controller.theta0))
@@ -122,12 +124,12 @@ def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.n
         J_candidate = batch_J(episodes, gamma)
         if J_candidate >= J:
             continue
-        candidate_contacts = contact_steps(episodes)
-        if contacts is not None and candidate_contacts > contacts:
+        candidate_failures = failed_episodes(episodes)
+        if failures is not None and candidate_failures > failures:
             refused += 1
             continue
         region.accepted(first_try=tries == 1)
-        return LineSearchResult(candidate, J_candidate, tries, t, None if contacts is None else candidate_contacts,
+        return LineSearchResult(candidate, J_candidate, tries, t, None if failures is None else candidate_failures,
                                 refused)
     region.rejected()
-    return LineSearchResult(theta, J, tries, 0.0, contacts, refused)
+    return LineSearchResult(theta, J, tries, 0.0, failures, refused)

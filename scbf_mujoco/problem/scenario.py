@@ -195,7 +195,7 @@ class LearningConfig:
     proximity_penalty: float = 0.0     # per m of that margin lost
     critic_ridge: float = 1e-6
     critic_lambda: float = 0.0
-    guard_contacts: bool = True        # keep no step with more contact steps on its common random numbers
+    guard_failures: bool = True        # keep no step with more failed episodes on its common random numbers
     learn: tuple[str, ...] = ("all",)
 
 
@@ -504,7 +504,7 @@ def _parse_learning(r: _Reader, d: LearningConfig | None = None) -> LearningConf
         proximity_penalty=r.number("proximity_penalty", d.proximity_penalty, ge=0.0),
         critic_ridge=r.number("critic_ridge", d.critic_ridge, ge=0.0),
         critic_lambda=r.number("critic_lambda", d.critic_lambda, ge=0.0, le=1.0),
-        guard_contacts=r.boolean("guard_contacts", d.guard_contacts),
+        guard_failures=r.boolean("guard_failures", d.guard_failures),
         learn=tuple(learn),
     )
     r.finish()
