@@ -74,7 +74,8 @@ class StraightforwardMpc:
         cost += sc.controller.gamma ** N * (eN.T @ ca.diag(th.P) @ eN)
         opti.subject_to(ca.vec(D) >= 0)
         opti.minimize(cost)
-        opti.solver("ipopt", {"print_time": False, "expand": True}, {"print_level": 0, "sb": "yes", "tol": 1e-6, "max_iter": 500})
+        opti.solver("ipopt", {"print_time": False, "expand": True},
+                    {"print_level": 0, "sb": "yes", "tol": 1e-6, "max_iter": 500})
         self.opti, self.X, self.U, self.D, self.P = opti, X, U, D, P
         self.K_theta = K_theta
         self.previous = None

@@ -18,10 +18,11 @@ One RL step:
      bounds, by the length of a trust region (:class:`TrustRegion`);
   4. keep the step only if J, re-measured at the new theta on the same noise and
      exploration seeds (common random numbers), falls, and (``[learning] guard_failures``,
-     the default) no more of those episodes fail: a line search along the estimate's axis (:class:`TrustRegion`), rejecting the step when
-     no point on it passes. Why: measured with ``python -m scbf_mujoco.gradcheck``, the estimate
-     from one RL step's batch has a cosine of about +-0.3 with the finite-difference
-     gradient and a sign that flips from batch to batch; Adam, which normalised every
+     the default) no more of those episodes fail: a line search along the estimate's
+     axis (:class:`TrustRegion`), rejecting the step when no point on it passes.
+     Why: measured with ``python -m scbf_mujoco.gradcheck``, the estimate from one RL
+     step's batch has a cosine of about +-0.3 with the finite-difference gradient and a
+     sign that flips from batch to batch; Adam, which normalised every
      entry to the same step, turned that noise into a steady drift of all of them.
 
 A transition whose solve failed, or whose derivative is undefined, is dropped and
