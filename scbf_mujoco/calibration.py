@@ -2,7 +2,9 @@
 
     python -m scbf_mujoco.calibration fit SCENARIO --eps E [--episodes K] [--rounds R] [--out FILE]
 
-writes the fit (name it in the scenario as ``[controller] calibration = "FILE"``). The method is
+writes the fit (name it in the scenario as ``[controller] calibration = "FILE"``). Every round is
+recorded beside it as it ends (``FILE`` with ``.rounds.json``): a fit stopped midway and run
+again with the same arguments plays only the rounds it has not. The method is
 in :mod:`scbf_mujoco.learning.calibration`; the study over controllers, scenarios and eps is
 ``python -m scbf_mujoco.benchmark --calibration``.
 """
@@ -15,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from .learning.calibration import FIT_EPISODES, METHODS, ROUNDS, fit
+from .learning.calibration import FIT_EPISODES, METHODS, ROUNDS, fit, rounds_path
 from .problem.files import reports_os_errors
 
 
@@ -53,11 +55,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         record = fit(sc, eps, a.episodes, a.rounds, a.seed, a.workers, log=lambda m: print(m, file=sys.stderr),
-                     method=a.method)
+                     method=a.method, progress=rounds_path(out))
     except ValueError as err:
         print(f"python -m scbf_mujoco.calibration: {err}", file=sys.stderr)
         return 2
     write_json(out, {**record, "versions": software_versions()})
+    rounds_path(out).unlink(missing_ok=True)
     print(out)
     return 0
 

@@ -201,10 +201,22 @@ def test_the_logistic_model_matches_scipy_and_finds_a_known_root():
     np.testing.assert_allclose(cov, np.linalg.inv(information), rtol=1e-8)
 
 
-def test_a_frequency_fit_moves_beta_towards_the_root():
+def test_a_frequency_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds(tmp_path):
     """Two small rounds of the default method: each round's beta is the previous proposal, within
-    the step bounds; the fitted beta is finite and in [0, BETA_MAX]."""
-    record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=print)
+    the step bounds; the fitted beta is finite and in [0, BETA_MAX]. A fit stopped after its first
+    round and started again plays only the second, and ends with the same record."""
+    progress = tmp_path / "fit.rounds.json"
+    record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=print, progress=progress)
+    recorded = json.loads(progress.read_text())
+    assert len(recorded["rounds"]) == 2
+    recorded["rounds"] = recorded["rounds"][:1]                 # as if killed during round 1
+    progress.write_text(json.dumps(recorded))
+    lines: list[str] = []
+    resumed = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=lines.append, progress=progress)
+    assert ["recorded before" in line for line in lines] == [True, False]
+    assert {k: v for k, v in resumed.items() if k != "wall_s"} == {k: v for k, v in record.items() if k != "wall_s"}
+    other = calibration.fit(PASSING, 0.3, episodes=1, rounds=1, workers=1, log=lines.append, progress=progress)
+    assert other["eps"] == 0.3 and "recorded before" not in lines[-1]      # another fit's rounds are not reused
     assert record["method"] == "frequency" and len(record["rounds"]) == 2
     first, second = record["rounds"]
     assert second["beta"] == first["next_beta"]

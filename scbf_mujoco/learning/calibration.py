@@ -155,15 +155,17 @@ def confident_root(a: float, b: float, cov: np.ndarray, eps: float, z: float = C
 
 
 def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
-        theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = "frequency") -> dict:
+        theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = "frequency",
+        progress: Path | None = None) -> dict:
     """Fit the beta of ``scenario`` at ``eps`` (module doc); the fit's record.
 
     ``method="frequency"`` (default): the root of the measured violation frequency on active
-    steps, ``v(beta) = eps``. ``"quantile"``: the split-conformal fixed point."""
+    steps, ``v(beta) = eps``, resumable from ``progress`` (see :func:`fit_frequency`).
+    ``"quantile"``: the split-conformal fixed point."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if method == "frequency":
-        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log)
+        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress)
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.scenario import load
@@ -218,8 +220,21 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
             "wall_s": time.perf_counter() - started}
 
 
+def _rounds_played(progress: Path | None, identity: dict) -> list[dict]:
+    """The rounds a killed fit of the same identity recorded in ``progress`` (none if it is absent or
+    another fit's)."""
+    if progress is None or not progress.is_file():
+        return []
+    try:
+        record = json.loads(progress.read_text())
+    except (OSError, ValueError):
+        return []
+    return record.get("rounds", []) if record.get("identity") == identity else []
+
+
 def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
-                  workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print) -> dict:
+                  workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print,
+                  progress: Path | None = None) -> dict:
     """beta with ``v(beta) = eps``, ``v`` the share of active stage-0 pairs whose realised (7a) is
     negative, measured in MuJoCo under the controller with that beta.
 
@@ -232,21 +247,33 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     from a few hundred Bernoulli pairs is held at its upper bound, not at its estimate (measured:
     held at the estimate, 9 of 48 held-out active pairs were violated at eps = 0.1). Round 0
     plays the Gaussian quantile; a step is held within [beta / 2, 2 beta + 0.5] and
-    [0, BETA_MAX]. The fitted beta is that bound's root for the model of all rounds."""
+    [0, BETA_MAX]. The fitted beta is that bound's root for the model of all rounds.
+
+    ``progress``: a file where every round is recorded as it ends (atomically); a fit killed
+    and started again with the same file and settings plays only the rounds it has not, and
+    ends with the record of an uninterrupted fit (wall time apart)."""
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
+    from ..problem.files import write_json
     from ..problem.scenario import load
 
     started = time.perf_counter()
     sc = load(scenario).replace(epsilon=eps)
+    identity = {"scenario": sc.name, "eps": eps, "episodes": episodes, "seed": seed,
+                "theta": None if theta is None else [float(v) for v in theta]}
+    played = _rounds_played(progress, identity)
     beta = float(cbf.backoff(eps, "gaussian"))
     all_betas, all_violated = np.zeros(0), np.zeros(0)
     history: list[dict] = []
     root = math.nan
     for r in range(rounds):
-        pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
-                                  beta=beta))
-        violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
+        if r < len(played):
+            violated = np.array(played[r]["violated"], dtype=float)
+            beta = float(played[r]["entry"]["beta"])
+        else:
+            pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
+                                      beta=beta))
+            violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
         all_betas = np.concatenate([all_betas, np.full(violated.size, beta)])
         all_violated = np.concatenate([all_violated, violated])
         if all_violated.size and np.unique(all_betas).size > 1:
@@ -268,7 +295,11 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
                         "violation_active_ci95": list(wilson_interval(int(violated.sum()), int(violated.size))),
                         "logistic": [a, b], "root": root, "next_beta": proposal})
         log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {int(violated.sum())} of {violated.size} "
-            f"active pairs violated; v(beta) = eps at {root:.3f} -> next beta {proposal:.3f}")
+            f"active pairs violated; v(beta) = eps at {root:.3f} -> next beta {proposal:.3f}"
+            + (" (recorded before)" if r < len(played) else ""))
+        if progress is not None and r >= len(played):
+            played.append({"entry": history[-1], "violated": [int(v) for v in violated]})
+            write_json(progress, {"identity": identity, "rounds": played})
         beta = proposal
     fitted = float(np.clip(root, 0.0, BETA_MAX)) if np.isfinite(root) else beta
     return {"scenario": sc.name, "eps": eps, "beta": fitted, "method": "frequency", "variance": "one_step",
@@ -315,6 +346,11 @@ def fit_path(out: Path, scenario: str, eps: float) -> Path:
     return out / "calibration" / "fits" / f"{scenario}-eps-{eps:g}.json"
 
 
+def rounds_path(fit_file: Path) -> Path:
+    """Where a fit writing ``fit_file`` records its rounds as they end (removed once it is whole)."""
+    return fit_file.with_name(fit_file.stem + ".rounds.json")
+
+
 def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log: Callable[[str], None],
                rounds: int = ROUNDS) -> dict:
     """The conformal fit of (scenario, eps) under ``out``, fitted now when there is none."""
@@ -325,9 +361,11 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
     path = fit_path(out, sc.name, eps)
     if path.is_file():
         return json.loads(path.read_text())
-    record = fit(sc, eps, episodes=episodes, rounds=rounds, workers=workers, log=log)
     path.parent.mkdir(parents=True, exist_ok=True)
+    progress = rounds_path(path)
+    record = fit(sc, eps, episodes=episodes, rounds=rounds, workers=workers, log=log, progress=progress)
     write_json(path, record)
+    progress.unlink(missing_ok=True)
     return record
 
 
