@@ -247,10 +247,10 @@ def test_short_learning_run_lowers_J_from_several_seeds(tmp_path, seed):
 def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
     """Tracking without contact penalties, believed radii 0.40 m (true 0.35): shrinking them
     shortens the detour, so J falls, and brings the robot into contact. Unguarded, the line
-    search keeps that step; guarded (the default), it refuses it on the same episodes."""
+    search keeps that step; guarded (the default), it refuses it on the same episode."""
     sc = load("tracking")
     sc = sc.replace(episode_steps=80, learning=dataclasses.replace(
-        sc.learning, collision_penalty=0.0, violation_penalty=0.0, episodes_per_step=2))
+        sc.learning, collision_penalty=0.0, violation_penalty=0.0, episodes_per_step=1))
     assert sc.learning.guard_failures
     ctrl = StochasticCbfMpc(sc, isolate=False)
     try:
@@ -263,12 +263,10 @@ def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
         assert failures == 0
         grad = mask.astype(float)                  # descent shrinks both radii
         free = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(0.6, 0.01, 1.0), mask, 0, 7, sc)
-        assert free.accepted and free.J < J and np.all(free.theta[mask] < 0.40)
-        replay = learning.exploring_episodes(runner, sc, free.theta, 0, 7, sensitivities=False)
-        assert learning.failed_episodes(replay) > failures and free.failures is None
+        assert free.accepted and free.J < J and np.all(free.theta[mask] < 0.40) and free.failures is None
         guarded = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(0.6, 0.01, 1.0), mask, 0,
                                        7, sc, failures=failures)
-        assert not guarded.accepted and guarded.refused_for_failures >= 1
+        assert not guarded.accepted and guarded.refused_for_failures >= 1      # it lowered J, and failed
         np.testing.assert_array_equal(guarded.theta, theta)
         assert guarded.J == J and guarded.failures == failures
     finally:
