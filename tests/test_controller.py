@@ -238,6 +238,23 @@ def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
     assert a.stats.success and b.stats.success
     np.testing.assert_array_equal(a.w, b.w)
     np.testing.assert_array_equal(a.lam_g, b.lam_g)
+    # A cached library is found from what determines it, without writing any C code again.
+    from scbf_mujoco.control import codegen
+
+    def no_code_generation(*args):
+        raise AssertionError("C code was generated for a library in the cache")
+    compiled.act(x, 0.0)
+    jacobian = compiled.last_policy_jacobian()[0]          # compiles the sensitivity into the cache
+    from scbf_mujoco.control import sensitivity
+    monkeypatch.setattr(codegen, "_merged", no_code_generation)
+    monkeypatch.setattr(ca.CodeGenerator, "generate", no_code_generation)
+    monkeypatch.setattr(sensitivity, "_kkt_functions", no_code_generation)    # nor the symbolic KKT system built
+    again = StochasticCbfMpc("path_planning", horizon=5, compiled=True)
+    np.testing.assert_array_equal(again.solve(x, 0.0).w, a.w)
+    again.act(x, 0.0)
+    np.testing.assert_array_equal(again.last_policy_jacobian()[0], jacobian)
+    for ctrl in (compiled, plain, again):
+        ctrl.close()
 
 
 def test_native_code_is_cached_per_processor_and_portable_code_is_not(monkeypatch):

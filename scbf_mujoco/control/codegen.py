@@ -60,22 +60,36 @@ def processor_identity() -> str:
     return "\n".join(described)
 
 
-def cache_key(source: bytes, flags: list[str]) -> str:
-    """The library's name in the cache: its source, its flags and, for native code, the processor."""
+# Bumped whenever the way C code is written from the functions changes (e.g. _merged), since the
+# cache is keyed by what goes in, not by the source that comes out.
+RECIPE = b"scbf-codegen-2"
+
+
+def cache_key(material: bytes, flags: list[str]) -> str:
+    """The library's name in the cache: what determines its source (the functions, serialized,
+    CasADi's version, the recipe), its flags and, for native code, the processor."""
     native = any(flag.startswith(("-march=native", "-mcpu=native", "-mtune=native")) for flag in flags)
     identity = processor_identity().encode() if native else b""
-    return hashlib.sha256(source + " ".join(flags).encode() + identity).hexdigest()[:20]
+    return hashlib.sha256(material + RECIPE + ca.__version__.encode() + " ".join(flags).encode()
+                          + identity).hexdigest()[:20]
 
 
 def cache_dir() -> Path:
     return Path(os.environ.get("SCBF_MUJOCO_CACHE", Path.home() / ".cache" / "scbf_mujoco"))
 
 
-def _cached_build(prefix: str, write_source, quiet: bool) -> Path:
-    """Generate C code into a temporary folder (``write_source(name)`` writes ``name`` in the cwd),
-    then return the cached library of that exact source, compiling it the first time."""
+def _cached_build(prefix: str, material: bytes, write_source, quiet: bool) -> Path:
+    """The cached library of the functions that ``material`` identifies; the first time, C code is
+    generated into a temporary folder (``write_source(name)`` writes ``name`` in the cwd) and
+    compiled. A cached library is found without generating anything: writing the C code of an
+    NLP's callbacks with merged subexpressions takes seconds (5.5 s of a 6.8 s controller
+    construction on ``forest_sparse``), serializing what determines it milliseconds."""
     directory = cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
+    flags = compiler_flags()
+    library = directory / f"{prefix}_{cache_key(material, flags)}.so"
+    if library.exists():
+        return library
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)                      # CasADi writes generated files into the cwd
@@ -84,9 +98,7 @@ def _cached_build(prefix: str, write_source, quiet: bool) -> Path:
         finally:
             os.chdir(cwd)
         source = Path(tmp) / f"{prefix}.c"
-        flags = compiler_flags()
-        library = directory / f"{prefix}_{cache_key(source.read_bytes(), flags)}.so"
-        if not library.exists():
+        if not library.exists():           # another process may have compiled it meanwhile
             if not quiet:
                 print(f"scbf_mujoco: compiling {prefix} once ({source.stat().st_size // 1024} KiB of C); "
                       f"cached in {directory}", file=sys.stderr, flush=True)
@@ -117,12 +129,18 @@ def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:
     is straight-line and its solves are bound by fetching it. Build the solver with
     ``expand`` (SX callbacks): an MX function would be expanded to SX here, with its own,
     different derivative code."""
+    functions = [solver.oracle()] + [solver.get_function(n) for n in solver.get_function()]
+
     def write(name: str) -> None:
         generator = ca.CodeGenerator(name)
-        for function in [solver.oracle()] + [solver.get_function(n) for n in solver.get_function()]:
+        for function in functions:
             generator.add(_merged(function))
         generator.generate()
-    return _cached_build("nlp", write, quiet)
+    # The derivatives are CasADi's, determined by the oracle and CasADi's version; their names,
+    # sizes and output sparsity are added as a check on that.
+    material = nlp_identity(solver) + repr(
+        [(f.name(), f.n_instructions(), f.nnz_out(), f.size_out(0)) for f in functions[1:]]).encode()
+    return _cached_build("nlp", material, write, quiet)
 
 
 def _merged(function: ca.Function) -> ca.Function:
@@ -132,6 +150,19 @@ def _merged(function: ca.Function) -> ca.Function:
                        {"cse": True})
 
 
+def compiled_function_of(name: str, material: bytes, build, quiet: bool = False) -> ca.Function:
+    """The compiled function ``name`` that ``material`` identifies, loaded from the cache; ``build()``
+    makes the function only when it has to be generated and compiled (the first time)."""
+    library = _cached_build(name, material, lambda source: build().generate(source), quiet)
+    return ca.external(name, str(library))
+
+
+def nlp_identity(solver: ca.Function) -> bytes:
+    """What determines an nlpsol's problem: its oracle (x, p -> f, g), serialized."""
+    return solver.oracle().serialize().encode()
+
+
 def compiled_function(function: ca.Function, quiet: bool = False) -> ca.Function:
     """``function`` compiled to C and loaded back (``casadi.external``), cached like the NLP."""
-    return ca.external(function.name(), str(_cached_build(function.name(), function.generate, quiet)))
+    library = _cached_build(function.name(), function.serialize().encode(), function.generate, quiet)
+    return ca.external(function.name(), str(library))

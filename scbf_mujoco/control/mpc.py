@@ -179,10 +179,12 @@ class StochasticCbfMpc:
             return _solver_options(name, tol, equality, wall_s, max_iter[name])
 
         nlpsols = {name: ca.nlpsol(f"scbf_{name}", name, nlp, options(name)) for name in order}
+        self._nlp_identity: bytes | None = None
         if self.compiled:
             # The first-choice solver gets compiled callbacks (IPOPT asks for other signatures,
             # so as the fallback it keeps the interpreted ones).
             first = order[0]
+            self._nlp_identity = codegen.nlp_identity(nlpsols[first])      # keys the sensitivity's library too
             library = str(codegen.compiled_library(nlpsols[first]))
             opts = options(first)
             opts.pop("expand")
@@ -467,7 +469,7 @@ class StochasticCbfMpc:
         learning calls it before it starts worker processes, which then load it from the cache
         instead of each compiling it at once."""
         if self._sensitivity is None:
-            self._sensitivity = PolicySensitivity(self.ocp, compiled=self.compiled)
+            self._sensitivity = PolicySensitivity(self.ocp, compiled=self.compiled, identity=self._nlp_identity)
 
     def policy_jacobian_of(self, solution: Solution) -> tuple[np.ndarray, bool]:
         """d pi / d theta (2, n_theta) at a solution, and whether it is defined there (eq. 34)."""

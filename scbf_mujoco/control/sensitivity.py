@@ -62,27 +62,21 @@ class PolicySensitivity:
     and the adjoint solve with the two rows of d u_0 / d w gives d u_0 / d theta.
     """
 
-    def __init__(self, ocp: Ocp, degenerate_tol: float = 1e-5, compiled: bool = False):
+    def __init__(self, ocp: Ocp, degenerate_tol: float = 1e-5, compiled: bool = False,
+                 identity: bytes | None = None):
+        """``identity``: what determines the NLP (its serialized oracle); with ``compiled``, a
+        library in the cache is then found from it without building the symbolic KKT system
+        (seconds of common-subexpression merging)."""
         self.ocp = ocp
         self.degenerate_tol = degenerate_tol
-        matrices, theta_products = _kkt_functions(ocp)
-        n_g = ocp.g.numel()
-        w, lam, p, mask = (ca.MX.sym(n, k) for n, k in (("w", ocp.w.numel()), ("lam", n_g),
-                                                         ("p", ocp.p.numel()), ("mask", n_g)))
-        H, J, Uw, Up = matrices(w, lam, p)
-        D = ca.diag(mask)
-        kkt = ca.blockcat([[H, J.T @ D], [D @ J, D - ca.MX.eye(n_g)]])
-        # eps = 0: the interpreted QR declares no numerical singularity of its own (by default it
-        # raises below 1e-12 on R's diagonal, which the generated code does not), so that interpreted
-        # and compiled callbacks give the same numbers to the last bit; an exactly singular system
-        # still shows as a non-finite derivative.
-        adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr", {"eps": 0.0})   # kkt is symmetric
-        n_w = ocp.w.numel()
-        jac = Up - theta_products(w, lam, p, adjoint[:n_w, :], ca.repmat(mask, 1, NU) * adjoint[n_w:, :])
-        self._jacobian = ca.Function("policy_jacobian", [w, lam, p, mask], [jac],
-                                     ["w", "lam", "p", "mask"], ["jacobian"])
-        if compiled:
-            self._jacobian = codegen.compiled_function(self._jacobian)
+        if compiled and identity is not None:
+            material = (SENSITIVITY_RECIPE + identity + ocp.outputs.serialize().encode()
+                        + repr((ocp.theta_offset, ocp.layout.size, NU)).encode())
+            self._jacobian = codegen.compiled_function_of("policy_jacobian", material, lambda: _jacobian_function(ocp))
+        else:
+            self._jacobian = _jacobian_function(ocp)
+            if compiled:
+                self._jacobian = codegen.compiled_function(self._jacobian)
         self._call = InPlace(self._jacobian)
         self.n_theta = ocp.layout.size
 
@@ -112,6 +106,28 @@ class PolicySensitivity:
         stats = SensitivityStats(ok=not reason, reason=reason, active=int(active.sum()), weakly_active=int(weak.sum()),
                                  ms=1000 * (time.perf_counter() - start))
         return jac, stats
+
+
+SENSITIVITY_RECIPE = b"policy-jacobian-1"   # bump when _jacobian_function changes: the cache is keyed by its inputs
+
+
+def _jacobian_function(ocp: Ocp) -> ca.Function:
+    """(w, lam, p, mask) -> d u_0 / d theta through the masked KKT system (class doc)."""
+    matrices, theta_products = _kkt_functions(ocp)
+    n_g = ocp.g.numel()
+    w, lam, p, mask = (ca.MX.sym(n, k) for n, k in (("w", ocp.w.numel()), ("lam", n_g),
+                                                     ("p", ocp.p.numel()), ("mask", n_g)))
+    H, J, Uw, Up = matrices(w, lam, p)
+    D = ca.diag(mask)
+    kkt = ca.blockcat([[H, J.T @ D], [D @ J, D - ca.MX.eye(n_g)]])
+    # eps = 0: the interpreted QR declares no numerical singularity of its own (by default it
+    # raises below 1e-12 on R's diagonal, which the generated code does not), so that interpreted
+    # and compiled callbacks give the same numbers to the last bit; an exactly singular system
+    # still shows as a non-finite derivative.
+    adjoint = ca.solve(kkt, ca.vertcat(Uw.T, ca.MX.zeros(n_g, NU)), "qr", {"eps": 0.0})   # kkt is symmetric
+    n_w = ocp.w.numel()
+    jac = Up - theta_products(w, lam, p, adjoint[:n_w, :], ca.repmat(mask, 1, NU) * adjoint[n_w:, :])
+    return ca.Function("policy_jacobian", [w, lam, p, mask], [jac], ["w", "lam", "p", "mask"], ["jacobian"])
 
 
 def _kkt_functions(ocp: Ocp) -> tuple[ca.Function, ca.Function]:
