@@ -63,7 +63,7 @@ def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) 
     )
     env, ctrl = _setup(scenario)
     runner = SerialRunner(env, ctrl)
-    mask = ctrl.layout.mask(scenario.learning.learn)
+    mask = ctrl.theta_layout.mask(scenario.learning.learn)
     episodes = exploring_episodes(runner, scenario, theta, step, seed)
     grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
     J = batch_J(episodes, scenario.learning.discount)

@@ -295,7 +295,7 @@ def _run_with(opts: Options, setup: RunSetup, controller, env, runner, log: Log,
     learned_theta = result.theta if result is not None else setup.theta_file
     if learned_theta is not None:
         extra = {"scenario": scenario.name, "rl_steps": setup.rl_steps, "seed": setup.seed}
-        save_json(out / "theta.json", controller.layout, learned_theta, extra=extra)
+        save_json(out / "theta.json", controller.theta_layout, learned_theta, extra=extra)
 
     seeds = evaluation_seeds(setup.seed, opts.eval_episodes)
     thetas = {"nominal": controller.theta0}

@@ -78,7 +78,7 @@ def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wal
         if episode_steps:
             noisy = noisy.replace(episode_steps=episode_steps)
         rng = np.random.default_rng(case.seed)
-        theta = rng.uniform(ctrl.layout.lower, ctrl.layout.upper)
+        theta = rng.uniform(ctrl.theta_layout.lower, ctrl.theta_layout.upper)
         ep = run_episode(ScbfEnv(noisy), ctrl, theta, seed=case.seed)
         if ep.layout_seed is not None:
             record["obstacles"] = len(ep.obstacles)

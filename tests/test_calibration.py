@@ -28,8 +28,8 @@ PASSING = load("path_planning").replace(episode_steps=60)
 def closed_loop_step(ctrl: StochasticCbfMpc) -> ca.Function:
     """x+ = f(x, u_bar + K_theta e(x, x_ref), d) of the nominal model (21b), mapped over DRAWS columns."""
     x, ubar, xr, d = ca.SX.sym("x", 3), ca.SX.sym("ubar", 2), ca.SX.sym("xr", 3), ca.SX.sym("d", 3)
-    theta = ca.SX.sym("theta", ctrl.layout.size)
-    K_theta = ca.DM(ctrl.ocp.K) + split_theta(theta, ctrl.layout, ctrl.ocp.n_obs).K_hat
+    theta = ca.SX.sym("theta", ctrl.theta_layout.size)
+    K_theta = ca.DM(ctrl.ocp.K) + split_theta(theta, ctrl.theta_layout, ctrl.ocp.n_obs).K_hat
     step = disturbed_step(x, ubar + K_theta @ reference_error(x, xr), d, ctrl.scenario.Ts)
     return ca.Function("step", [x, ubar, xr, d, theta], [step]).map(DRAWS)
 
@@ -39,7 +39,7 @@ def condition_samples(ctrl, solution, k: int, rng) -> np.ndarray:
     d ~ N(d_bar, Lambda) at every step and the plan's feedforward, feedback on the sampled error."""
     p = solution.p
     _, x_ref, _, obstacles, _, theta = ctrl.ocp.unpack_parameters(p)
-    lay = ctrl.layout
+    lay = ctrl.theta_layout
     d_bar, lam = theta[lay.index("d_bar")], theta[lay.index("Lambda")]
     step = closed_loop_step(ctrl)
     ubar = solution.w[ctrl.ocp.control_index[:, :2]]
@@ -123,9 +123,9 @@ def test_chance_records_are_the_condition_at_the_realised_poses():
     ep = run_episode(ScbfEnv(ctrl.scenario), ctrl, seed=3, steps=30)
     assert ep.chance.shape == (30, 5, 2)
     theta = ctrl.theta0
-    k1, k3 = theta[ctrl.layout.index("kappa")][:2]
+    k1, k3 = theta[ctrl.theta_layout.index("kappa")][:2]
     o = ctrl.scenario.obstacles[0]
-    r = theta[ctrl.layout.index("radius")][0] + ctrl.footprint
+    r = theta[ctrl.theta_layout.index("radius")][0] + ctrl.footprint
 
     def h(p):
         return (p[0] - o.center[0]) ** 2 + (p[1] - o.center[1]) ** 2 - r ** 2

@@ -105,7 +105,7 @@ def test_covariance_propagation_matches_monte_carlo_of_linearised_model(planner)
     solution = ctrl.solve(np.array([0.3, -0.2, 0.2]), 0.0)
     assert solution.stats.success
     theta = ctrl.theta0
-    lay = ctrl.layout
+    lay = ctrl.theta_layout
     Lambda = np.diag(theta[lay.index("Lambda")])
     d_bar = theta[lay.index("d_bar")]
     K = ctrl.ocp.K + theta[lay.index("K_hat")].reshape(2, 3)
@@ -309,7 +309,7 @@ def test_structured_and_straightforward_formulations_agree():
     from scbf_mujoco.control.straightforward import StraightforwardMpc
     ctrl = StochasticCbfMpc("tracking", horizon=10, compiled=False)
     naive = StraightforwardMpc(StochasticCbfMpc("tracking", horizon=10, compiled=False))
-    theta = ctrl.layout.project(ctrl.theta0 + 0.01)
+    theta = ctrl.theta_layout.project(ctrl.theta0 + 0.01)
     for x, t in [(np.array([1.6, 0.02, 0.1]), 2.7), (np.array([4.0, -0.1, -0.2]), 8.4)]:
         ctrl.reset()
         u_structured = ctrl.act(x, t, theta)
@@ -354,7 +354,7 @@ def test_every_controller_satisfies_the_protocol_and_runs_an_episode():
     with pytest.raises(TypeError, match="derivative"):
         run_episode(env, naive, seed=3, steps=2, sensitivities=True)
     jac, ok = mpc.last_policy_jacobian()
-    assert ok and jac.shape == (2, mpc.layout.size)
+    assert ok and jac.shape == (2, mpc.theta_layout.size)
 
 
 def test_parameter_vector_packs_and_unpacks(planner):

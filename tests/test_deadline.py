@@ -56,7 +56,7 @@ def hang_inputs(planner):
     if not HANG.is_file():
         pytest.skip(f"{HANG} is missing")
     d = dict(np.load(HANG))
-    ocp, n_theta = planner.ocp, planner.layout.size
+    ocp, n_theta = planner.ocp, planner.theta_layout.size
     old = d["p"]
     if old.size != ocp.p.numel():
         N = planner.horizon

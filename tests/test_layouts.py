@@ -181,7 +181,7 @@ def test_padded_slots_plan_as_the_fixed_controller(fixed_and_padded):
     """2 obstacles in 6 slots with shared nominal theta (scale 1, margin 0, the same kappa) is the
     same NLP as the paper's 2-obstacle one wherever no slack is needed."""
     fixed, padded = fixed_and_padded
-    assert padded.ocp.n_obs == 6 and padded.ocp.n_slack == 1 and padded.layout.shared
+    assert padded.ocp.n_obs == 6 and padded.ocp.n_slack == 1 and padded.theta_layout.shared
     env = ScbfEnv("tracking")
     pose, _ = env.reset(seed=3)
     compared = 0
@@ -226,14 +226,14 @@ def test_sensitivities_with_padded_slots_match_central_differences(velocity, cen
     pose, info = env.reset(seed=2)
     rng = np.random.default_rng(1)
     checked, cbf_mattered = 0, False
-    margin = ctrl.layout.names.index("radius_margin")
+    margin = ctrl.theta_layout.names.index("radius_margin")
     for k in range(32):
         pose, *_, info = env.step(ctrl.act(pose, k * sc.Ts, obstacles=info["obstacles"]))
         if k % 4 != 3:
             continue
         t = (k + 1) * sc.Ts
         here = info["obstacles"]
-        theta = ctrl.layout.project(ctrl.theta0 + rng.normal(scale=0.02, size=ctrl.layout.size))
+        theta = ctrl.theta_layout.project(ctrl.theta0 + rng.normal(scale=0.02, size=ctrl.theta_layout.size))
         jac = ctrl.policy_jacobian(pose, t, theta, obstacles=here)
         if not ctrl.last_sensitivity.ok:
             continue
@@ -241,8 +241,8 @@ def test_sensitivities_with_padded_slots_match_central_differences(velocity, cen
         h = 1e-5
         for i in range(theta.size):
             up, dn = theta.copy(), theta.copy()
-            up[i] = min(theta[i] + h, ctrl.layout.upper[i])
-            dn[i] = max(theta[i] - h, ctrl.layout.lower[i])
+            up[i] = min(theta[i] + h, ctrl.theta_layout.upper[i])
+            dn[i] = max(theta[i] - h, ctrl.theta_layout.lower[i])
             fd[:, i] = ((ctrl.solve(pose, t, up, obstacles=here).inputs[0]
                          - ctrl.solve(pose, t, dn, obstacles=here).inputs[0]) / (up[i] - dn[i]))
         rel = np.linalg.norm(jac - fd) / max(np.linalg.norm(fd), 1e-9)

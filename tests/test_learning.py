@@ -45,7 +45,7 @@ def test_policy_jacobian_matches_central_differences():
         pose, *_ = env.step(ctrl.act(pose, k * 0.1))
         if k % 5 != 4:
             continue
-        theta = ctrl.layout.project(ctrl.theta0 + rng.normal(scale=0.02, size=ctrl.layout.size))
+        theta = ctrl.theta_layout.project(ctrl.theta0 + rng.normal(scale=0.02, size=ctrl.theta_layout.size))
         t = (k + 1) * 0.1
         jac = ctrl.policy_jacobian(pose, t, theta)
         if not ctrl.last_sensitivity.ok:
@@ -54,7 +54,7 @@ def test_policy_jacobian_matches_central_differences():
         base_active = ctrl.last_sensitivity.active
         fd = np.zeros_like(jac)
         h = 1e-5
-        lo, hi = ctrl.layout.lower, ctrl.layout.upper
+        lo, hi = ctrl.theta_layout.lower, ctrl.theta_layout.upper
         for i in range(theta.size):
             up, dn = theta.copy(), theta.copy()
             up[i] = min(theta[i] + h, hi[i])
@@ -101,7 +101,7 @@ def test_compatible_weights_recover_a_known_advantage():
 
 
 def test_projection_keeps_theta_in_bounds_and_is_the_nearest_point():
-    lay = StochasticCbfMpc("tracking", compiled=False).layout
+    lay = StochasticCbfMpc("tracking", compiled=False).theta_layout
     rng = np.random.default_rng(2)
     for _ in range(5):
         y = lay.initial + rng.normal(scale=5.0, size=lay.size)
@@ -178,7 +178,7 @@ def test_short_learning_run_moves_theta_and_lowers_cost(tmp_path):
     sc = sc.replace(controller=dataclasses.replace(sc.controller, R=(20.0, 0.5)))
     ctrl = StochasticCbfMpc(sc, horizon=10, compiled=False)
     result = learn(sc, LearningRun(rl_steps=4, seed=1, out_dir=tmp_path), ctrl, progress=False)
-    lay = ctrl.layout
+    lay = ctrl.theta_layout
     r_v = lay.names.index("R_v")
     assert result.theta[r_v] < result.thetas[0][r_v]
     others = np.ones(lay.size, bool)
@@ -255,7 +255,7 @@ def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
     ctrl = StochasticCbfMpc(sc, isolate=False)
     try:
         runner = SerialRunner(ScbfEnv(sc), ctrl)
-        mask = ctrl.layout.mask(["radius"])
+        mask = ctrl.theta_layout.mask(["radius"])
         theta = ctrl.theta0.copy()
         theta[mask] = 0.40
         batch = learning.exploring_episodes(runner, sc, theta, 0, 7, sensitivities=False)

@@ -97,7 +97,7 @@ def test_workers_get_a_core_each_unless_there_are_too_many():
 
 
 def test_an_episode_that_raises_is_reported_not_retried(controller):
-    bad = EpisodeJob(seed=1, theta=np.full(controller.layout.size, np.nan))
+    bad = EpisodeJob(seed=1, theta=np.full(controller.theta_layout.size, np.nan))
     with ProcessRunner(controller.spec, 1) as runner, pytest.raises(RunnerError, match="theta entry"):
         runner.run([bad])
 

@@ -189,7 +189,7 @@ class StochasticCbfMpc:
             opts = options(first)
             opts.pop("expand")
             nlpsols[first] = ca.nlpsol(f"scbf_{first}", first, library, opts)
-        self.layout: ThetaLayout = self.ocp.layout
+        self.theta_layout: ThetaLayout = self.ocp.theta_layout
         self._references: dict[float, tuple[np.ndarray, np.ndarray]] = {}
         p_start = self.parameters(np.array(self.scenario.x0), 0.0, self.theta0, self._default_obstacles(0.0))
         warm_up = (np.asarray(self.ocp.initial_guess(p_start)).ravel(), p_start)
@@ -210,15 +210,15 @@ class StochasticCbfMpc:
     # ------------------------------------------------------------------ parameters
     @property
     def theta0(self) -> np.ndarray:
-        return self.layout.initial.copy()
+        return self.theta_layout.initial.copy()
 
     @property
     def theta_names(self) -> list[str]:
-        return list(self.layout.names)
+        return list(self.theta_layout.names)
 
     @property
     def theta_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.layout.lower.copy(), self.layout.upper.copy()
+        return self.theta_layout.lower.copy(), self.theta_layout.upper.copy()
 
     @property
     def last_stats(self) -> SolveStats | None:
@@ -262,7 +262,7 @@ class StochasticCbfMpc:
         x_ref, u_ref = self._reference(t)
         x = np.asarray(x, dtype=float).reshape(NX).copy()
         x[2] += 2 * np.pi * np.round((x_ref[0, 2] - x[2]) / (2 * np.pi))
-        slots = obstacle_slots(obstacles, x, self.ocp.n_obs, keep_order=not self.layout.shared)
+        slots = obstacle_slots(obstacles, x, self.ocp.n_obs, keep_order=not self.theta_layout.shared)
         return self.ocp.pack_parameters(x, x_ref, u_ref[:self.horizon], slots, theta, self.beta)
 
     def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -308,7 +308,7 @@ class StochasticCbfMpc:
             raise ValueError("obstacles must be finite")
         if np.any(perceived[:, 4] <= 0):
             raise ValueError("every obstacle's believed radius must be > 0")
-        if not self.layout.shared and len(perceived) != self.ocp.n_obs:
+        if not self.theta_layout.shared and len(perceived) != self.ocp.n_obs:
             raise ValueError(f"this controller's theta is per obstacle of a fixed layout of {self.ocp.n_obs} "
                              f"obstacles, got {len(perceived)} (theta_sharing = \"shared\" takes any layout)")
         return perceived
@@ -327,7 +327,7 @@ class StochasticCbfMpc:
             raise ValueError(f"pose entry {bad[0]} is {pose[NAMES.index(bad[0])]}: the pose must be finite")
         if isinstance(t, bool) or not isinstance(t, (int, float, np.floating, np.integer)) or not math.isfinite(t):
             raise ValueError(f"time t must be a finite number, got {t!r}")
-        theta = self.theta0 if theta is None else self.layout.check(theta)
+        theta = self.theta0 if theta is None else self.theta_layout.check(theta)
         return pose, float(t), theta
 
     def solve(self, x: np.ndarray, t: float, theta: np.ndarray | None = None,
@@ -476,7 +476,7 @@ class StochasticCbfMpc:
         self.prepare_sensitivity()
         if not solution.stats.success:
             self.last_sensitivity = SensitivityStats(False, "the NLP was not solved", 0, 0, 0.0)
-            return np.zeros((NU, self.layout.size)), False
+            return np.zeros((NU, self.theta_layout.size)), False
         jac, stats = self._sensitivity.jacobian(solution.w, solution.lam_g, solution.p, solution.g)
         self.last_sensitivity = stats
         if not stats.ok:
@@ -511,8 +511,8 @@ class StochasticCbfMpc:
         perceived = self._default_obstacles(0.0) if obstacles is None else np.asarray(obstacles, float).reshape(-1, 5)
         if not len(perceived):
             return ()
-        radius = theta[self.layout.index("radius")]
-        radii = radius[0] * perceived[:, 4] + radius[1] if self.layout.shared else radius
+        radius = theta[self.theta_layout.index("radius")]
+        radii = radius[0] * perceived[:, 4] + radius[1] if self.theta_layout.shared else radius
         return tuple((float(c[0]), float(c[1]), float(r) + self.footprint) for c, r in zip(perceived, radii))
 
     # ------------------------------------------------------------------ the chance constraint

@@ -120,7 +120,7 @@ class Ocp:
     horizon: int
     beta: float                 # the back-off packed into p by default
     footprint: float
-    layout: ThetaLayout
+    theta_layout: ThetaLayout
     K: np.ndarray               # LQR gain of eq. (23), applied to the reference-frame error
     w: ca.MX                    # decision variables
     p: ca.MX                    # parameters
@@ -368,7 +368,7 @@ def _assemble(scenario: Scenario, N: int, lay: ThetaLayout, K: np.ndarray, beta:
     if safety == "scbf" and n_obs:
         chance, condition0 = _chance_functions(w, p, x_ref, obstacles, beta_p, theta_p, state_index, control_index,
                                                stages.stage_chance, stages.condition, N, scenario.Ts)
-    return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, layout=lay, K=K, w=w, p=p, f=cost,
+    return Ocp(scenario=scenario, horizon=N, beta=beta, footprint=footprint, theta_layout=lay, K=K, w=w, p=p, f=cost,
                g=g, lbg=lbg, ubg=ubg, equality=lbg == ubg, safety=safety, n_obs=n_obs, n_slack=n_slack,
                state_index=state_index,
                control_index=control_index, theta_offset=p.numel() - lay.size, outputs=outputs,

@@ -71,14 +71,14 @@ class PolicySensitivity:
         self.degenerate_tol = degenerate_tol
         if compiled and identity is not None:
             material = (SENSITIVITY_RECIPE + identity + ocp.outputs.serialize().encode()
-                        + repr((ocp.theta_offset, ocp.layout.size, NU)).encode())
+                        + repr((ocp.theta_offset, ocp.theta_layout.size, NU)).encode())
             self._jacobian = codegen.compiled_function_of("policy_jacobian", material, lambda: _jacobian_function(ocp))
         else:
             self._jacobian = _jacobian_function(ocp)
             if compiled:
                 self._jacobian = codegen.compiled_function(self._jacobian)
         self._call = InPlace(self._jacobian)
-        self.n_theta = ocp.layout.size
+        self.n_theta = ocp.theta_layout.size
 
     def jacobian(self, w: np.ndarray, lam_g: np.ndarray, p: np.ndarray,
                  g: np.ndarray) -> tuple[np.ndarray, SensitivityStats]:
@@ -141,7 +141,7 @@ def _kkt_functions(ocp: Ocp) -> tuple[ca.Function, ca.Function]:
     nlp = ca.Function("nlp_fg", [ocp.w, ocp.p], [ocp.f, ocp.g, u0]).expand()
     n_w, n_g = ocp.w.numel(), ocp.g.numel()
     w, lam = ca.SX.sym("w", n_w), ca.SX.sym("lam", n_g)
-    head, theta = ca.SX.sym("p", ocp.theta_offset), ca.SX.sym("theta", ocp.layout.size)
+    head, theta = ca.SX.sym("p", ocp.theta_offset), ca.SX.sym("theta", ocp.theta_layout.size)
     p = ca.vertcat(head, theta)
     f, g, u = nlp(w, p)
     lagrangian = f + ca.dot(lam, g)                                      # eq. (33)

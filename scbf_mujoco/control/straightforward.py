@@ -31,7 +31,7 @@ class StraightforwardMpc:
         X, U, D = opti.variable(3, N + 1), opti.variable(2, N), opti.variable(ocp.n_slack, N)
         P = opti.parameter(ocp.p.numel())
         x0, x_ref, u_ref, obstacles, beta_p, theta_p = ocp.unpack_parameters(P)
-        th = split_theta(theta_p, ocp.layout, n_obs)
+        th = split_theta(theta_p, ocp.theta_layout, n_obs)
         K_theta = ca.DM(ocp.K) + th.K_hat
         # Jacobians (22) of one step, as a function of its own symbols (Opti's variables are slices).
         xs, us, ds = ca.MX.sym("x", 3), ca.MX.sym("u", 2), ca.MX.sym("d", 3)
@@ -61,7 +61,7 @@ class StraightforwardMpc:
                 else:
                     margin = cbf.stochastic_margin(cbf.cbf_gradient(xk, xn, c_k, r, th.kappa[i], c_next), Sigma,
                                                    beta_p)
-                slack = D[0, k] if ocp.layout.shared else D[i, k]
+                slack = D[0, k] if ocp.theta_layout.shared else D[i, k]
                 opti.subject_to(slot[5] * (value + slack - margin) + (1 - slot[5]) >= 0)
             opti.subject_to(opti.bounded(np.array(sc.inputs.low), uk, np.array(sc.inputs.high)))
             du = uk - u_ref[:, k]
@@ -131,7 +131,7 @@ class StraightforwardMpc:
         self.previous = (X.reshape(3, -1), U.reshape(2, -1), D.reshape(self.D.shape))
         x_ref0 = self.ref.ocp.unpack_parameters(p)[1][0]
         err = reference_error(X[:, 0], x_ref0)
-        K = self.ref.ocp.K + theta[self.ref.layout.index("K_hat")].reshape(2, 3)
+        K = self.ref.ocp.K + theta[self.ref.theta_layout.index("K_hat")].reshape(2, 3)
         self._last_plan = X.reshape(3, -1).T
         self._last_stats = SolveStats(solve_ms=ms, iterations=int(self.opti.stats().get("iter_count", 0)),
                                       status=str(self.opti.stats().get("return_status", "")), solver="ipopt",

@@ -161,7 +161,7 @@ def learn(scenario: str | Scenario, run: LearningRun | None = None, controller: 
     own_runner = runner is None
     if own_runner:
         runner = make_runner(controller, workers=1)
-    lay = controller.layout
+    lay = controller.theta_layout
     mask = lay.mask(scenario.learning.learn)
     theta = lay.check(controller.theta0 if theta0 is None else theta0)
     region = TrustRegion.for_scenario(scenario)

@@ -72,7 +72,7 @@ def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds:
     controller = _controller(scenario, controller_name, options or {})
     run = LearningRun(rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file())
     result = learn(scenario, run, controller, progress=False)
-    save_json(out / "theta.json", controller.layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
+    save_json(out / "theta.json", controller.theta_layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
                                                                            "rl_steps": rl_steps})
     write_atomic(out / "history.csv", history_csv(result))
     summary, _ = evaluate(SerialRunner(ScbfEnv(scenario), controller), result.theta, eval_seeds)

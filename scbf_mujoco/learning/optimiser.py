@@ -119,7 +119,7 @@ def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.n
     direction[~mask] = 0.0
     tries = refused = 0
     for tries, t in enumerate(region.line(), start=1):
-        candidate = controller.layout.project(theta - t * direction)
+        candidate = controller.theta_layout.project(theta - t * direction)
         episodes = exploring_episodes(runner, scenario, candidate, step, seed, sensitivities=False)
         J_candidate = batch_J(episodes, gamma)
         if J_candidate >= J:
