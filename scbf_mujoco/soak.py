@@ -1,9 +1,11 @@
 """Soak test of the controller: ``python -m scbf_mujoco.soak``.
 
 Runs many closed-loop episodes that learning could produce and a robot could meet:
-both paper scenarios, the disturbances of eq. (37) at 1x, 2x and 3x their standard
-deviations, random noise seeds, and theta drawn uniformly inside its bounds (the
-projected DPG step may put it anywhere there). Expected: no exception, no NaN, no
+the shipped scenarios, the disturbances of eq. (37) at 1x-3x their standard deviations,
+random noise seeds, and theta drawn near its initial values (``--theta near``: the
+realistic case, each entry within about 20% of its scale of theta0, which covers what the
+shipped scenarios learn) or uniformly anywhere in its bounds (``--theta anywhere``, the
+default: the adversarial case, where the projected DPG step may put it). Expected: no exception, no NaN, no
 step past its deadline. Every episode's outcome is appended to ``episodes.jsonl``
 as it ends (an interrupted soak keeps what it did); ``soak.json`` holds the counts
 of each solver outcome, the solve-time median, p99 and max, and the wall time.
@@ -12,8 +14,8 @@ Episode i of a suite with scenarios S and noise scales A uses scenario ``S[i % l
 noise scale ``A[(i // len(S)) % len(A)]`` and seed
 :func:`~scbf_mujoco.episodes.seeds.soak_seed` ``(--seed, i)`` for the noise,
 theta and (generated layouts) the obstacles. Suites: ``paper`` (default: the two paper
-scenarios at 1x, 2x, 3x) and ``layouts`` (the four generated-layout scenarios at 1x and 3x,
-a new layout every episode).
+scenarios at 1x, 2x, 3x), ``layouts`` (the four generated-layout scenarios at 1x and 3x,
+a new layout every episode) and ``all`` (every shipped scenario at 1x, 2x, 3x).
 """
 
 from __future__ import annotations
@@ -32,7 +34,9 @@ from .control.controller import HEALTH_KEYS
 from .problem.files import reports_os_errors
 from .problem.scenario import BUDGETS
 
-SUITES = {"paper": (1.0, 2.0, 3.0), "layouts": (1.0, 3.0)}     # scenario tag -> noise scales
+SUITES = {"paper": (1.0, 2.0, 3.0), "layouts": (1.0, 3.0), "all": (1.0, 2.0, 3.0)}   # tag -> noise scales
+THETA_DRAWS = ("anywhere", "near")
+NEAR_SCALE = 0.2      # "near": theta0 + NEAR_SCALE * parameter_scale(theta0) * N(0, 1), projected
 
 
 @dataclass(frozen=True)
@@ -45,9 +49,9 @@ class SoakCase:
 
 def cases(episodes: int, seed: int, suite: str = "paper") -> list[SoakCase]:
     from .episodes.seeds import soak_seed
-    from .problem.scenario import group
+    from .problem.scenario import available, group
 
-    scenarios, scales = group(suite), SUITES[suite]
+    scenarios, scales = (available() if suite == "all" else group(suite)), SUITES[suite]
     return [SoakCase(i, scenarios[i % len(scenarios)], scales[(i // len(scenarios)) % len(scales)],
                      soak_seed(seed, i)) for i in range(episodes)]
 
@@ -63,7 +67,20 @@ def _controller(name: str, clock: str):
     return _CONTROLLERS[name, clock]
 
 
-def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wall") -> dict:
+def draw_theta(layout, rng: np.random.Generator, draw: str = "anywhere") -> np.ndarray:
+    """A soak episode's theta: uniform in the bounds of ``layout`` (a ThetaLayout), or near its
+    initial values (module doc)."""
+    from .learning.optimiser import parameter_scale
+    if draw not in THETA_DRAWS:
+        raise ValueError(f"theta draw must be one of {', '.join(THETA_DRAWS)}, got {draw!r}")
+    if draw == "anywhere":
+        return rng.uniform(layout.lower, layout.upper)
+    theta0 = layout.initial
+    return layout.project(theta0 + NEAR_SCALE * parameter_scale(theta0) * rng.standard_normal(theta0.size))
+
+
+def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wall",
+             theta_draw: str = "anywhere") -> dict:
     """One soak episode; never raises: an exception is part of the record."""
     from .episodes.rollout import run_episode
     from .sim.env import ScbfEnv
@@ -78,7 +95,7 @@ def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wal
         if episode_steps:
             noisy = noisy.replace(episode_steps=episode_steps)
         rng = np.random.default_rng(case.seed)
-        theta = rng.uniform(ctrl.theta_layout.lower, ctrl.theta_layout.upper)
+        theta = draw_theta(ctrl.theta_layout, rng, theta_draw)
         ep = run_episode(ScbfEnv(noisy), ctrl, theta, seed=case.seed)
         if ep.layout_seed is not None:
             record["obstacles"] = len(ep.obstacles)
@@ -140,7 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--suite", choices=tuple(SUITES), default="paper",
-                        help="paper: the two paper scenarios; layouts: the generated-layout scenarios")
+                        help="paper: the two paper scenarios; layouts: the generated-layout scenarios; all: "
+                             "every shipped scenario")
+    parser.add_argument("--theta", choices=THETA_DRAWS, default="anywhere",
+                        help="anywhere: uniform in theta's bounds (default, adversarial); near: near theta0")
     parser.add_argument("--episode-steps", type=int, help="shorten the episodes (default: the scenarios')")
     parser.add_argument("--out", default="runs/soak", help="output folder (default runs/soak)")
     parser.add_argument("--budget", "--clock", dest="clock", choices=BUDGETS, default="wall",
@@ -150,6 +170,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--episodes and --workers must be >= 1")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    plan = {"seed": a.seed, "suite": a.suite, "theta": a.theta, "episode_steps": a.episode_steps, "clock": a.clock}
+    plan_file = out / "plan.json"
+    if plan_file.is_file():                # a rerun resumes (or extends --episodes) the same soak only
+        before = json.loads(plan_file.read_text())
+        other = {k: (before.get(k), v) for k, v in plan.items() if before.get(k) != v}
+        if other:
+            parser.error(f"{out} holds a soak with other settings ("
+                         + ", ".join(f"{k} {was!r} there, {now!r} now" for k, (was, now) in other.items())
+                         + "): give another --out")
+    else:
+        from .problem.files import write_json
+        write_json(plan_file, plan)
     log = out / "episodes.jsonl"
     done = recorded(log)                            # resume: skip the episodes already recorded
     todo = [c for c in cases(a.episodes, a.seed, a.suite) if c.index not in done]
@@ -167,10 +199,11 @@ def main(argv: list[str] | None = None) -> int:
 
         from .episodes.runner import run_tasks
 
-        run_tasks([(c.index, run_case, (c, a.episode_steps, a.clock)) for c in todo], a.workers,
+        run_tasks([(c.index, run_case, (c, a.episode_steps, a.clock, a.theta)) for c in todo], a.workers,
                   on_done=lambda index, record: keep(record), pin_cores=True)
     summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
-    summary.update(seed=a.seed, suite=a.suite, workers=a.workers, episode_steps=a.episode_steps, clock=a.clock)
+    summary.update(seed=a.seed, suite=a.suite, theta=a.theta, workers=a.workers, episode_steps=a.episode_steps,
+                   clock=a.clock)
     from .problem.files import write_json
     from .problem.versions import software_versions
     write_json(out / "soak.json", {**summary, "versions": software_versions()})

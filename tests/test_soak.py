@@ -21,3 +21,39 @@ def test_a_small_soak_runs_on_two_workers_and_resumes(tmp_path, capsys):
     assert soak.main(args) == 0                               # all recorded: nothing runs again
     assert (tmp_path / "episodes.jsonl").read_text() == first
     capsys.readouterr()
+
+
+def test_soak_thetas_are_drawn_near_theta0_or_anywhere_and_every_scenario_is_in_the_all_suite():
+    import numpy as np
+
+    from scbf_mujoco.control.theta import theta_layout
+    from scbf_mujoco.learning.optimiser import parameter_scale
+    from scbf_mujoco.problem.scenario import available, load
+
+    layout = theta_layout(load("tracking"))
+    rng = np.random.default_rng(0)
+    near = np.array([soak.draw_theta(layout, rng, "near") for _ in range(200)])
+    anywhere = np.array([soak.draw_theta(layout, rng, "anywhere") for _ in range(200)])
+    for draws in (near, anywhere):
+        assert np.all(draws >= layout.lower) and np.all(draws <= layout.upper)
+    spread = np.abs(near - layout.initial) / parameter_scale(layout.initial)
+    # |N(0, 1)| has median 0.674: the typical entry moves by about 0.13 of its scale (less where clipped)
+    assert np.all(spread <= 5 * soak.NEAR_SCALE) and 0.3 * soak.NEAR_SCALE < np.median(spread) < soak.NEAR_SCALE
+    assert np.median(np.abs(anywhere - layout.initial)) > np.median(np.abs(near - layout.initial))
+    cases = soak.cases(36, 0, "all")
+    assert sorted({c.scenario for c in cases}) == sorted(available())
+    assert sorted({c.noise_scale for c in cases}) == [1.0, 2.0, 3.0]
+
+
+def test_a_soak_folder_is_resumed_only_with_its_own_settings(tmp_path, capsys):
+    import pytest
+
+    (tmp_path / "plan.json").write_text(json.dumps({"seed": 0, "suite": "paper", "theta": "anywhere",
+                                                    "episode_steps": 4, "clock": "iterations"}))
+    with pytest.raises(SystemExit) as stop:
+        soak.main(["--episodes", "2", "--episode-steps", "4", "--out", str(tmp_path), "--budget", "iterations",
+                   "--theta", "near"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "other settings" in err and "theta 'anywhere' there, 'near' now" in err
+    assert not (tmp_path / "episodes.jsonl").exists()
