@@ -52,10 +52,10 @@ def test_scbf_without_noise_and_with_linear_kappa_plans_as_cbf(monkeypatch):
     sc = linear_kappa_scenario(0.6)
     scbf = StochasticCbfMpc(sc, **SLOW_OK)
     det = StochasticCbfMpc(sc, safety="cbf", **SLOW_OK)
-    lam = scbf.layout.index("Lambda")
-    lower = scbf.layout.lower.copy()
+    lam = scbf.theta_layout.index("Lambda")
+    lower = scbf.theta_layout.lower.copy()
     lower[lam] = 0.0
-    scbf.layout = dataclasses.replace(scbf.layout, lower=lower)       # allow Lambda = 0 for this check
+    scbf.theta_layout = dataclasses.replace(scbf.theta_layout, lower=lower)       # allow Lambda = 0 for this check
     theta = scbf.theta0
     theta[lam] = 0.0
     floor_margin = scbf.ocp.beta * np.sqrt(cbf.variance_floor())
