@@ -227,7 +227,9 @@ def test_theta_layout_and_json_round_trip(tmp_path, planner):
 
 
 def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
+    from scbf_mujoco.control import codegen
     monkeypatch.setenv("SCBF_MUJOCO_CACHE", str(tmp_path))
+    monkeypatch.setenv("SCBF_MUJOCO_CFLAGS", codegen.DEFAULT_CFLAGS)        # the shipped flags, not the suite's
     x = np.array([0.5, 0.1, 0.0])
     compiled = StochasticCbfMpc("path_planning", horizon=5, compiled=True)
     plain = StochasticCbfMpc("path_planning", horizon=5, compiled=False)
@@ -239,8 +241,6 @@ def test_compiled_callbacks_give_the_same_solution(tmp_path, monkeypatch):
     np.testing.assert_array_equal(a.w, b.w)
     np.testing.assert_array_equal(a.lam_g, b.lam_g)
     # A cached library is found from what determines it, without writing any C code again.
-    from scbf_mujoco.control import codegen
-
     def no_code_generation(*args):
         raise AssertionError("C code was generated for a library in the cache")
     compiled.act(x, 0.0)
