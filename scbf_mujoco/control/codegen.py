@@ -1,8 +1,8 @@
 """Compiled NLP callbacks, cached on disk.
 
 CasADi writes the C code of an NLP's callbacks (f, g, their derivatives and the
-Hessian of the Lagrangian); gcc turns it into a shared library once, keyed by a
-hash of the source, and later solvers load the library instead of interpreting
+Hessian of the Lagrangian); gcc turns it into a shared library once, keyed by what
+determines that code (:func:`cache_key`), and later solvers load the library instead of interpreting
 the expression graph (about 2x faster here). Set ``SCBF_MUJOCO_COMPILE=0`` to
 switch compilation off, ``SCBF_MUJOCO_CACHE`` to move the cache (default
 ``~/.cache/scbf_mujoco``), ``SCBF_MUJOCO_CFLAGS`` to change the optimisation flags
@@ -160,9 +160,3 @@ def compiled_function_of(name: str, material: bytes, build, quiet: bool = False)
 def nlp_identity(solver: ca.Function) -> bytes:
     """What determines an nlpsol's problem: its oracle (x, p -> f, g), serialized."""
     return solver.oracle().serialize().encode()
-
-
-def compiled_function(function: ca.Function, quiet: bool = False) -> ca.Function:
-    """``function`` compiled to C and loaded back (``casadi.external``), cached like the NLP."""
-    library = _cached_build(function.name(), function.serialize().encode(), function.generate, quiet)
-    return ca.external(function.name(), str(library))
