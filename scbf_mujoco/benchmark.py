@@ -359,28 +359,29 @@ def _check_identity(out: Path, plan: Plan) -> None:
     write_json(path, mine)
 
 
-def _pending(plan: Plan, scenario_names: list[str]) -> int:
+def _pending(plan: Plan, scenarios: dict) -> int:
     """How many cells (grid cells, calibration cells) are not on disk yet."""
     out = plan.out
-    n = 0
-    for s in scenario_names:
-        for c in plan.controllers:
-            if not cell_path(out, s, c).is_file():
-                n += 1
+    n = sum(not cell_path(out, s, c).is_file() for s in scenarios for c in plan.controllers)
     if plan.calibration is not None:
-        for s in scenario_names:
-            for c in _calibrated(plan):
-                for eps in plan.calibration.epsilons:
-                    if not (out / "calibration" / s / f"{c}-eps-{eps:g}.json").is_file():
-                        n += 1
+        n += sum(not (out / "calibration" / s / f"{c}-eps-{eps:g}.json").is_file()
+                 for s, c, eps in _calibration_cells(plan, scenarios))
     return n
 
 
 def _calibrated(plan: Plan) -> list[str]:
     from .controllers import entry
 
-    return [c for c in (plan.calibration_controllers or plan.controllers) if not row_controller(c)[1]
-            and entry(row_controller(c)[0]).chance_constrained]
+    return [c for c in (plan.calibration_controllers or plan.controllers)
+            if entry(row_controller(c)[0]).chance_constrained]
+
+
+def _calibration_cells(plan: Plan, scenarios: dict) -> list[tuple[str, str, float]]:
+    """Every (scenario, row, eps) of the calibration study: a learned row at its scenario's eps only."""
+    from .learning.calibration import cell_epsilons
+
+    return [(s, c, eps) for s, sc in scenarios.items() for c in _calibrated(plan)
+            for eps in cell_epsilons(sc, row_controller(c)[1], plan.calibration.epsilons)]
 
 
 def run(plan: Plan, quiet: bool = False) -> int:
@@ -413,7 +414,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
     if plan.episode_steps is not None:
         scenarios = {name: sc.replace(episode_steps=plan.episode_steps) for name, sc in scenarios.items()}
     version = code_version()
-    pending = _pending(plan, scenario_names)
+    pending = _pending(plan, scenarios)
     if pending == 0 and (out / "benchmark.json").is_file():
         report = json.loads((out / "benchmark.json").read_text())
         if report.get("plan") == _plan_record(plan):
@@ -422,7 +423,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
             print(out)
             return 0
     total_cells = len(scenario_names) * len(controller_names) + (
-        len(scenario_names) * len(_calibrated(plan)) * len(calibration.epsilons) if calibration else 0)
+        len(_calibration_cells(plan, scenarios)) if calibration else 0)
     log(f"{pending} of {total_cells} cells to run (the rest are in {out})")
     grid = [(s, c) for s in scenario_names for c in controller_names]
     results: dict = {s: {} for s in scenario_names}
@@ -481,10 +482,24 @@ def run(plan: Plan, quiet: bool = False) -> int:
             chance = _calibrated(plan)
             if not chance:
                 raise SystemExit("--calibration: none of the controllers promises the chance constraint (12)")
+            def learned_source(sc, row: str):
+                """A learned row's controller and theta per learning seed, learned now where needed."""
+                base, learned = row_controller(row)
+                if not learned:
+                    return None
+                options = {}
+                if base == "scbf-conformal":
+                    from .learning.calibration import cached_fit
+
+                    options["beta"] = cached_fit(out, sc, sc.epsilon, calibration.fit_episodes, workers, log,
+                                                 calibration.fit_rounds)["beta"]
+                return base, learned_thetas(sc, base, learned_dirs.get(sc.name), learning_seeds, out, workers, log,
+                                            options, plan.rl_steps)
+
             report["calibration"] = study(out, [scenarios[n] for n in scenario_names], chance, calibration.epsilons,
                                           calibration.episodes, seed, workers, calibration.fit_episodes, log,
                                           on_cell=lambda: bar.update(1), code_version=version,
-                                          fit_rounds=calibration.fit_rounds)
+                                          fit_rounds=calibration.fit_rounds, learned=learned_source)
     finally:
         bar.close()
     report.update(plan=_plan_record(plan), command=plan.command, code_version=version,

@@ -231,3 +231,39 @@ def test_the_report_says_whether_learning_beats_the_best_baseline_and_how_far_th
     assert comparison("sidewalk", {"cbf": cells["cbf"]}, goal=False) is None        # no learned row
     with pytest.raises(ValueError, match="found 0"):
         replace_block("no markers", "headline", "x")
+
+
+def test_a_learned_row_is_calibrated_at_its_scenario_eps_per_seed_and_pooled(tmp_path):
+    """``--calibration-controllers scbf-cantelli@learned``: a cell per learning seed at the
+    scenario's own eps (the eps its theta was learned for), the seeds' pairs counted together;
+    a seed whose theta is the nominal one gives the nominal cell's counts."""
+    sc = load("path_planning")
+    lay = theta_layout(sc)
+    learned = tmp_path / "learned"
+    for seed in (1, 2):
+        (learned / f"seed-{seed}").mkdir(parents=True)
+    save_json(learned / "seed-1" / "theta.json", lay, lay.initial)
+    save_json(learned / "seed-2" / "theta.json", lay, lay.project(lay.initial * 1.05))
+    out = tmp_path / "bench"
+    args = ["--calibration-only", "--scenarios", "path_planning",
+            "--controllers", "scbf-cantelli,scbf-cantelli@learned",
+            "--learned", f"path_planning={learned}", "--learning-seeds", "1,2", "--epsilons", "0.1",
+            "--episode-steps", "25", "--calibration-episodes", "2", "--out", str(out), "--workers", "1", "-q"]
+    assert benchmark.main(args) == 0
+    rows = {(r["controller"], r["eps"]): r for r in json.loads((out / "benchmark.json").read_text())["calibration"]}
+    assert set(rows) == {("scbf-cantelli", 0.1), ("scbf-cantelli@learned", sc.epsilon)}
+    pooled = rows["scbf-cantelli@learned", sc.epsilon]
+    per_seed = pooled["per_seed"]
+    assert [r["learning_seed"] for r in per_seed] == [1, 2] == pooled["learning_seeds"]
+    for key in ("pairs", "active_pairs", "violations_active", "violations_all", "episodes"):
+        assert pooled[key] == sum(r[key] for r in per_seed), key
+    assert pooled["active_pairs"] > 0
+    assert pooled["violation_active_ci95"] == list(wilson_interval(pooled["violations_active"],
+                                                                   pooled["active_pairs"]))
+    assert benchmark.main(["--calibration-only", "--scenarios", "path_planning", "--controllers", "scbf-cantelli",
+                           "--epsilons", f"{sc.epsilon:g}", "--episode-steps", "25", "--calibration-episodes", "2",
+                           "--out", str(tmp_path / "nominal"), "--workers", "1", "-q"]) == 0
+    nominal = json.loads((tmp_path / "nominal" / "benchmark.json").read_text())["calibration"][0]
+    assert {k: per_seed[0][k] for k in ("pairs", "active_pairs", "violations_active", "failure_rate")} == \
+        {k: nominal[k] for k in ("pairs", "active_pairs", "violations_active", "failure_rate")}
+    assert (out / "calibration" / "path_planning" / f"scbf-cantelli@learned-eps-{sc.epsilon:g}-seed-2.json").is_file()

@@ -332,14 +332,58 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     n_act, v_act = int(pairs["active"].sum()), int((violated & pairs["active"]).sum())
     metrics = summarise(episodes)
     row = {"controller": controller, "scenario": sc.name, "eps": eps, "beta": beta, "episodes": len(episodes),
-           "pairs": n_all, "violation_all": v_all / n_all, "violation_all_ci95": list(wilson_interval(v_all, n_all)),
-           "active_pairs": n_act, "violation_active": v_act / n_act if n_act else float("nan"),
+           "pairs": n_all, "violations_all": v_all, "violation_all": v_all / n_all,
+           "violation_all_ci95": list(wilson_interval(v_all, n_all)),
+           "active_pairs": n_act, "violations_active": v_act,
+           "violation_active": v_act / n_act if n_act else float("nan"),
            "violation_active_ci95": list(wilson_interval(v_act, n_act))}
     keep = ("failure_rate", "failure_rate_ci95", "success_rate", "success_rate_ci95", "time_to_goal",
             "final_distance", "tracking_rmse", "solver_health")
     row.update({k: metrics[k] for k in keep if k in metrics})
     row["wall_s"] = time.perf_counter() - started
     return row
+
+
+def pooled_cell(rows: list[dict]) -> dict:
+    """A learned controller's study row: every learning seed's pairs and episodes counted together
+    (the violation and failure frequencies with their Wilson intervals), the task metrics averaged
+    over the seeds, and each seed's own row under ``per_seed``."""
+    from ..episodes.metrics import wilson_interval
+
+    def count(row: dict, total: str, frequency: str) -> int:
+        return int(round(row[frequency] * row[total]))
+
+    n_all = sum(r["pairs"] for r in rows)
+    v_all = sum(count(r, "pairs", "violation_all") for r in rows)
+    n_act = sum(r["active_pairs"] for r in rows)
+    v_act = sum(count(r, "active_pairs", "violation_active") for r in rows if r["active_pairs"])
+    episodes = sum(r["episodes"] for r in rows)
+    failures = sum(count(r, "episodes", "failure_rate") for r in rows)
+    first = rows[0]
+    out = {"controller": first["controller"], "scenario": first["scenario"], "eps": first["eps"],
+           "beta": first["beta"], "learning_seeds": [r["learning_seed"] for r in rows], "episodes": episodes,
+           "pairs": n_all, "violations_all": v_all, "violation_all": v_all / n_all if n_all else float("nan"),
+           "violation_all_ci95": list(wilson_interval(v_all, n_all)), "active_pairs": n_act,
+           "violations_active": v_act, "violation_active": v_act / n_act if n_act else float("nan"),
+           "violation_active_ci95": list(wilson_interval(v_act, n_act)), "failure_rate": failures / episodes,
+           "failure_rate_ci95": list(wilson_interval(failures, episodes))}
+    if all("success_rate" in r for r in rows):
+        successes = sum(count(r, "episodes", "success_rate") for r in rows)
+        out["success_rate"] = successes / episodes
+        out["success_rate_ci95"] = list(wilson_interval(successes, episodes))
+    for key in ("time_to_goal", "final_distance", "tracking_rmse"):
+        if all(key in r for r in rows):
+            values = np.array([r[key] for r in rows], dtype=float)
+            out[key] = float(np.mean(values[np.isfinite(values)])) if np.isfinite(values).any() else float("nan")
+    out["wall_s"] = float(sum(r.get("wall_s", 0.0) for r in rows))
+    out["per_seed"] = rows
+    return out
+
+
+def cell_epsilons(scenario, learned: bool, epsilons: Sequence[float]) -> list[float]:
+    """The eps a study row is calibrated at: every one of ``epsilons``, or for a learned theta
+    only the scenario's own eps (the one its theta was learned for)."""
+    return [float(scenario.epsilon)] if learned else [float(e) for e in epsilons]
 
 
 def fit_path(out: Path, scenario: str, eps: float) -> Path:
@@ -372,11 +416,15 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
 def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: Sequence[float], episodes: int,
           seed: int, workers: int, fit_episodes: int = FIT_EPISODES, log: Callable[[str], None] = print,
           on_cell: Callable[[], None] | None = None, code_version: str | None = None,
-          fit_rounds: int = ROUNDS) -> list[dict]:
+          fit_rounds: int = ROUNDS,
+          learned: Callable[[object, str], tuple[str, dict[int, np.ndarray]] | None] | None = None) -> list[dict]:
     """Every (controller, scenario, eps) cell, one atomic file each under ``out/calibration/``
     (resumable); the conformal controller's fits are cached beside them. ``scenarios``: names or
     :class:`~scbf_mujoco.problem.scenario.Scenario` objects (e.g. with shortened episodes);
-    ``code_version`` is written into each new cell."""
+    ``code_version`` is written into each new cell. ``learned(scenario, row)``: for a row whose
+    theta is learned, its controller and theta per learning seed (None for any other row); such a
+    row is calibrated at the scenario's eps, a file per seed and the seeds pooled
+    (:func:`pooled_cell`)."""
     from ..episodes.seeds import evaluation_seeds
     from ..problem.files import write_json
     from ..problem.scenario import load
@@ -384,30 +432,50 @@ def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: 
     folder = out / "calibration"
     folder.mkdir(parents=True, exist_ok=True)
     seeds = evaluation_seeds(seed, episodes)
+
+    def cell(path: Path, scenario, controller: str, eps: float, beta: float | None, theta=None,
+             row_name: str | None = None, learning_seed: int | None = None) -> dict:
+        if path.is_file():
+            return json.loads(path.read_text())
+        row = study_cell(scenario, controller, eps, seeds, workers, beta, theta)
+        if row_name is not None:
+            row["controller"], row["learning_seed"] = row_name, learning_seed
+        if code_version is not None:
+            row["code_version"] = code_version
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(path, row)
+        seed_text = "" if learning_seed is None else f" (learning seed {learning_seed})"
+        log(f"calibration {scenario.name} / {row['controller']}{seed_text} eps = {eps:g}: "
+            f"{100 * row['violation_active']:.1f}% "
+            f"of {row['active_pairs']} active pairs violated "
+            f"({100 * row['violation_active_ci95'][0]:.1f}-{100 * row['violation_active_ci95'][1]:.1f}%), "
+            f"failures {100 * row['failure_rate']:.0f}%")
+        return row
+
     rows = []
     for scenario in map(load, scenarios):
         for controller in controllers:
-            for eps in epsilons:
+            source = learned(scenario, controller) if learned is not None else None
+            for eps in cell_epsilons(scenario, source is not None, epsilons):
                 path = folder / scenario.name / f"{controller}-eps-{eps:g}.json"
                 if path.is_file():
                     rows.append(json.loads(path.read_text()))
                 else:
+                    base = controller if source is None else source[0]
                     beta = None
-                    if controller == "scbf-conformal":
+                    if base == "scbf-conformal":
                         beta = cached_fit(out, scenario, eps, fit_episodes, workers, log, fit_rounds)["beta"]
-                    row = study_cell(scenario, controller, eps, seeds, workers, beta)
-                    if code_version is not None:
-                        row["code_version"] = code_version
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    write_json(path, row)
-                    log(f"calibration {scenario.name} / {controller} eps = {eps:g}: "
-                        f"{100 * row['violation_active']:.1f}% "
-                        f"of {row['active_pairs']} active pairs violated "
-                        f"({100 * row['violation_active_ci95'][0]:.1f}-{100 * row['violation_active_ci95'][1]:.1f}%), "
-                        f"failures {100 * row['failure_rate']:.0f}%")
-                    rows.append(row)
+                    if source is None:
+                        rows.append(cell(path, scenario, controller, eps, beta))
+                    else:
+                        per_seed = [cell(path.with_name(f"{path.stem}-seed-{s}.json"), scenario, base, eps, beta,
+                                         theta, row_name=controller, learning_seed=s)
+                                    for s, theta in source[1].items()]
+                        row = pooled_cell(per_seed)
+                        if code_version is not None:
+                            row["code_version"] = code_version
+                        write_json(path, row)
+                        rows.append(row)
                 if on_cell is not None:
                     on_cell()
     return rows
-
-

@@ -34,7 +34,9 @@ def calibration_table(rows: list[dict]) -> str:
                 task_text = f"{r['tracking_rmse']:.3f}"
             active = (f"{100 * r['violation_active']:.1f}% ({100 * alo:.1f}-{100 * ahi:.1f}%)" if r["active_pairs"]
                       else "no active pair")
-            lines.append(f"| {r['controller']} | {r['eps']:g} | {beta} | {active} | {r['active_pairs']} | "
+            name = r["controller"] + (f" ({len(r['learning_seeds'])} learning seeds pooled)" if "learning_seeds" in r
+                                      else "")
+            lines.append(f"| {name} | {r['eps']:g} | {beta} | {active} | {r['active_pairs']} | "
                          f"{100 * r['violation_all']:.2f}% "
                          f"({100 * lo:.2f}-{100 * hi:.2f}%) | {100 * r['failure_rate']:.0f}% ({100 * flo:.0f}-"
                          f"{100 * fhi:.0f}%) | {task_text} |")
