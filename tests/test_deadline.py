@@ -18,6 +18,8 @@ from scbf_mujoco.control.mpc import StochasticCbfMpc, fixed_obstacles, obstacle_
 from scbf_mujoco.problem.scenario import ScenarioError
 from scbf_mujoco.sim.env import ScbfEnv
 
+pytestmark = pytest.mark.wall_clock     # measures wall-clock time: runs alone under pytest-xdist (conftest)
+
 HANG = Path(__file__).resolve().parent / "data" / "fatrop-hang" / "solve_inputs.npz"   # a solve that never returns
 
 
