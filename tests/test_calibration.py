@@ -121,7 +121,7 @@ def test_too_few_scores_for_an_eps_is_a_clear_error():
 def test_chance_records_are_the_condition_at_the_realised_poses():
     ctrl = StochasticCbfMpc("path_planning", variance="one_step", backoff="gaussian", **SLOW_OK)
     ep = run_episode(ScbfEnv(ctrl.scenario), ctrl, seed=3, steps=30)
-    assert ep.chance.shape == (30, 5, 2)
+    assert ep.chance.shape == (30, 6, 2)
     theta = ctrl.theta0
     k1, k3 = theta[ctrl.theta_layout.index("kappa")][:2]
     o = ctrl.scenario.obstacles[0]
@@ -132,12 +132,24 @@ def test_chance_records_are_the_condition_at_the_realised_poses():
 
     for k in (0, 10, 29):
         hk = h(ep.poses[k])
-        planned, realised, std, active, used = ep.chance[k, :, 0]
+        planned, realised, std, active, used, slack_used = ep.chance[k, :, 0]
         assert realised == pytest.approx(h(ep.poses[k + 1]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
         assert planned == pytest.approx(h(ep.predicted_next[k]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
         assert used == 1.0 and std > 0
         if active:                                      # at its bound: planned = beta sigma (no slack)
             assert planned <= ctrl.beta * std + ACTIVE_RESIDUAL + 1e-9
+    planned, std, slack_used = ep.chance[:, 0, 0], ep.chance[:, 2, 0], ep.chance[:, 5, 0]
+    assert np.array_equal(slack_used > 0, planned - ctrl.beta * std < -ACTIVE_RESIDUAL)
+    # inside the safe set's boundary, facing the obstacle: no input meets (21d), the NLP's own
+    # stage-0 slack is positive, and the record says the slack was used; far away neither
+    inside = np.array([o.center[0] - 0.8 * r, o.center[1], 0.0])
+    ctrl.reset()
+    solution = ctrl.solve(inside, 0.0)
+    record = ctrl.chance_record(solution, solution.poses[1])
+    assert solution.stats.success and solution.slacks[0].max() > 1e-3 and record[5, 0] == 1.0
+    ctrl.reset()
+    far = ctrl.solve(np.array([o.center[0] - 3 * r, o.center[1], 0.0]), 0.0)
+    assert ctrl.chance_record(far, far.poses[1])[5, 0] == 0.0
     ctrl.close()
 
 

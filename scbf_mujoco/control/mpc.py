@@ -523,11 +523,14 @@ class StochasticCbfMpc:
     def chance_record(self, solution: Solution, x_next: np.ndarray) -> np.ndarray | None:
         """What the stage-0 chance constraint (12) promised at a solution and what happened:
         rows [planned (7a), realised (7a) at the next pose ``x_next``, its standard deviation
-        (the one the back-off multiplies), active (1: (21d) at its bound), used slot (1/0)],
-        one column per obstacle slot, shape (5, M). None without obstacles or a solved plan.
+        (the one the back-off multiplies), active (1: (21d) at its bound), used slot (1/0),
+        slack used (1: the plan met (21d) only with its slack)], one column per obstacle slot,
+        shape (6, M). None without obstacles or a solved plan.
 
         Active means the stage-0 row of (21d) at its bound: its value within ACTIVE_RESIDUAL
-        of zero, or its multiplier above ACTIVE_MULTIPLIER (the same test for every variant)."""
+        of zero, or its multiplier above ACTIVE_MULTIPLIER (the same test for every variant).
+        Slack used means planned (7a) below its back-off ``beta sigma`` by more than
+        ACTIVE_RESIDUAL: there the plan itself gave the promise up (no input met (21d))."""
         if self.ocp.chance is None or not solution.stats.success:
             return None
         values, stds = self.ocp.chance(solution.w, solution.p)
@@ -538,7 +541,10 @@ class StochasticCbfMpc:
         rows = self.ocp.cbf_index[0]
         used = self.ocp.unpack_parameters(solution.p)[3][:, 5]
         active = (solution.g[rows] <= ACTIVE_RESIDUAL) | (solution.lam_g[rows] < -ACTIVE_MULTIPLIER)
-        return np.vstack([np.asarray(values)[0], realised, np.asarray(stds)[0], active & (used > 0), used])
+        planned, std = np.asarray(values)[0], np.asarray(stds)[0]
+        beta = self.ocp.unpack_parameters(solution.p)[4]
+        slack_used = planned - beta * std < -ACTIVE_RESIDUAL
+        return np.vstack([planned, realised, std, active & (used > 0), used, slack_used & (used > 0)])
 
 
 ACTIVE_RESIDUAL = 1e-4      # m^2: a row of (21d) this close to its bound is active

@@ -9,7 +9,10 @@ with its own h (believed radius + footprint) and kappa at the realised MuJoCo po
 an eps share of the steps where the stage-0 constraint (21d) is *active* (at its bound: its
 residual within ``ACTIVE_RESIDUAL``, or its multiplier positive; the same test for every
 variant, :meth:`~scbf_mujoco.control.mpc.StochasticCbfMpc.chance_record`). Where it is not
-active the promise holds with room to spare, so the active steps are the tight test.
+active the promise holds with room to spare, so the active steps are the tight test. Each cell
+also splits its active pairs by whether the plan met (21d) without its slack (``*_met``) or
+only with it (``*_slack``): where no input meets the constraint (a moving obstacle closing in on
+a robot that cannot back up, say) the plan gives the promise up, and no back-off can keep it.
 
 The calibrated back-off (``backoff = "conformal"``, the one-step variance of
 :func:`~scbf_mujoco.control.cbf.condition_std` with a beta measured in MuJoCo) is fitted by one
@@ -68,13 +71,16 @@ CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84
 
 def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     """Every (step, used obstacle slot) pair with a solved plan, over the episodes: the planned and
-    realised (7a), its standard deviation and whether (21d) was active (flat arrays)."""
-    records = [ep.chance.transpose(0, 2, 1).reshape(-1, 5) for ep in episodes if ep.chance is not None]
+    realised (7a), its standard deviation, whether (21d) was active and whether the plan needed
+    its slack to meet it (flat arrays)."""
+    records = [ep.chance.transpose(0, 2, 1).reshape(-1, ep.chance.shape[1]) for ep in episodes
+               if ep.chance is not None]
     if not records or not sum(len(r) for r in records):
         raise ValueError("these episodes carry no chance records (a controller without the chance constraint?)")
     rows = np.concatenate(records)
     rows = rows[np.isfinite(rows[:, 0]) & (rows[:, 4] > 0)]
-    return {"planned": rows[:, 0], "realised": rows[:, 1], "std": rows[:, 2], "active": rows[:, 3] > 0}
+    return {"planned": rows[:, 0], "realised": rows[:, 1], "std": rows[:, 2], "active": rows[:, 3] > 0,
+            "slack_used": rows[:, 5] > 0}
 
 
 def scores(pairs: dict[str, np.ndarray]) -> np.ndarray:
@@ -330,13 +336,19 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     violated = pairs["realised"] < 0
     n_all, v_all = violated.size, int(violated.sum())
     n_act, v_act = int(pairs["active"].sum()), int((violated & pairs["active"]).sum())
+    met = pairs["active"] & ~pairs["slack_used"]          # the plan met (21d) without its slack
+    n_met, v_met = int(met.sum()), int((violated & met).sum())
     metrics = summarise(episodes)
     row = {"controller": controller, "scenario": sc.name, "eps": eps, "beta": beta, "episodes": len(episodes),
            "pairs": n_all, "violations_all": v_all, "violation_all": v_all / n_all,
            "violation_all_ci95": list(wilson_interval(v_all, n_all)),
            "active_pairs": n_act, "violations_active": v_act,
            "violation_active": v_act / n_act if n_act else float("nan"),
-           "violation_active_ci95": list(wilson_interval(v_act, n_act))}
+           "violation_active_ci95": list(wilson_interval(v_act, n_act)),
+           "active_pairs_met": n_met, "violations_active_met": v_met,
+           "violation_active_met": v_met / n_met if n_met else float("nan"),
+           "violation_active_met_ci95": list(wilson_interval(v_met, n_met)),
+           "active_pairs_slack": n_act - n_met, "violations_active_slack": v_act - v_met}
     keep = ("failure_rate", "failure_rate_ci95", "success_rate", "success_rate_ci95", "time_to_goal",
             "final_distance", "tracking_rmse", "solver_health")
     row.update({k: metrics[k] for k in keep if k in metrics})
@@ -367,6 +379,13 @@ def pooled_cell(rows: list[dict]) -> dict:
            "violations_active": v_act, "violation_active": v_act / n_act if n_act else float("nan"),
            "violation_active_ci95": list(wilson_interval(v_act, n_act)), "failure_rate": failures / episodes,
            "failure_rate_ci95": list(wilson_interval(failures, episodes))}
+    if all("active_pairs_met" in r for r in rows):
+        n_met = sum(r["active_pairs_met"] for r in rows)
+        v_met = sum(r["violations_active_met"] for r in rows)
+        out.update(active_pairs_met=n_met, violations_active_met=v_met,
+                   violation_active_met=v_met / n_met if n_met else float("nan"),
+                   violation_active_met_ci95=list(wilson_interval(v_met, n_met)),
+                   active_pairs_slack=n_act - n_met, violations_active_slack=v_act - v_met)
     if all("success_rate" in r for r in rows):
         successes = sum(count(r, "episodes", "success_rate") for r in rows)
         out["success_rate"] = successes / episodes

@@ -18,9 +18,10 @@ def calibration_table(rows: list[dict]) -> str:
         goal = any("success_rate" in r for r in rows if r["scenario"] == scenario)
         task = "success | time to goal (s)" if goal else "tracking RMSE (m)"
         lines += [f"### {scenario}", "",
-                  f"| controller | eps | beta | violations, active pairs | active pairs | violations, all pairs | "
+                  f"| controller | eps | beta | violations, active pairs | active pairs | violations, active pairs "
+                  f"met without slack | active pairs with slack (violated) | violations, all pairs | "
                   f"episode failures | {task} |",
-                  "| --- | --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if goal else " --- |")]
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if goal else " --- |")]
         for r in (r for r in rows if r["scenario"] == scenario):
             alo, ahi = r["violation_active_ci95"]
             lo, hi = r["violation_all_ci95"]
@@ -36,7 +37,14 @@ def calibration_table(rows: list[dict]) -> str:
                       else "no active pair")
             name = r["controller"] + (f" ({len(r['learning_seeds'])} learning seeds pooled)" if "learning_seeds" in r
                                       else "")
-            lines.append(f"| {name} | {r['eps']:g} | {beta} | {active} | {r['active_pairs']} | "
+            if "active_pairs_met" in r:
+                mlo, mhi = r["violation_active_met_ci95"]
+                met = (f"{100 * r['violation_active_met']:.1f}% ({100 * mlo:.1f}-{100 * mhi:.1f}%) of "
+                       f"{r['active_pairs_met']}" if r["active_pairs_met"] else "no such pair")
+                slack = f"{r['active_pairs_slack']} ({r['violations_active_slack']})"
+            else:
+                met = slack = "not recorded"
+            lines.append(f"| {name} | {r['eps']:g} | {beta} | {active} | {r['active_pairs']} | {met} | {slack} | "
                          f"{100 * r['violation_all']:.2f}% "
                          f"({100 * lo:.2f}-{100 * hi:.2f}%) | {100 * r['failure_rate']:.0f}% ({100 * flo:.0f}-"
                          f"{100 * fhi:.0f}%) | {task_text} |")
