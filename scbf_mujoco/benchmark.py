@@ -508,7 +508,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
     (out / "figures").mkdir(exist_ok=True)
     _figures(out / "figures", report, scenarios)
     write_json(out / "benchmark.json", report)
-    markdown = _document(report, scenarios, "figures/")
+    markdown = _document(report, scenarios, "figures/", _fits_used(out, report.get("calibration", [])))
     write_atomic(out / "benchmark.md", markdown)
     _publish(plan, report, scenarios)
     if not quiet:
@@ -546,12 +546,24 @@ def _figures(folder: Path, report: dict, scenarios: dict) -> None:
         calibration_figure(folder / "calibration.png", report["calibration"])
 
 
-def _document(report: dict, scenarios: dict, figures: str) -> str:
-    from .reporting.calibration import calibration_table
+def _document(report: dict, scenarios: dict, figures: str, fits: list[dict] | None = None) -> str:
+    from .reporting.calibration import calibration_table, fits_table
     from .reporting.leaderboard import document
 
-    text = document(report, scenarios, calibration_table(report["calibration"]) if report.get("calibration") else "")
+    calibration = calibration_table(report["calibration"]) if report.get("calibration") else ""
+    if calibration and fits:
+        calibration += "\n" + fits_table(fits)
+    text = document(report, scenarios, calibration)
     return text.replace("](figures/", f"]({figures}")
+
+
+def _fits_used(out: Path, rows: list[dict]) -> list[dict]:
+    """The conformal fits behind the calibration rows (those whose files are in ``out``)."""
+    from .learning.calibration import fit_path
+
+    keys = {(r["scenario"], float(r["eps"])) for r in rows if r["controller"].startswith("scbf-conformal")}
+    paths = [fit_path(out, s, e) for s, e in sorted(keys)]
+    return [json.loads(p.read_text()) for p in paths if p.is_file()]
 
 
 def _publish(plan: Plan, report: dict, scenarios: dict) -> None:
@@ -561,7 +573,8 @@ def _publish(plan: Plan, report: dict, scenarios: dict) -> None:
 
     if plan.docs is not None:
         _figures(plan.docs / "leaderboard", report, scenarios)
-        write_atomic(plan.docs / "leaderboard.md", _document(report, scenarios, "leaderboard/"))
+        write_atomic(plan.docs / "leaderboard.md", _document(report, scenarios, "leaderboard/",
+                                                             _fits_used(plan.out, report.get("calibration", []))))
     if plan.readme is not None:
         text = plan.readme.read_text(encoding="utf-8")
         try:

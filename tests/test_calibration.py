@@ -236,6 +236,13 @@ def test_a_frequency_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds
     assert 0.0 <= record["beta"] <= calibration.BETA_MAX
     if np.isfinite(second["root"]):
         assert record["beta"] == pytest.approx(min(max(second["root"], 0.0), calibration.BETA_MAX))
+    from scbf_mujoco.reporting.calibration import fits_table
+
+    table = fits_table([record]).splitlines()                   # the document's table of the fit: a line a round
+    rows = [line for line in table if line.startswith("| 0.2 |")]
+    assert [row.split(" | ")[1] for row in rows] == ["0", "1", "fitted"]
+    assert f"| {first['beta']:.3f} | {first['violations']} / {first['active_pairs']} (" in rows[0]
+    assert f"**{record['beta']:.3f}**" in rows[2]
 
 
 def test_fit_command_rejects_bad_input_with_one_line(capsys):

@@ -52,6 +52,30 @@ def calibration_table(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def fits_table(fits: list[dict]) -> str:
+    """The conformal fits (:func:`~scbf_mujoco.learning.calibration.fit_frequency` records) as
+    markdown: every round's beta, its violated / active pairs and the beta it proposed next."""
+    from ..episodes.metrics import wilson_interval
+
+    lines = ["### Fits of the calibrated back-off", "",
+             "Each round plays its own calibration episodes (seeds disjoint from every evaluation and learning "
+             "seed) under the beta of that round; the next beta is the smallest at which the one-sided upper bound "
+             "(1 standard error) of the logistic model of every round so far meets eps (no such beta: "
+             "the model's slope is not negative, and the next beta is a step up or down).", ""]
+    for scenario in dict.fromkeys(f["scenario"] for f in fits):
+        lines += [f"{scenario}:", "", "| eps | round | beta | violated / active pairs (Wilson 95%) | "
+                  "model's bound meets eps at | next beta |", "| --- | --- | --- | --- | --- | --- |"]
+        for fit in sorted((f for f in fits if f["scenario"] == scenario), key=lambda f: f["eps"]):
+            for r in fit["rounds"]:
+                lo, hi = wilson_interval(r["violations"], r["active_pairs"])
+                root = "-" if not np.isfinite(r["root"]) else f"{r['root']:.3f}"
+                lines.append(f"| {fit['eps']:g} | {r['round']} | {r['beta']:.3f} | {r['violations']} / "
+                             f"{r['active_pairs']} ({100 * lo:.1f}-{100 * hi:.1f}%) | {root} | {r['next_beta']:.3f} |")
+            lines.append(f"| {fit['eps']:g} | fitted | **{fit['beta']:.3f}** | | | ({fit['wall_s']:.0f} s) |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
 def calibration_figure(path: Path, rows: list[dict]) -> Path:
     """One panel per scenario: promised eps against the violation frequency on active pairs (Wilson
     95% intervals), every controller, and the diagonal."""
