@@ -13,7 +13,9 @@ def calibration_table(rows: list[dict]) -> str:
     lines = ["## Calibration of epsilon", "",
              "Violation: the realised stage-0 condition (7a) < 0 at the MuJoCo poses, per (step, obstacle) with a "
              "solved plan; active: the stage-0 row of (21d) at its bound. Wilson 95% intervals. Promised: at most "
-             "eps on the active pairs.", ""]
+             "eps on the active pairs. Episodes per cell: "
+             + ", ".join(str(n) for n in sorted({int(r["episodes"]) for r in rows if "learning_seeds" not in r}))
+             + " (a learned row: that many per learning seed, pooled).", ""]
     for scenario in dict.fromkeys(r["scenario"] for r in rows):
         goal = any("success_rate" in r for r in rows if r["scenario"] == scenario)
         task = "success | time to goal (s)" if goal else "tracking RMSE (m)"

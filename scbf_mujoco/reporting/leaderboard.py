@@ -204,10 +204,11 @@ def document(report: dict, scenarios: dict, calibration_text: str = "") -> str:
         made += " The cells come from several code versions: " + ", ".join(
             f"`{v}` ({n} cells)" for v, n in cell_versions.items()) + "."
     header = ["# Leaderboard", "", "<!-- generated from benchmark.json by the benchmark command; do not edit -->", "",
-              made, "",
-              f"Every cell: {report['episodes']} held-out episodes (evaluation seeds {report['evaluation_seeds'][0]}-"
-              f"{report['evaluation_seeds'][1]}, never used in learning); learned rows: learning seeds "
-              f"{', '.join(map(str, report['learning_seeds']))}.", ""]
+              made, ""]
+    if any(report["cells"].values()):          # a calibration-only report has no grid to describe
+        header += [f"Every cell: {report['episodes']} held-out episodes (evaluation seeds "
+                   f"{report['evaluation_seeds'][0]}-{report['evaluation_seeds'][1]}, never used in learning); "
+                   f"learned rows: learning seeds {', '.join(map(str, report['learning_seeds']))}.", ""]
     sentences = [comparison(name, cells, scenarios[name].task.kind == "goal")
                  for name, cells in report["cells"].items()]
     sentences = [s for s in sentences if s]
