@@ -429,6 +429,16 @@ def run(plan: Plan, quiet: bool = False) -> int:
     results: dict = {s: {} for s in scenario_names}
     # one bar for the whole run: grid and calibration cells, with the time left estimated from the
     # cells run so far in this invocation
+    def controller_options(base: str, sc) -> dict:
+        """What building ``base`` on ``sc`` needs besides the scenario: a conformal controller's
+        beta, fitted at the scenario's eps (cached under ``out``)."""
+        if base != "scbf-conformal":
+            return {}
+        from .learning.calibration import cached_fit
+
+        return {"beta": cached_fit(out, sc, sc.epsilon, calibration.fit_episodes if calibration else FIT_EPISODES,
+                                   workers, log, calibration.fit_rounds if calibration else ROUNDS)["beta"]}
+
     bar = tqdm(total=total_cells, desc="benchmark", unit="cell", disable=quiet, smoothing=0.0)
     try:
         for scenario_name, controller in grid:
@@ -440,14 +450,8 @@ def run(plan: Plan, quiet: bool = False) -> int:
                 continue
             bar.set_postfix_str(f"{scenario_name} / {controller}")
             path.parent.mkdir(parents=True, exist_ok=True)
-            options = {}
             base, learned = row_controller(controller)
-            if base == "scbf-conformal":
-                from .learning.calibration import cached_fit
-
-                options["beta"] = cached_fit(out, sc, sc.epsilon, calibration.fit_episodes if calibration else
-                                             FIT_EPISODES, workers, log,
-                                             calibration.fit_rounds if calibration else ROUNDS)["beta"]
+            options = controller_options(base, sc)
             if learned:
                 thetas = learned_thetas(sc, base, learned_dirs.get(scenario_name), learning_seeds, out, workers, log,
                                         options, plan.rl_steps)
@@ -487,14 +491,8 @@ def run(plan: Plan, quiet: bool = False) -> int:
                 base, learned = row_controller(row)
                 if not learned:
                     return None
-                options = {}
-                if base == "scbf-conformal":
-                    from .learning.calibration import cached_fit
-
-                    options["beta"] = cached_fit(out, sc, sc.epsilon, calibration.fit_episodes, workers, log,
-                                                 calibration.fit_rounds)["beta"]
                 return base, learned_thetas(sc, base, learned_dirs.get(sc.name), learning_seeds, out, workers, log,
-                                            options, plan.rl_steps)
+                                            controller_options(base, sc), plan.rl_steps)
 
             report["calibration"] = study(out, [scenarios[n] for n in scenario_names], chance, calibration.epsilons,
                                           calibration.episodes, seed, workers, calibration.fit_episodes, log,

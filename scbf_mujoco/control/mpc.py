@@ -539,10 +539,10 @@ class StochasticCbfMpc:
         x_next[2] += 2 * np.pi * np.round((x0[2] - x_next[2]) / (2 * np.pi))        # same branch as the plan
         realised = np.asarray(self.ocp.condition0(x0, x_next, solution.p)).ravel()
         rows = self.ocp.cbf_index[0]
-        used = self.ocp.unpack_parameters(solution.p)[3][:, 5]
+        _, _, _, slots, beta, _ = self.ocp.unpack_parameters(solution.p)
+        used = slots[:, 5]
         active = (solution.g[rows] <= ACTIVE_RESIDUAL) | (solution.lam_g[rows] < -ACTIVE_MULTIPLIER)
         planned, std = np.asarray(values)[0], np.asarray(stds)[0]
-        beta = self.ocp.unpack_parameters(solution.p)[4]
         slack_used = planned - beta * std < -ACTIVE_RESIDUAL
         return np.vstack([planned, realised, std, active & (used > 0), used, slack_used & (used > 0)])
 
