@@ -260,35 +260,6 @@ def test_the_fitted_beta_is_the_smallest_one_its_own_round_validated():
     assert calibration.validated_beta(rounds[:2]) == 3.3      # none validated: the last proposal
 
 
-def test_a_frequency_fit_without_a_root_ends_on_its_best_measured_beta(tmp_path):
-    """The rounds of the crossing fit at eps = 0.05 (violated / active pairs as recorded): the model
-    of all rounds has no root, and the fit ends on the played beta whose round has the lowest
-    Wilson upper bound (1.645: 2 of 151), not on its last, unplayed proposal (4.209)."""
-    from scbf_mujoco.episodes.metrics import wilson_interval
-
-    nan = float("nan")
-    measured = [(1.645, 2, 151), (0.822, 6, 131), (0.998, 8, 31), (1.354, 11, 151), (1.661, 2, 23), (1.854, 3, 14)]
-    rounds = [{"round": i, "beta": b, "violations": v, "active_pairs": n, "root": nan, "next_beta": 2 * b + 0.5}
-              for i, (b, v, n) in enumerate(measured)]
-    uppers = [wilson_interval(v, n)[1] for _, v, n in measured]
-    assert calibration.final_beta(rounds) == measured[int(np.argmin(uppers))][0] == 1.645
-    rounds[-1]["root"] = 1.2
-    assert calibration.final_beta(rounds) == 1.2                       # a root: the model's, as before
-    rounds[-1]["root"] = 99.0
-    assert calibration.final_beta(rounds) == calibration.BETA_MAX
-    # A fit recorded under the earlier rule (its last proposal) ends on this rule's beta when loaded.
-    rounds[-1]["root"] = nan
-    from scbf_mujoco.problem.files import write_json
-
-    path = calibration.fit_path(tmp_path, "crossing", 0.05)
-    path.parent.mkdir(parents=True)
-    write_json(path, {"scenario": "crossing", "eps": 0.05, "beta": 4.209, "method": "frequency", "rounds": rounds})
-    lines: list[str] = []
-    record = calibration.cached_fit(tmp_path, "crossing", 0.05, episodes=1, workers=1, log=lines.append)
-    assert record["beta"] == 1.645 and "recorded 4.209" in lines[0]
-    assert json.loads(path.read_text())["beta"] == 1.645
-
-
 def test_the_calibration_figure_draws_cells_with_no_violation(tmp_path):
     """Wilson's interval at 0 of n has a lower end of 0 up to rounding: the figure must still draw."""
     from scbf_mujoco.episodes.metrics import wilson_interval

@@ -253,8 +253,7 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     from a few hundred Bernoulli pairs is held at its upper bound, not at its estimate (measured:
     held at the estimate, 9 of 48 held-out active pairs were violated at eps = 0.1). Round 0
     plays the Gaussian quantile; a step is held within [beta / 2, 2 beta + 0.5] and
-    [0, BETA_MAX]. The fitted beta is that bound's root for the model of all rounds
-    (:func:`final_beta`; where it has none, the best-measured beta played).
+    [0, BETA_MAX]. The fitted beta is that bound's root for the model of all rounds.
 
     ``progress``: a file where every round is recorded as it ends (atomically); a fit killed
     and started again with the same file and settings plays only the rounds it has not, and
@@ -308,30 +307,10 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
             played.append({"entry": history[-1], "violated": [int(v) for v in violated]})
             write_json(progress, {"identity": identity, "rounds": played})
         beta = proposal
-    return {"scenario": sc.name, "eps": eps, "beta": final_beta(history), "method": "frequency",
-            "variance": "one_step",
+    fitted = float(np.clip(root, 0.0, BETA_MAX)) if np.isfinite(root) else beta
+    return {"scenario": sc.name, "eps": eps, "beta": fitted, "method": "frequency", "variance": "one_step",
             "episodes_per_round": episodes, "rounds": history, "seed": seed,
             "theta": None if theta is None else [float(v) for v in theta], "wall_s": time.perf_counter() - started}
-
-
-def final_beta(history: list[dict]) -> float:
-    """The beta a frequency fit ends on: the root of its last round's model (the model of every
-    round), clipped to [0, BETA_MAX]. Where that model has no root, v was not measured to fall
-    with beta: a larger margin also makes the plan infeasible more often, and a plan on its slack
-    gives the promise up whatever beta is (measured on ``crossing`` at eps = 0.05: the last
-    proposal, 4.21, violated 7.1% of held-out active pairs, all of them on slack). Then the fit
-    ends on the beta it measured best: the played beta whose own round has the lowest Wilson 95%
-    upper bound on v, not on an unplayed step."""
-    from ..episodes.metrics import wilson_interval
-
-    root = history[-1]["root"]
-    if np.isfinite(root):
-        return float(np.clip(root, 0.0, BETA_MAX))
-    played = [r for r in history if r["active_pairs"] > 0]
-    if not played:
-        return float(history[-1]["next_beta"])
-    best = min(played, key=lambda r: (wilson_interval(r["violations"], r["active_pairs"])[1], r["beta"]))
-    return float(best["beta"])
 
 
 def validated_beta(history: list[dict]) -> float:
@@ -444,17 +423,7 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
     sc = load(scenario)
     path = fit_path(out, sc.name, eps)
     if path.is_file():
-        record = json.loads(path.read_text())
-        if record.get("method") == "frequency":
-            # The rounds are the measurement; the beta is a function of them, so a fit recorded under
-            # an earlier rule for ending ends on this one's beta without playing anything again.
-            beta = final_beta(record["rounds"])
-            if beta != record["beta"]:
-                log(f"fit {sc.name} eps = {eps:g}: its rounds end on beta {beta:.3f} "
-                    f"(recorded {record['beta']:.3f} by an earlier rule); {path} rewritten")
-                record["beta"] = beta
-                write_json(path, record)
-        return record
+        return json.loads(path.read_text())
     path.parent.mkdir(parents=True, exist_ok=True)
     progress = rounds_path(path)
     record = fit(sc, eps, episodes=episodes, rounds=rounds, workers=workers, log=log, progress=progress)

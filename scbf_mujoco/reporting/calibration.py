@@ -63,8 +63,7 @@ def fits_table(fits: list[dict]) -> str:
              "Each round plays its own calibration episodes (seeds disjoint from every evaluation and learning "
              "seed) under the beta of that round; the next beta is the smallest at which the one-sided upper bound "
              "(1 standard error) of the logistic model of every round so far meets eps (no such beta: "
-             "the model's slope is not negative, and the next beta is a step up or down). The fitted beta is the last "
-             "model's root; where it has none, the played beta whose round has the lowest Wilson upper bound.", ""]
+             "the model's slope is not negative, and the next beta is a step up or down).", ""]
     for scenario in dict.fromkeys(f["scenario"] for f in fits):
         lines += [f"{scenario}:", "", "| eps | round | beta | violated / active pairs (Wilson 95%) | "
                   "model's bound meets eps at | next beta |", "| --- | --- | --- | --- | --- | --- |"]
