@@ -13,7 +13,7 @@ from scbf_mujoco.control.cbf_qp import CbfQp
 from scbf_mujoco.control.controller import Controller
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import save_json, theta_layout
-from scbf_mujoco.episodes.metrics import wilson_interval
+from scbf_mujoco.episodes.metrics import clustered_interval, wilson_interval
 from scbf_mujoco.episodes.rollout import run_episode
 from scbf_mujoco.learning.calibration import fit_path
 from scbf_mujoco.problem.scenario import load, parse, to_dict
@@ -260,6 +260,13 @@ def test_a_learned_row_is_calibrated_at_its_scenario_eps_per_seed_and_pooled(tmp
     assert pooled["active_pairs"] > 0
     assert pooled["violation_active_ci95"] == list(wilson_interval(pooled["violations_active"],
                                                                    pooled["active_pairs"]))
+    for row in per_seed + [pooled]:          # the per-episode counts behind the clustered interval
+        assert len(row["active_pairs_by_episode"]) == row["episodes"]
+        assert sum(row["active_pairs_by_episode"]) == row["active_pairs"]
+        assert sum(row["violations_active_by_episode"]) == row["violations_active"]
+        assert row["violation_active_ci95_episodes"] == list(clustered_interval(row["violations_active_by_episode"],
+                                                                                row["active_pairs_by_episode"]))
+    assert "clustered by episode" in (out / "benchmark.md").read_text()
     assert benchmark.main(["--calibration-only", "--scenarios", "path_planning", "--controllers", "scbf-cantelli",
                            "--epsilons", f"{sc.epsilon:g}", "--episode-steps", "25", "--calibration-episodes", "2",
                            "--out", str(tmp_path / "nominal"), "--workers", "1", "-q"]) == 0

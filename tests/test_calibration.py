@@ -269,3 +269,42 @@ def test_the_calibration_figure_draws_cells_with_no_violation(tmp_path):
             for e in (0.05, 0.1)]
     path = calibration_figure(tmp_path / "c.png", rows)
     assert path.stat().st_size > 10_000
+
+
+def test_the_clustered_interval_covers_a_pooled_rate_that_comes_in_episodes():
+    """Monte Carlo of a generated scenario's cell: 100 episodes, most without an active pair, the
+    others with a few to twenty, each episode with its own violation probability (a layout that
+    is hard or easy; Beta with mean 0.2). Wilson's interval, which treats the pairs as
+    independent, misses the pooled rate far more often than 5%; the clustered one keeps close to
+    95%, and is near an episode bootstrap's percentile interval. With one pair per episode there
+    is nothing to cluster, and it is Wilson's."""
+    from scbf_mujoco.episodes.metrics import clustered_interval, wilson_interval
+
+    rng = np.random.default_rng(7)
+    true_rate, episodes, draws = 0.2, 100, 1000
+    covered_wilson = covered_clustered = 0
+    for _ in range(draws):
+        trials = np.where(rng.random(episodes) < 0.35, rng.integers(1, 21, episodes), 0)
+        q = rng.beta(0.5, 2.0, episodes)                     # mean 0.2, strongly dispersed
+        hits = rng.binomial(trials, q)
+        w_lo, w_hi = wilson_interval(int(hits.sum()), int(trials.sum()))
+        c_lo, c_hi = clustered_interval(hits, trials)
+        assert c_lo <= w_lo + 1e-12 and c_hi >= w_hi - 1e-12        # never narrower than Wilson's
+        covered_wilson += w_lo <= true_rate <= w_hi
+        covered_clustered += c_lo <= true_rate <= c_hi
+    assert covered_wilson / draws < 0.85
+    assert 0.90 <= covered_clustered / draws <= 0.99
+    trials = np.where(rng.random(episodes) < 0.35, rng.integers(1, 21, episodes), 0)
+    hits = rng.binomial(trials, rng.beta(0.5, 2.0, episodes))
+    boot = []
+    for _ in range(4000):
+        i = rng.integers(0, episodes, episodes)
+        boot.append(hits[i].sum() / trials[i].sum())
+    b_lo, b_hi = np.percentile(boot, [2.5, 97.5])
+    c_lo, c_hi = clustered_interval(hits, trials)
+    assert abs(c_lo - b_lo) < 0.03 and abs(c_hi - b_hi) < 0.03
+    single = rng.binomial(1, 0.2, 400)
+    lo, hi = clustered_interval(single, np.ones(400, dtype=int))
+    assert (lo, hi) == pytest.approx(wilson_interval(int(single.sum()), 400), abs=2e-3)
+    assert clustered_interval([0, 0, 0], [5, 0, 7]) == wilson_interval(0, 12)
+    assert clustered_interval([0, 0], [0, 0]) == (0.0, 1.0)

@@ -29,6 +29,29 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def clustered_interval(successes: Sequence[int], trials: Sequence[int],
+                       z: float = 1.959963984540054) -> tuple[float, float]:
+    """95% interval of a proportion pooled over clusters (episodes) whose trials are not
+    independent: Wilson's interval at the effective sample size ``N / deff``, with the design
+    effect ``deff`` the ratio estimator's cluster-robust variance over the binomial one (Kish),
+    never below 1, so never narrower than Wilson's. Where every trial failed or none did the
+    clusters carry no variance to measure and it is Wilson's."""
+    v, n = np.asarray(successes, dtype=float), np.asarray(trials, dtype=float)
+    total, hits, m = float(n.sum()), float(v.sum()), len(n)
+    if total == 0:
+        return (0.0, 1.0)
+    p = hits / total
+    if m < 2 or p in (0.0, 1.0):
+        return wilson_interval(int(round(hits)), int(round(total)), z)
+    clustered = m / (m - 1) * float(np.sum((v - p * n) ** 2)) / total ** 2
+    deff = max(1.0, clustered / (p * (1 - p) / total))
+    n_eff = total / deff
+    denom = 1 + z * z / n_eff
+    centre = (p + z * z / (2 * n_eff)) / denom
+    half = z * math.sqrt(p * (1 - p) / n_eff + z * z / (4 * n_eff * n_eff)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
 def summarise(episodes: Sequence) -> dict:
     """The figures of a set of episodes, the same in ``metrics.json``, the leaderboard and the
     calibration study.

@@ -325,7 +325,7 @@ def validated_beta(history: list[dict]) -> float:
 def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers: int, beta: float | None = None,
                theta: np.ndarray | None = None) -> dict:
     """One row of the calibration study: ``controller`` on ``scenario`` at ``eps`` (module doc)."""
-    from ..episodes.metrics import summarise, wilson_interval
+    from ..episodes.metrics import clustered_interval, summarise, wilson_interval
     from ..problem.scenario import load
 
     started = time.perf_counter()
@@ -333,6 +333,7 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     options = {} if beta is None else {"beta": beta}
     episodes = play(sc, controller, seeds, workers, theta, **options)
     pairs = chance_pairs(episodes)
+    by_episode = active_counts_by_episode(episodes)
     violated = pairs["realised"] < 0
     n_all, v_all = violated.size, int(violated.sum())
     n_act, v_act = int(pairs["active"].sum()), int((violated & pairs["active"]).sum())
@@ -348,12 +349,32 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
            "active_pairs_met": n_met, "violations_active_met": v_met,
            "violation_active_met": v_met / n_met if n_met else float("nan"),
            "violation_active_met_ci95": list(wilson_interval(v_met, n_met)),
-           "active_pairs_slack": n_act - n_met, "violations_active_slack": v_act - v_met}
+           "active_pairs_slack": n_act - n_met, "violations_active_slack": v_act - v_met,
+           "active_pairs_by_episode": by_episode[0], "violations_active_by_episode": by_episode[1],
+           "violation_active_ci95_episodes": list(clustered_interval(by_episode[1], by_episode[0]))}
     keep = ("failure_rate", "failure_rate_ci95", "success_rate", "success_rate_ci95", "time_to_goal",
             "final_distance", "tracking_rmse", "solver_health")
     row.update({k: metrics[k] for k in keep if k in metrics})
     row["wall_s"] = time.perf_counter() - started
     return row
+
+
+def active_counts_by_episode(episodes: Sequence) -> tuple[list[int], list[int]]:
+    """Per episode, its active pairs and how many of them were violated: a generated scenario's
+    pairs come in clusters (one layout per episode), and an interval that treats them as
+    independent is too narrow (:func:`~scbf_mujoco.episodes.metrics.clustered_interval`)."""
+    active, violated = [], []
+    for episode in episodes:
+        try:
+            pairs = chance_pairs([episode])
+        except ValueError:                      # nothing was promised in this episode
+            active.append(0)
+            violated.append(0)
+            continue
+        act = pairs["active"]
+        active.append(int(act.sum()))
+        violated.append(int((pairs["realised"][act] < 0).sum()))
+    return active, violated
 
 
 def pooled_cell(rows: list[dict]) -> dict:
@@ -386,6 +407,13 @@ def pooled_cell(rows: list[dict]) -> dict:
                    violation_active_met=v_met / n_met if n_met else float("nan"),
                    violation_active_met_ci95=list(wilson_interval(v_met, n_met)),
                    active_pairs_slack=n_act - n_met, violations_active_slack=v_act - v_met)
+    if all("active_pairs_by_episode" in r for r in rows):
+        from ..episodes.metrics import clustered_interval
+
+        out["active_pairs_by_episode"] = [n for r in rows for n in r["active_pairs_by_episode"]]
+        out["violations_active_by_episode"] = [v for r in rows for v in r["violations_active_by_episode"]]
+        out["violation_active_ci95_episodes"] = list(clustered_interval(out["violations_active_by_episode"],
+                                                                        out["active_pairs_by_episode"]))
     if all("success_rate" in r for r in rows):
         successes = sum(count(r, "episodes", "success_rate") for r in rows)
         out["success_rate"] = successes / episodes

@@ -16,14 +16,22 @@ def calibration_table(rows: list[dict]) -> str:
              "eps on the active pairs. Episodes per cell: "
              + ", ".join(str(n) for n in sorted({int(r["episodes"]) for r in rows if "learning_seeds" not in r}))
              + " (a learned row: that many per learning seed, pooled).", ""]
+    clustered = any("violation_active_ci95_episodes" in r for r in rows)
+    if clustered:
+        lines += ["Clustered by episode: the interval of the active-pair violations at the effective sample size "
+                  "of pairs that come in episodes (a design effect from the per-episode counts, never narrower than "
+                  "Wilson's; `episodes/metrics.py: clustered_interval`).", ""]
     for scenario in dict.fromkeys(r["scenario"] for r in rows):
         goal = any("success_rate" in r for r in rows if r["scenario"] == scenario)
         task = "success | time to goal (s)" if goal else "tracking RMSE (m)"
         lines += [f"### {scenario}", "",
-                  f"| controller | eps | beta | violations, active pairs | active pairs | violations, active pairs "
+                  f"| controller | eps | beta | violations, active pairs | "
+                  + ("clustered by episode | " if clustered else "")
+                  + f"active pairs | violations, active pairs "
                   f"met without slack | active pairs with slack (violated) | violations, all pairs | "
                   f"episode failures | {task} |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- | --- |" if goal else " --- |")]
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |" + (" --- |" if clustered else "")
+                  + (" --- | --- |" if goal else " --- |")]
         for r in (r for r in rows if r["scenario"] == scenario):
             alo, ahi = r["violation_active_ci95"]
             lo, hi = r["violation_all_ci95"]
@@ -46,6 +54,12 @@ def calibration_table(rows: list[dict]) -> str:
                 slack = f"{r['active_pairs_slack']} ({r['violations_active_slack']})"
             else:
                 met = slack = "not recorded"
+            if clustered:
+                if "violation_active_ci95_episodes" in r and r["active_pairs"]:
+                    clo, chi = r["violation_active_ci95_episodes"]
+                    active += f" | {100 * clo:.1f}-{100 * chi:.1f}%"
+                else:
+                    active += " | not recorded" if r["active_pairs"] else " | -"
             lines.append(f"| {name} | {r['eps']:g} | {beta} | {active} | {r['active_pairs']} | {met} | {slack} | "
                          f"{100 * r['violation_all']:.2f}% "
                          f"({100 * lo:.2f}-{100 * hi:.2f}%) | {100 * r['failure_rate']:.0f}% ({100 * flo:.0f}-"
