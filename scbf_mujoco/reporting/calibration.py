@@ -25,7 +25,7 @@ def calibration_table(rows: list[dict]) -> str:
         goal = any("success_rate" in r for r in rows if r["scenario"] == scenario)
         task = "success | time to goal (s)" if goal else "tracking RMSE (m)"
         lines += [f"### {scenario}", "",
-                  f"| controller | eps | beta | violations, active pairs | "
+                  "| controller | eps | beta | violations, active pairs | "
                   + ("clustered by episode | " if clustered else "")
                   + f"active pairs | violations, active pairs "
                   f"met without slack | active pairs with slack (violated) | violations, all pairs | "
