@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from .learning.calibration import FIT_EPISODES, METHODS, ROUNDS, fit, rounds_path
+from .learning.calibration import BOUNDS, FIT_EPISODES, METHODS, ROUNDS, fit, rounds_path
 from .problem.files import reports_os_errors
 
 
@@ -39,6 +39,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     f.add_argument("--method", choices=METHODS, default=METHODS[0],
                    help="frequency: the root of the measured violation frequency (default); quantile: the "
                         "split-conformal fixed point")
+    f.add_argument("--bound", choices=BOUNDS, default=BOUNDS[0],
+                   help="the frequency fit's standard error: pairs independent (default), or clustered by episode")
     f.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
     f.add_argument("--out", help="the fit's file (default calibration-<scenario>-eps-<eps>.json)")
     a = parser.parse_args(argv)
@@ -55,7 +57,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         record = fit(sc, eps, a.episodes, a.rounds, a.seed, a.workers, log=lambda m: print(m, file=sys.stderr),
-                     method=a.method, progress=rounds_path(out))
+                     method=a.method, progress=rounds_path(out), bound=a.bound)
     except ValueError as err:
         print(f"python -m scbf_mujoco.calibration: {err}", file=sys.stderr)
         return 2

@@ -229,7 +229,9 @@ def test_a_frequency_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds
     assert {k: v for k, v in resumed.items() if k != "wall_s"} == {k: v for k, v in record.items() if k != "wall_s"}
     other = calibration.fit(PASSING, 0.3, episodes=1, rounds=1, workers=1, log=lines.append, progress=progress)
     assert other["eps"] == 0.3 and "recorded before" not in lines[-1]      # another fit's rounds are not reused
-    assert record["method"] == "frequency" and len(record["rounds"]) == 2
+    assert record["method"] == "frequency" and len(record["rounds"]) == 2 and record["bound"] == "pairs"
+    with pytest.raises(ValueError, match="bound must be one of pairs, episodes"):
+        calibration.fit(PASSING, 0.2, episodes=1, rounds=1, bound="layouts")
     first, second = record["rounds"]
     assert second["beta"] == first["next_beta"]
     assert first["beta"] / 2 <= first["next_beta"] <= 2 * first["beta"] + 0.5
@@ -308,3 +310,36 @@ def test_the_clustered_interval_covers_a_pooled_rate_that_comes_in_episodes():
     assert (lo, hi) == pytest.approx(wilson_interval(int(single.sum()), 400), abs=2e-3)
     assert clustered_interval([0, 0, 0], [5, 0, 7]) == wilson_interval(0, 12)
     assert clustered_interval([0, 0], [0, 0]) == (0.0, 1.0)
+
+
+def test_the_clustered_standard_error_of_the_fit_matches_a_bootstrap_over_episodes():
+    """Pairs of one episode share its layout: simulated rounds at four betas, each episode with its
+    own shift of the logit. The sandwich standard error of (a, b) clustered by episode is within
+    25% of an episode bootstrap's, and larger than the one that treats the pairs as independent;
+    with one pair per episode the two agree within 15%."""
+    rng = np.random.default_rng(11)
+    betas, violated, clusters = [], [], []
+    for r, beta in enumerate((0.5, 1.0, 1.5, 2.0)):
+        for e in range(40):
+            n = rng.integers(0, 12)
+            shift = rng.normal(0, 1.2)
+            p = 1 / (1 + np.exp(-(0.5 - 1.5 * beta + shift)))
+            betas += [beta] * n
+            violated += list(rng.random(n) < p)
+            clusters += [1000 * r + e] * n
+    betas, violated, clusters = np.array(betas), np.array(violated, dtype=float), np.array(clusters)
+    _, _, independent = calibration.logistic_fit(betas, violated, covariance=True)
+    _, _, clustered = calibration.logistic_fit(betas, violated, covariance=True, clusters=clusters)
+    boot = []
+    ids = np.unique(clusters)
+    members = {c: np.flatnonzero(clusters == c) for c in ids}
+    for _ in range(1500):
+        pick = np.concatenate([members[c] for c in rng.choice(ids, ids.size)])
+        boot.append(calibration.logistic_fit(betas[pick], violated[pick]))
+    boot_se = np.std(np.array(boot), axis=0, ddof=1)
+    clustered_se = np.sqrt(np.diag(clustered))
+    assert np.all(np.abs(clustered_se / boot_se - 1) < 0.25), (clustered_se, boot_se)
+    assert np.all(clustered_se > 1.2 * np.sqrt(np.diag(independent)))
+    one = np.arange(betas.size)
+    _, _, per_pair = calibration.logistic_fit(betas, violated, covariance=True, clusters=one)
+    assert np.allclose(np.sqrt(np.diag(per_pair)), np.sqrt(np.diag(independent)), rtol=0.15)

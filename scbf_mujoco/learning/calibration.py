@@ -59,12 +59,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..episodes.seeds import CALIBRATION_EPISODES as CALIBRATION_EPISODES_PER_ROUND
 from ..episodes.seeds import calibration_seeds
 
 EPSILONS = (0.05, 0.1, 0.2, 0.3, 0.4)
 ROUNDS = 6
 FIT_EPISODES = 40
 METHODS = ("frequency", "quantile")
+BOUNDS = ("pairs", "episodes")   # the frequency fit's standard error: pairs independent, or clustered by episode
 BETA_MAX = 8.0           # a back-off of 8 standard deviations: beyond it the constraint only stalls the robot
 CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84% upper bound, not at its estimate
 
@@ -78,9 +80,11 @@ def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     if not records or not sum(len(r) for r in records):
         raise ValueError("these episodes carry no chance records (a controller without the chance constraint?)")
     rows = np.concatenate(records)
-    rows = rows[np.isfinite(rows[:, 0]) & (rows[:, 4] > 0)]
+    episode = np.concatenate([np.full(len(r), i) for i, r in enumerate(records)])
+    keep = np.isfinite(rows[:, 0]) & (rows[:, 4] > 0)
+    rows = rows[keep]
     return {"planned": rows[:, 0], "realised": rows[:, 1], "std": rows[:, 2], "active": rows[:, 3] > 0,
-            "slack_used": rows[:, 5] > 0}
+            "slack_used": rows[:, 5] > 0, "episode": episode[keep]}
 
 
 def scores(pairs: dict[str, np.ndarray]) -> np.ndarray:
@@ -115,11 +119,15 @@ def play(scenario, controller: str, seeds: list[int], workers: int, theta: np.nd
 
 
 def logistic_fit(betas: np.ndarray, violated: np.ndarray, ridge: float = 1e-2,
-                 covariance: bool = False) -> tuple[float, float] | tuple[float, float, np.ndarray]:
+                 covariance: bool = False,
+                 clusters: np.ndarray | None = None) -> tuple[float, float] | tuple[float, float, np.ndarray]:
     """(a, b) of P[violation | beta] = 1 / (1 + exp(-(a + b beta))), by Newton's method on the
     log-likelihood of every active pair, with a small ridge so that a round without a single
     violation (or without a single kept one) still gives finite coefficients; with
-    ``covariance``, also their covariance (the inverse of the penalised information)."""
+    ``covariance``, also their covariance: the inverse of the penalised information, or, given
+    the pairs' ``clusters`` (their episodes), the cluster-robust sandwich
+    ``I^-1 (sum_c g_c g_c^T) I^-1`` with ``g_c`` the score summed over a cluster's pairs (pairs of
+    one episode, one layout, are not independent)."""
     X = np.column_stack([np.ones_like(betas), betas])
     w = np.zeros(2)
     for _ in range(100):
@@ -134,7 +142,15 @@ def logistic_fit(betas: np.ndarray, violated: np.ndarray, ridge: float = 1e-2,
         return float(w[0]), float(w[1])
     p = 1 / (1 + np.exp(-(X @ w)))
     information = X.T @ (X * (p * (1 - p))[:, None]) + ridge * np.eye(2)
-    return float(w[0]), float(w[1]), np.linalg.inv(information)
+    bread = np.linalg.inv(information)
+    if clusters is None:
+        return float(w[0]), float(w[1]), bread
+    _, index = np.unique(clusters, return_inverse=True)
+    count = int(index.max()) + 1
+    score = np.zeros((count, 2))
+    np.add.at(score, index, X * (violated - p)[:, None])
+    meat = score.T @ score * (count / max(count - 1, 1))
+    return float(w[0]), float(w[1]), bread @ meat @ bread
 
 
 def confident_root(a: float, b: float, cov: np.ndarray, eps: float, z: float = CONFIDENCE_Z) -> float:
@@ -162,7 +178,7 @@ def confident_root(a: float, b: float, cov: np.ndarray, eps: float, z: float = C
 
 def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
         theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = "frequency",
-        progress: Path | None = None) -> dict:
+        progress: Path | None = None, bound: str = "pairs") -> dict:
     """Fit the beta of ``scenario`` at ``eps`` (module doc); the fit's record.
 
     ``method="frequency"`` (default): the root of the measured violation frequency on active
@@ -170,8 +186,10 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
     ``"quantile"``: the split-conformal fixed point."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if bound not in BOUNDS:
+        raise ValueError(f"bound must be one of {', '.join(BOUNDS)}, got {bound!r}")
     if method == "frequency":
-        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress)
+        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress, bound)
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.scenario import load
@@ -240,7 +258,7 @@ def _rounds_played(progress: Path | None, identity: dict) -> list[dict]:
 
 def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
                   workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print,
-                  progress: Path | None = None) -> dict:
+                  progress: Path | None = None, bound: str = "pairs") -> dict:
     """beta with ``v(beta) = eps``, ``v`` the share of active stage-0 pairs whose realised (7a) is
     negative, measured in MuJoCo under the controller with that beta.
 
@@ -257,7 +275,12 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
 
     ``progress``: a file where every round is recorded as it ends (atomically); a fit killed
     and started again with the same file and settings plays only the rounds it has not, and
-    ends with the record of an uninterrupted fit (wall time apart)."""
+    ends with the record of an uninterrupted fit (wall time apart).
+
+    ``bound="episodes"``: the model's standard error clustered by episode (every round's
+    episodes are clusters of their own; :func:`logistic_fit`), for a generated scenario whose
+    active pairs come a layout at a time; ``"pairs"`` (default, every shipped fit) treats them
+    as independent."""
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.files import write_json
@@ -267,23 +290,29 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     sc = load(scenario).replace(epsilon=eps)
     identity = {"scenario": sc.name, "eps": eps, "episodes": episodes, "seed": seed,
                 "theta": None if theta is None else [float(v) for v in theta]}
+    if bound != "pairs":                        # a pairs fit's progress file stays what it was
+        identity["bound"] = bound
     played = _rounds_played(progress, identity)
     beta = float(cbf.backoff(eps, "gaussian"))
-    all_betas, all_violated = np.zeros(0), np.zeros(0)
+    all_betas, all_violated, all_clusters = np.zeros(0), np.zeros(0), np.zeros(0)
     history: list[dict] = []
     root = math.nan
     for r in range(rounds):
         if r < len(played):
             violated = np.array(played[r]["violated"], dtype=float)
+            episode_of = np.array(played[r].get("episode", np.zeros(violated.size)), dtype=float)
             beta = float(played[r]["entry"]["beta"])
         else:
             pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
                                       beta=beta))
             violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
+            episode_of = pairs["episode"][pairs["active"]].astype(float)
         all_betas = np.concatenate([all_betas, np.full(violated.size, beta)])
         all_violated = np.concatenate([all_violated, violated])
+        all_clusters = np.concatenate([all_clusters, r * CALIBRATION_EPISODES_PER_ROUND + episode_of])
         if all_violated.size and np.unique(all_betas).size > 1:
-            a, b, cov = logistic_fit(all_betas, all_violated, covariance=True)
+            a, b, cov = logistic_fit(all_betas, all_violated, covariance=True,
+                                     clusters=all_clusters if bound == "episodes" else None)
             root = confident_root(a, b, cov, eps) if b < 0 else math.nan
         else:                                  # one beta seen: no slope to fit yet
             a = b = math.nan
@@ -304,11 +333,13 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
             f"active pairs violated; v(beta) = eps at {root:.3f} -> next beta {proposal:.3f}"
             + (" (recorded before)" if r < len(played) else ""))
         if progress is not None and r >= len(played):
-            played.append({"entry": history[-1], "violated": [int(v) for v in violated]})
+            played.append({"entry": history[-1], "violated": [int(v) for v in violated],
+                           "episode": [int(e) for e in episode_of]})
             write_json(progress, {"identity": identity, "rounds": played})
         beta = proposal
     fitted = float(np.clip(root, 0.0, BETA_MAX)) if np.isfinite(root) else beta
     return {"scenario": sc.name, "eps": eps, "beta": fitted, "method": "frequency", "variance": "one_step",
+            "bound": bound,
             "episodes_per_round": episodes, "rounds": history, "seed": seed,
             "theta": None if theta is None else [float(v) for v in theta], "wall_s": time.perf_counter() - started}
 
