@@ -73,8 +73,9 @@ CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84
 
 def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     """Every (step, used obstacle slot) pair with a solved plan, over the episodes: the planned and
-    realised (7a), its standard deviation, whether (21d) was active and whether the plan needed
-    its slack to meet it (flat arrays)."""
+    realised (7a), its standard deviation, whether (21d) was active, whether the plan needed
+    its slack to meet it, and which episode it came from (its index among the episodes that
+    carry records; flat arrays)."""
     records = [ep.chance.transpose(0, 2, 1).reshape(-1, ep.chance.shape[1]) for ep in episodes
                if ep.chance is not None]
     if not records or not sum(len(r) for r in records):
