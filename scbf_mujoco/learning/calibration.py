@@ -74,14 +74,13 @@ CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84
 def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     """Every (step, used obstacle slot) pair with a solved plan, over the episodes: the planned and
     realised (7a), its standard deviation, whether (21d) was active, whether the plan needed
-    its slack to meet it, and which episode it came from (its index among the episodes that
-    carry records; flat arrays)."""
-    records = [ep.chance.transpose(0, 2, 1).reshape(-1, ep.chance.shape[1]) for ep in episodes
+    its slack to meet it, and which episode it came from (its index in ``episodes``; flat arrays)."""
+    indexed = [(i, ep.chance.transpose(0, 2, 1).reshape(-1, ep.chance.shape[1])) for i, ep in enumerate(episodes)
                if ep.chance is not None]
-    if not records or not sum(len(r) for r in records):
+    if not indexed or not sum(len(r) for _, r in indexed):
         raise ValueError("these episodes carry no chance records (a controller without the chance constraint?)")
-    rows = np.concatenate(records)
-    episode = np.concatenate([np.full(len(r), i) for i, r in enumerate(records)])
+    rows = np.concatenate([r for _, r in indexed])
+    episode = np.concatenate([np.full(len(r), i) for i, r in indexed])
     keep = np.isfinite(rows[:, 0]) & (rows[:, 4] > 0)
     rows = rows[keep]
     return {"planned": rows[:, 0], "realised": rows[:, 1], "std": rows[:, 2], "active": rows[:, 3] > 0,
@@ -365,7 +364,7 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     options = {} if beta is None else {"beta": beta}
     episodes = play(sc, controller, seeds, workers, theta, **options)
     pairs = chance_pairs(episodes)
-    by_episode = active_counts_by_episode(episodes)
+    by_episode = active_counts_by_episode(pairs, len(episodes))
     violated = pairs["realised"] < 0
     n_all, v_all = violated.size, int(violated.sum())
     n_act, v_act = int(pairs["active"].sum()), int((violated & pairs["active"]).sum())
@@ -391,22 +390,16 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     return row
 
 
-def active_counts_by_episode(episodes: Sequence) -> tuple[list[int], list[int]]:
-    """Per episode, its active pairs and how many of them were violated: a generated scenario's
-    pairs come in clusters (one layout per episode), and an interval that treats them as
-    independent is too narrow (:func:`~scbf_mujoco.episodes.metrics.clustered_interval`)."""
-    active, violated = [], []
-    for episode in episodes:
-        try:
-            pairs = chance_pairs([episode])
-        except ValueError:                      # nothing was promised in this episode
-            active.append(0)
-            violated.append(0)
-            continue
-        act = pairs["active"]
-        active.append(int(act.sum()))
-        violated.append(int((pairs["realised"][act] < 0).sum()))
-    return active, violated
+def active_counts_by_episode(pairs: dict[str, np.ndarray], episodes: int) -> tuple[list[int], list[int]]:
+    """Per episode of the ``episodes`` that gave ``pairs`` (:func:`chance_pairs`), its active pairs
+    and how many of them were violated: a generated scenario's pairs come in clusters (one layout
+    per episode), and an interval that treats them as independent is too narrow
+    (:func:`~scbf_mujoco.episodes.metrics.clustered_interval`)."""
+    act = pairs["active"]
+    episode = pairs["episode"][act].astype(int)
+    active = np.bincount(episode, minlength=episodes)
+    violated = np.bincount(episode, weights=(pairs["realised"][act] < 0).astype(float), minlength=episodes)
+    return [int(n) for n in active], [int(v) for v in violated]
 
 
 def pooled_cell(rows: list[dict]) -> dict:
