@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .episodes.metrics import over_seeds
-from .learning.calibration import EPSILONS, FIT_EPISODES, ROUNDS
+from .learning.calibration import BOUNDS, EPSILONS, FIT_EPISODES, METHODS, ROUNDS
 from .problem.files import reports_os_errors
 from .reporting.leaderboard import LEARNED_SUFFIX  # a row: a learnable controller with theta learned per seed
 
@@ -205,7 +205,7 @@ PRESETS: dict[str, dict] = {
 DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, learning_seeds="1-5", rl_steps=None,
                 episode_steps=None, calibration=False, calibration_controllers=None,
                 epsilons=",".join(f"{e:g}" for e in EPSILONS), calibration_episodes=100, fit_episodes=FIT_EPISODES,
-                fit_rounds=ROUNDS)
+                fit_rounds=ROUNDS, fit_method=METHODS[0], fit_bound=BOUNDS[0])
 
 
 @reports_os_errors("python -m scbf_mujoco.benchmark",
@@ -245,6 +245,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--fit-episodes", type=int,
                         help=f"episodes per round of a conformal fit (default {FIT_EPISODES})")
     parser.add_argument("--fit-rounds", type=int, help=f"rounds of a conformal fit (default {ROUNDS})")
+    parser.add_argument("--fit-method", choices=[m for m in METHODS if m != "quantile"],
+                        help=f"model of a conformal fit's rounds (default {METHODS[0]}; calibration.py)")
+    parser.add_argument("--fit-bound", choices=BOUNDS,
+                        help=f"a conformal fit's bound: pairs independent or clustered by episode "
+                             f"(default {BOUNDS[0]})")
     parser.add_argument("--docs", metavar="DIR", help="also write the leaderboard to DIR/leaderboard.md, "
                         "its figures to DIR/leaderboard/")
     parser.add_argument("--readme", metavar="FILE", help="also replace FILE's generated headline block "
@@ -277,7 +282,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for key in ("rl_steps", "episode_steps"):
         if opt[key] is not None and opt[key] < 1:
             parser.error(f"--{key.replace('_', '-')} must be >= 1")
-    calibration = Calibration(tuple(epsilons), opt["calibration_episodes"], opt["fit_episodes"], opt["fit_rounds"]) \
+    calibration = Calibration(tuple(epsilons), opt["calibration_episodes"], opt["fit_episodes"], opt["fit_rounds"],
+                              opt["fit_method"], opt["fit_bound"]) \
         if opt["calibration"] or a.calibration_only else None
     plan = Plan(scenarios=tuple(scenario_names), controllers=() if a.calibration_only else tuple(controllers),
                 out=Path(a.out), episodes=opt["episodes"], seed=a.seed, workers=a.workers, backend=a.backend,
@@ -297,6 +303,8 @@ class Calibration:
     episodes: int = 100
     fit_episodes: int = FIT_EPISODES
     fit_rounds: int = ROUNDS
+    fit_method: str = METHODS[0]
+    fit_bound: str = BOUNDS[0]
 
 
 @dataclass(frozen=True)
@@ -334,7 +342,8 @@ class Plan:
                 "learned_dirs": {k: str(v) for k, v in self.learned_dirs},
                 "calibration_episodes": None if cal is None else cal.episodes,
                 "fit_episodes": None if cal is None else cal.fit_episodes,
-                "fit_rounds": None if cal is None else cal.fit_rounds}
+                "fit_rounds": None if cal is None else cal.fit_rounds,
+                "fit": None if cal is None else f"{cal.fit_method}/{cal.fit_bound}"}
 
 
 def _check_identity(out: Path, plan: Plan) -> None:
@@ -347,6 +356,8 @@ def _check_identity(out: Path, plan: Plan) -> None:
     mine = plan.cell_identity()
     if path.is_file():
         theirs = json.loads(path.read_text())
+        if theirs.get("fit_rounds") is not None:            # written before fits had a method to choose
+            theirs.setdefault("fit", f"{METHODS[0]}/{BOUNDS[0]}")
         differ = [k for k in mine if k in theirs and mine[k] != theirs[k] and mine[k] is not None
                   and theirs[k] is not None]
         if differ:
@@ -437,7 +448,9 @@ def run(plan: Plan, quiet: bool = False) -> int:
         from .learning.calibration import cached_fit
 
         return {"beta": cached_fit(out, sc, sc.epsilon, calibration.fit_episodes if calibration else FIT_EPISODES,
-                                   workers, log, calibration.fit_rounds if calibration else ROUNDS)["beta"]}
+                                   workers, log, calibration.fit_rounds if calibration else ROUNDS,
+                                   calibration.fit_method if calibration else METHODS[0],
+                                   calibration.fit_bound if calibration else BOUNDS[0])["beta"]}
 
     bar = tqdm(total=total_cells, desc="benchmark", unit="cell", disable=quiet, smoothing=0.0)
     try:
@@ -497,7 +510,8 @@ def run(plan: Plan, quiet: bool = False) -> int:
             report["calibration"] = study(out, [scenarios[n] for n in scenario_names], chance, calibration.epsilons,
                                           calibration.episodes, seed, workers, calibration.fit_episodes, log,
                                           on_cell=lambda: bar.update(1), code_version=version,
-                                          fit_rounds=calibration.fit_rounds, learned=learned_source)
+                                          fit_rounds=calibration.fit_rounds, fit_method=calibration.fit_method,
+                                          fit_bound=calibration.fit_bound, learned=learned_source)
     finally:
         bar.close()
     report.update(plan=_plan_record(plan), command=plan.command, code_version=version,

@@ -247,6 +247,73 @@ def test_a_frequency_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds
     assert f"**{record['beta']:.3f}**" in rows[2]
 
 
+def test_the_monotone_model_is_scipys_isotonic_regression_and_its_bound_finds_a_known_root():
+    """At z = 0 the bound is the weighted isotonic (non-increasing) regression of the frequencies
+    (scipy's, an independent implementation); at z = 1 it lies above it, is non-increasing, and
+    is wider clustered by episode when the episodes differ. Its root, from Bernoulli draws of a
+    known step-shaped v (where a logistic model is misspecified), lies between the true root and
+    the next played beta (Monte Carlo)."""
+    from scipy.optimize import isotonic_regression
+
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        grid = np.sort(rng.uniform(0, 4, rng.integers(1, 7)))
+        counts = rng.integers(1, 60, grid.size)
+        betas = np.repeat(grid, counts)
+        violated = (rng.random(betas.size) < 0.4 * np.exp(-betas)).astype(float)
+        got, estimate = calibration.monotone_upper(betas, violated, z=0.0)
+        hits = np.array([violated[betas == b].sum() for b in grid])
+        np.testing.assert_allclose(got, grid)
+        np.testing.assert_allclose(estimate, isotonic_regression(hits / counts, weights=counts, increasing=False).x,
+                                   atol=1e-12)
+        _, upper = calibration.monotone_upper(betas, violated)
+        assert np.all(upper >= estimate - 1e-12) and np.all(np.diff(upper) <= 1e-12)
+    # a step: v = 0.25 up to beta 1.7, 0.02 beyond; the root of v = eps = 0.1 is the step itself
+    grid = np.array([1.0, 1.5, 1.6, 1.8, 2.5, 3.0])
+    betas = np.repeat(grid, 400)
+    truth = np.where(betas < 1.7, 0.25, 0.02)
+    violated = (rng.random(betas.size) < truth).astype(float)
+    root, side = calibration.monotone_root(*calibration.monotone_upper(betas, violated), 0.1)
+    assert side == "bracketed" and 1.6 < root <= 1.8
+    a, b = calibration.logistic_fit(betas, violated)                    # the logistic root is elsewhere
+    assert not 1.6 < (np.log(0.1 / 0.9) - a) / b <= 1.8
+    clustered = np.repeat(np.arange(betas.size // 20), 20)              # 20 pairs an episode
+    episodic = violated.copy()
+    episodic[betas == 1.6] = np.repeat(rng.random(20) < 0.25, 20)       # at 1.6 a whole episode violates or not
+    _, independent = calibration.monotone_upper(betas, episodic)
+    _, by_episode = calibration.monotone_upper(betas, episodic, clusters=clustered)
+    assert by_episode[2] > independent[2]
+    assert calibration.monotone_root(np.array([2.0, 3.0]), np.array([0.05, 0.01]), 0.1) == (2.0, "below")
+    nan_root, above = calibration.monotone_root(np.array([2.0]), np.array([0.3]), 0.1)
+    assert np.isnan(nan_root) and above == "above"
+
+
+def test_a_monotone_fit_plays_its_models_root_and_says_its_method(tmp_path):
+    """Two small rounds of the monotone method in MuJoCo: the second round plays the first one's
+    proposal, the record names its method and keeps every round's bound."""
+    record = calibration.fit(PASSING, 0.2, episodes=4, rounds=2, workers=1, log=print, method="monotone",
+                             bound="episodes", progress=tmp_path / "fit.rounds.json")
+    first, second = record["rounds"]
+    assert record["method"] == "monotone" and record["bound"] == "episodes"
+    assert second["beta"] == first["next_beta"]
+    assert first["beta"] / 2 <= first["next_beta"] <= 2 * first["beta"] + 0.5
+    for r in record["rounds"]:
+        bound = np.array(r["upper"])
+        assert bound.ndim == 2 and np.all(np.diff(bound[:, 1]) <= 1e-12)
+    grid, upper = np.array(second["upper"]).T
+    if np.isfinite(second["root"]):
+        assert record["beta"] == pytest.approx(second["root"])
+        assert calibration.monotone_root(grid, upper, 0.2)[0] == pytest.approx(second["root"])
+    from scbf_mujoco.problem.files import write_json
+
+    calibration.fit_path(tmp_path, PASSING.name, 0.2).parent.mkdir(parents=True)
+    write_json(calibration.fit_path(tmp_path, PASSING.name, 0.2), record)
+    found = calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2, method="monotone", bound="episodes")
+    assert json.dumps(found) == json.dumps(record)          # NaN roots compare as text
+    with pytest.raises(ValueError, match="by method monotone, bound episodes; this run asks for frequency, pairs"):
+        calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2)
+
+
 def test_fit_command_rejects_bad_input_with_one_line(capsys):
     from scbf_mujoco import calibration as command
     with pytest.raises(SystemExit):

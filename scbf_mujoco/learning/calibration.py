@@ -65,7 +65,7 @@ from ..episodes.seeds import calibration_seeds
 EPSILONS = (0.05, 0.1, 0.2, 0.3, 0.4)
 ROUNDS = 6
 FIT_EPISODES = 40
-METHODS = ("frequency", "quantile")
+METHODS = ("frequency", "quantile", "monotone")
 BOUNDS = ("pairs", "episodes")   # the frequency fit's standard error: pairs independent, or clustered by episode
 BETA_MAX = 8.0           # a back-off of 8 standard deviations: beyond it the constraint only stalls the robot
 CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84% upper bound, not at its estimate
@@ -176,6 +176,62 @@ def confident_root(a: float, b: float, cov: np.ndarray, eps: float, z: float = C
     return float(hi)
 
 
+def monotone_upper(betas: np.ndarray, violated: np.ndarray, clusters: np.ndarray | None = None,
+                   z: float = CONFIDENCE_Z) -> tuple[np.ndarray, np.ndarray]:
+    """A one-sided upper bound of the violation frequency ``v`` at each distinct played beta,
+    with ``v`` only assumed to fall with beta: every pair of a beta pooled, the frequencies made
+    non-increasing by the pool-adjacent-violators algorithm (weighted by active pairs), each
+    pooled block's Wilson upper end at ``z`` (or, given the pairs' ``clusters``, the episodes',
+    :func:`~scbf_mujoco.episodes.metrics.clustered_interval`), and the bounds made
+    non-increasing again (a running maximum from the largest beta down). Nothing ties a
+    beta's estimate to pairs played far from it, unlike a logistic model (measured on
+    forest_sparse: a round at beta 1.74 with 139 pairs and 3 violations pulled the logistic root
+    to 1.60, where the rounds near it had 14 of 68 violated). Returns the sorted betas and the
+    bounds."""
+    from ..episodes.metrics import clustered_interval, wilson_interval
+
+    grid, index = np.unique(betas, return_inverse=True)
+    hits = np.bincount(index, weights=violated, minlength=grid.size)
+    trials = np.bincount(index, minlength=grid.size).astype(float)
+    blocks: list[list[int]] = []                # consecutive beta indices pooled into one value
+    for i in range(grid.size):
+        blocks.append([i])
+        while len(blocks) > 1:
+            left, right = blocks[-2], blocks[-1]
+            rate = [hits[b].sum() / max(trials[b].sum(), 1e-300) for b in (left, right)]
+            if rate[0] >= rate[1]:
+                break
+            blocks[-2:] = [left + right]
+    upper = np.ones(grid.size)
+    for block in blocks:
+        in_block = np.isin(index, block)
+        n = int(in_block.sum())
+        if not n:
+            continue
+        if clusters is None:
+            upper[block] = wilson_interval(int(violated[in_block].sum()), n, z)[1]
+        else:
+            _, episode = np.unique(clusters[in_block], return_inverse=True)
+            upper[block] = clustered_interval(np.bincount(episode, weights=violated[in_block]).astype(int),
+                                              np.bincount(episode), z)[1]
+    return grid, np.maximum.accumulate(upper[::-1])[::-1]
+
+
+def monotone_root(grid: np.ndarray, upper: np.ndarray, eps: float) -> tuple[float, str]:
+    """Where :func:`monotone_upper`'s bound meets eps: ``(beta, "bracketed")``, linear between the
+    largest played beta above eps and the next one, at or below it; ``(smallest beta, "below")``
+    where even the smallest played beta meets eps (the root lies below it); ``(nan, "above")``
+    where none does."""
+    meets = np.flatnonzero(upper <= eps)
+    if not meets.size:
+        return math.nan, "above"
+    j = int(meets[0])
+    if j == 0:
+        return float(grid[0]), "below"
+    share = (upper[j - 1] - eps) / (upper[j - 1] - upper[j])
+    return float(grid[j - 1] + share * (grid[j] - grid[j - 1])), "bracketed"
+
+
 def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
         theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = "frequency",
         progress: Path | None = None, bound: str = "pairs") -> dict:
@@ -183,13 +239,16 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
 
     ``method="frequency"`` (default): the root of the measured violation frequency on active
     steps, ``v(beta) = eps``, resumable from ``progress`` (see :func:`fit_frequency`).
-    ``"quantile"``: the split-conformal fixed point."""
+    ``"monotone"``: the same rounds, the root of a model that only assumes ``v`` falls with beta
+    (:func:`monotone_upper`) instead of the logistic one. ``"quantile"``: the split-conformal
+    fixed point."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if bound not in BOUNDS:
         raise ValueError(f"bound must be one of {', '.join(BOUNDS)}, got {bound!r}")
-    if method == "frequency":
-        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress, bound)
+    if method in ("frequency", "monotone"):
+        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress, bound,
+                             model="logistic" if method == "frequency" else "monotone")
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.scenario import load
@@ -258,7 +317,7 @@ def _rounds_played(progress: Path | None, identity: dict) -> list[dict]:
 
 def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
                   workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print,
-                  progress: Path | None = None, bound: str = "pairs") -> dict:
+                  progress: Path | None = None, bound: str = "pairs", model: str = "logistic") -> dict:
     """beta with ``v(beta) = eps``, ``v`` the share of active stage-0 pairs whose realised (7a) is
     negative, measured in MuJoCo under the controller with that beta.
 
@@ -280,7 +339,13 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     ``bound="episodes"``: the model's standard error clustered by episode (every round's
     episodes are clusters of their own; :func:`logistic_fit`), for a generated scenario whose
     active pairs come a layout at a time; ``"pairs"`` (default, every shipped fit) treats them
-    as independent."""
+    as independent.
+
+    ``model="monotone"`` (method ``monotone``): the model of ``v`` is :func:`monotone_upper`'s
+    bound, which only assumes that ``v`` falls with beta; a round plays its root
+    (:func:`monotone_root`), or 0.75 of the smallest beta played where even that one meets eps,
+    or the doubling step where none does. Rounds that play the same beta pool their pairs, so
+    the bound tightens where the fit settles."""
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.files import write_json
@@ -292,6 +357,8 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
                 "theta": None if theta is None else [float(v) for v in theta]}
     if bound != "pairs":                        # a pairs fit's progress file stays what it was
         identity["bound"] = bound
+    if model != "logistic":
+        identity["model"] = model
     played = _rounds_played(progress, identity)
     beta = float(cbf.backoff(eps, "gaussian"))
     all_betas, all_violated, all_clusters = np.zeros(0), np.zeros(0), np.zeros(0)
@@ -310,15 +377,27 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
         all_betas = np.concatenate([all_betas, np.full(violated.size, beta)])
         all_violated = np.concatenate([all_violated, violated])
         all_clusters = np.concatenate([all_clusters, r * CALIBRATION_EPISODES_PER_ROUND + episode_of])
-        if all_violated.size and np.unique(all_betas).size > 1:
-            a, b, cov = logistic_fit(all_betas, all_violated, covariance=True,
-                                     clusters=all_clusters if bound == "episodes" else None)
+        clusters = all_clusters if bound == "episodes" else None
+        a = b = math.nan
+        side = ""
+        if model == "monotone":
+            grid, upper = (monotone_upper(all_betas, all_violated, clusters) if all_violated.size
+                           else (np.zeros(0), np.zeros(0)))
+            root, side = monotone_root(grid, upper, eps) if grid.size else (math.nan, "above")
+        elif all_violated.size and np.unique(all_betas).size > 1:
+            a, b, cov = logistic_fit(all_betas, all_violated, covariance=True, clusters=clusters)
             root = confident_root(a, b, cov, eps) if b < 0 else math.nan
         else:                                  # one beta seen: no slope to fit yet
-            a = b = math.nan
             root = math.nan
         freq = float(violated.mean()) if violated.size else math.nan
-        if np.isfinite(root):
+        if side == "below":
+            proposal = 0.75 * root            # even the smallest beta played meets eps: look below it
+        elif side == "above":                 # no beta played meets eps at its bound
+            top = all_betas == grid[-1]
+            # where the largest one's own frequency is at or below eps, only its pairs are too
+            # few: play it again (its pairs pool); otherwise more margin
+            proposal = 2 * grid[-1] + 0.5 if all_violated[top].mean() > eps else float(grid[-1])
+        elif np.isfinite(root):
             proposal = root
         elif violated.size and freq > eps:
             proposal = 2 * beta + 0.5          # no falling trend seen yet: too many violations, more margin
@@ -328,7 +407,11 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
         history.append({"round": r, "beta": beta, "active_pairs": int(violated.size),
                         "violations": int(violated.sum()), "violation_active": freq,
                         "violation_active_ci95": list(wilson_interval(int(violated.sum()), int(violated.size))),
-                        "logistic": [a, b], "root": root, "next_beta": proposal})
+                        "root": root, "next_beta": proposal})
+        if model == "monotone":
+            history[-1]["upper"] = [[float(g), float(u)] for g, u in zip(grid, upper)]
+        else:
+            history[-1]["logistic"] = [a, b]
         log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {int(violated.sum())} of {violated.size} "
             f"active pairs violated; v(beta) = eps at {root:.3f} -> next beta {proposal:.3f}"
             + (" (recorded before)" if r < len(played) else ""))
@@ -338,7 +421,8 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
             write_json(progress, {"identity": identity, "rounds": played})
         beta = proposal
     fitted = float(np.clip(root, 0.0, BETA_MAX)) if np.isfinite(root) else beta
-    return {"scenario": sc.name, "eps": eps, "beta": fitted, "method": "frequency", "variance": "one_step",
+    return {"scenario": sc.name, "eps": eps, "beta": fitted,
+            "method": "frequency" if model == "logistic" else "monotone", "variance": "one_step",
             "bound": bound,
             "episodes_per_round": episodes, "rounds": history, "seed": seed,
             "theta": None if theta is None else [float(v) for v in theta], "wall_s": time.perf_counter() - started}
@@ -468,18 +552,25 @@ def rounds_path(fit_file: Path) -> Path:
 
 
 def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log: Callable[[str], None],
-               rounds: int = ROUNDS) -> dict:
-    """The conformal fit of (scenario, eps) under ``out``, fitted now when there is none."""
+               rounds: int = ROUNDS, method: str = METHODS[0], bound: str = BOUNDS[0]) -> dict:
+    """The conformal fit of (scenario, eps) under ``out``, fitted now when there is none; a fit
+    found there by another method or bound is an error, not a silent substitute."""
     from ..problem.files import write_json
     from ..problem.scenario import load
 
     sc = load(scenario)
     path = fit_path(out, sc.name, eps)
     if path.is_file():
-        return json.loads(path.read_text())
+        record = json.loads(path.read_text())
+        found = (record.get("method", METHODS[0]), record.get("bound", BOUNDS[0]))
+        if found != (method, bound):
+            raise ValueError(f"{path} is a fit by method {found[0]}, bound {found[1]}; this run asks for "
+                             f"{method}, {bound} (give another --out, or remove the file to refit)")
+        return record
     path.parent.mkdir(parents=True, exist_ok=True)
     progress = rounds_path(path)
-    record = fit(sc, eps, episodes=episodes, rounds=rounds, workers=workers, log=log, progress=progress)
+    record = fit(sc, eps, episodes=episodes, rounds=rounds, workers=workers, log=log, progress=progress,
+                 method=method, bound=bound)
     write_json(path, record)
     progress.unlink(missing_ok=True)
     return record
@@ -488,7 +579,7 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
 def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: Sequence[float], episodes: int,
           seed: int, workers: int, fit_episodes: int = FIT_EPISODES, log: Callable[[str], None] = print,
           on_cell: Callable[[], None] | None = None, code_version: str | None = None,
-          fit_rounds: int = ROUNDS,
+          fit_rounds: int = ROUNDS, fit_method: str = METHODS[0], fit_bound: str = BOUNDS[0],
           learned: Callable[[object, str], tuple[str, dict[int, np.ndarray]] | None] | None = None) -> list[dict]:
     """Every (controller, scenario, eps) cell, one atomic file each under ``out/calibration/``
     (resumable); the conformal controller's fits are cached beside them. ``scenarios``: names or
@@ -536,7 +627,8 @@ def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: 
                     base = controller if source is None else source[0]
                     beta = None
                     if base == "scbf-conformal":
-                        beta = cached_fit(out, scenario, eps, fit_episodes, workers, log, fit_rounds)["beta"]
+                        beta = cached_fit(out, scenario, eps, fit_episodes, workers, log, fit_rounds, fit_method,
+                                          fit_bound)["beta"]
                     if source is None:
                         rows.append(cell(path, scenario, controller, eps, beta))
                     else:

@@ -76,8 +76,10 @@ def fits_table(fits: list[dict]) -> str:
     lines = ["### Fits of the calibrated back-off", "",
              "Each round plays its own calibration episodes (seeds disjoint from every evaluation and learning "
              "seed) under the beta of that round; the next beta is the smallest at which the one-sided upper bound "
-             "(1 standard error) of the logistic model of every round so far meets eps (no such beta: "
-             "the model's slope is not negative, and the next beta is a step up or down).", ""]
+             "(1 standard error) of the model of every round so far meets eps: a logistic model (method "
+             "frequency; no such beta: the model's slope is not negative, and the next beta is a step up or down) "
+             "or a non-increasing one (method monotone; no such beta: the largest beta played again or doubled; "
+             "even the smallest beta meets eps: 0.75 of it).", ""]
     for scenario in dict.fromkeys(f["scenario"] for f in fits):
         lines += [f"{scenario}:", "", "| eps | round | beta | violated / active pairs (Wilson 95%) | "
                   "model's bound meets eps at | next beta |", "| --- | --- | --- | --- | --- | --- |"]
@@ -87,7 +89,8 @@ def fits_table(fits: list[dict]) -> str:
                 root = "-" if not np.isfinite(r["root"]) else f"{r['root']:.3f}"
                 lines.append(f"| {fit['eps']:g} | {r['round']} | {r['beta']:.3f} | {r['violations']} / "
                              f"{r['active_pairs']} ({100 * lo:.1f}-{100 * hi:.1f}%) | {root} | {r['next_beta']:.3f} |")
-            lines.append(f"| {fit['eps']:g} | fitted | **{fit['beta']:.3f}** | | | ({fit['wall_s']:.0f} s) |")
+            how = f"{fit.get('method', 'frequency')}, bound by {fit.get('bound', 'pairs')}"
+            lines.append(f"| {fit['eps']:g} | fitted | **{fit['beta']:.3f}** | | | ({how}; {fit['wall_s']:.0f} s) |")
         lines.append("")
     return "\n".join(lines) + "\n"
 
