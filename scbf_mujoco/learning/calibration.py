@@ -16,9 +16,11 @@ a robot that cannot back up, say) the plan gives the promise up, and no back-off
 
 The calibrated back-off (``backoff = "conformal"``, the one-step variance of
 :func:`~scbf_mujoco.control.cbf.condition_std` with a beta measured in MuJoCo) is fitted by one
-of two methods. ``frequency`` (the default, :func:`fit_frequency`): the root of the measured
+of three methods. ``frequency`` (the default, :func:`fit_frequency`): the root of the measured
 violation frequency on active steps, ``v(beta) = eps``, by rounds of calibration episodes and
-a logistic model of ``v`` fitted to every active pair of every round. ``quantile`` (the first
+a logistic model of ``v`` fitted to every active pair of every round. ``monotone``: the same
+rounds, with a model that only assumes ``v`` falls with beta (:func:`monotone_upper`).
+``quantile`` (the first
 method, kept for comparison; it was measured to stop short of the diagonal, far below eps at
 small eps and above it at eps = 0.3):
 on calibration episodes, on active
