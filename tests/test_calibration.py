@@ -121,7 +121,7 @@ def test_too_few_scores_for_an_eps_is_a_clear_error():
 def test_chance_records_are_the_condition_at_the_realised_poses():
     ctrl = StochasticCbfMpc("path_planning", variance="one_step", backoff="gaussian", **SLOW_OK)
     ep = run_episode(ScbfEnv(ctrl.scenario), ctrl, seed=3, steps=30)
-    assert ep.chance.shape == (30, 6, 2)
+    assert ep.chance.shape == (30, 7, 2)
     theta = ctrl.theta0
     k1, k3 = theta[ctrl.theta_layout.index("kappa")][:2]
     o = ctrl.scenario.obstacles[0]
@@ -132,7 +132,9 @@ def test_chance_records_are_the_condition_at_the_realised_poses():
 
     for k in (0, 10, 29):
         hk = h(ep.poses[k])
-        planned, realised, std, active, used, slack_used = ep.chance[k, :, 0]
+        planned, realised, std, active, used, slack_used, speed = ep.chance[k, :, 0]
+        assert speed == pytest.approx(np.hypot(*(ep.poses[k + 1][:2] - ep.poses[k][:2])) / ctrl.scenario.Ts,
+                                      rel=1e-9)
         assert realised == pytest.approx(h(ep.poses[k + 1]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
         assert planned == pytest.approx(h(ep.predicted_next[k]) - hk + k1 * hk + k3 * hk ** 3, rel=1e-9)
         assert used == 1.0 and std > 0
@@ -151,6 +153,32 @@ def test_chance_records_are_the_condition_at_the_realised_poses():
     far = ctrl.solve(np.array([o.center[0] - 3 * r, o.center[1], 0.0]), 0.0)
     assert ctrl.chance_record(far, far.poses[1])[5, 0] == 0.0
     ctrl.close()
+
+
+def test_a_cell_splits_its_active_pairs_by_slack_and_by_whether_the_robot_moved():
+    """A study cell's counts recomputed from the episodes' raw records and poses: active pairs
+    met without slack plus those with it are all of them, and the moving ones are those whose
+    robot covered at least MOVING_SPEED x Ts over the step."""
+    seeds = [1, 2, 3]                                           # 4 active pairs, 3 of them violated
+    row = calibration.study_cell(PASSING, "scbf-onestep", 0.3, seeds, workers=1)
+    episodes = calibration.play(PASSING.replace(epsilon=0.3), "scbf-onestep", seeds, workers=1)
+    active = violated = moving = moving_violated = 0
+    for ep in episodes:
+        speed = np.hypot(*(np.diff(ep.poses[:, :2], axis=0).T)) / PASSING.Ts
+        for k in range(len(ep.chance)):
+            for slot in range(ep.chance.shape[2]):
+                planned, realised, _, is_active, used = ep.chance[k, :5, slot]
+                if not (np.isfinite(planned) and used > 0 and is_active > 0):
+                    continue
+                active += 1
+                violated += realised < 0
+                if speed[k] >= calibration.MOVING_SPEED:
+                    moving += 1
+                    moving_violated += realised < 0
+    assert active > 0 and violated > 0
+    assert (row["active_pairs"], row["violations_active"]) == (active, violated)
+    assert (row["active_pairs_moving"], row["violations_active_moving"]) == (moving, moving_violated)
+    assert row["active_pairs_met"] + row["active_pairs_slack"] == active
 
 
 def test_a_fit_is_written_and_the_scenario_names_it(tmp_path):

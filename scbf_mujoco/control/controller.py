@@ -128,5 +128,6 @@ class ChanceConstrainedController(Controller, Protocol):
     step, what it promised and what happened (the calibration study needs it)."""
 
     def last_chance_record(self, x_next: np.ndarray) -> np.ndarray | None:
-        """(5, M): planned (7a), realised (7a) at ``x_next``, its standard deviation, active,
-        used slot; one column per obstacle slot (None where nothing was promised)."""
+        """(7, M): planned (7a), realised (7a) at ``x_next``, its standard deviation, active,
+        used slot, slack used, realised speed; one column per obstacle slot (None where nothing
+        was promised; :meth:`~scbf_mujoco.control.mpc.StochasticCbfMpc.chance_record`)."""

@@ -524,8 +524,10 @@ class StochasticCbfMpc:
         """What the stage-0 chance constraint (12) promised at a solution and what happened:
         rows [planned (7a), realised (7a) at the next pose ``x_next``, its standard deviation
         (the one the back-off multiplies), active (1: (21d) at its bound), used slot (1/0),
-        slack used (1: the plan met (21d) only with its slack)], one column per obstacle slot,
-        shape (6, M). None without obstacles or a solved plan.
+        slack used (1: the plan met (21d) only with its slack), the robot's realised speed over
+        the step (m/s, from the two poses: the noise of (37) scales with v, so a robot held at
+        rest by its constraint meets it almost surely)], one column per obstacle slot, shape
+        (7, M). None without obstacles or a solved plan.
 
         Active means the stage-0 row of (21d) at its bound: its value within ACTIVE_RESIDUAL
         of zero, or its multiplier above ACTIVE_MULTIPLIER (the same test for every variant).
@@ -544,7 +546,8 @@ class StochasticCbfMpc:
         active = (solution.g[rows] <= ACTIVE_RESIDUAL) | (solution.lam_g[rows] < -ACTIVE_MULTIPLIER)
         planned, std = np.asarray(values)[0], np.asarray(stds)[0]
         slack_used = planned - beta * std < -ACTIVE_RESIDUAL
-        return np.vstack([planned, realised, std, active & (used > 0), used, slack_used & (used > 0)])
+        speed = np.full(planned.shape, np.hypot(*(x_next[:2] - x0[:2])) / self.scenario.Ts)
+        return np.vstack([planned, realised, std, active & (used > 0), used, slack_used & (used > 0), speed])
 
 
 ACTIVE_RESIDUAL = 1e-4      # m^2: a row of (21d) this close to its bound is active

@@ -61,9 +61,9 @@ class Episode:
     obstacles: tuple[Obstacle, ...] = ()          # the true layout of the episode (centres at t = 0)
     predicted_next: np.ndarray | None = None      # (T, 3) the plan's x_1 at each step (NaN: no plan)
     layout_seed: int | None = None                # the seed it was generated from (None: fixed layout)
-    # (T, 6, M) per step, the stage-0 chance constraint (12): planned (7a), realised (7a), its standard
-    # deviation, active, used slot, slack used (ChanceConstrainedController.last_chance_record; NaN: nothing
-    # promised)
+    # (T, 7, M) per step, the stage-0 chance constraint (12): planned (7a), realised (7a), its standard
+    # deviation, active, used slot, slack used, realised speed (ChanceConstrainedController.last_chance_record;
+    # NaN: nothing promised)
     chance: np.ndarray | None = None
     # per transition, ms: act (the solve), d pi / d theta, env.step (physics), the whole transition
     timings_ms: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
@@ -182,7 +182,7 @@ def run_episode(env: ScbfEnv, controller: Controller | DifferentiableController,
     poses = np.array(poses)
     costs = np.array(costs)
     width = next((c.shape[1] for c in chance or () if c is not None), 0)
-    rows = next((c.shape[0] for c in chance or () if c is not None), 6)
+    rows = next((c.shape[0] for c in chance or () if c is not None), 7)
     if width:
         chance = np.array([np.full((rows, width), np.nan) if c is None else c for c in chance])
     else:

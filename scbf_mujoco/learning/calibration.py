@@ -70,13 +70,15 @@ FIT_EPISODES = 40
 METHODS = ("frequency", "quantile", "monotone")
 BOUNDS = ("pairs", "episodes")   # the frequency fit's standard error: pairs independent, or clustered by episode
 BETA_MAX = 8.0           # a back-off of 8 standard deviations: beyond it the constraint only stalls the robot
+MOVING_SPEED = 0.05      # m/s: an active pair whose robot moved slower over its step is counted as at rest
 CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84% upper bound, not at its estimate
 
 
 def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     """Every (step, used obstacle slot) pair with a solved plan, over the episodes: the planned and
     realised (7a), its standard deviation, whether (21d) was active, whether the plan needed
-    its slack to meet it, and which episode it came from (its index in ``episodes``; flat arrays)."""
+    its slack to meet it, the robot's realised speed over the step, and which episode it came
+    from (its index in ``episodes``; flat arrays)."""
     indexed = [(i, ep.chance.transpose(0, 2, 1).reshape(-1, ep.chance.shape[1])) for i, ep in enumerate(episodes)
                if ep.chance is not None]
     if not indexed or not sum(len(r) for _, r in indexed):
@@ -85,8 +87,9 @@ def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     episode = np.concatenate([np.full(len(r), i) for i, r in indexed])
     keep = np.isfinite(rows[:, 0]) & (rows[:, 4] > 0)
     rows = rows[keep]
+    speed = rows[:, 6] if rows.shape[1] > 6 else np.full(len(rows), np.nan)     # records before the speed row
     return {"planned": rows[:, 0], "realised": rows[:, 1], "std": rows[:, 2], "active": rows[:, 3] > 0,
-            "slack_used": rows[:, 5] > 0, "episode": episode[keep]}
+            "slack_used": rows[:, 5] > 0, "speed": speed, "episode": episode[keep]}
 
 
 def scores(pairs: dict[str, np.ndarray]) -> np.ndarray:
@@ -456,6 +459,8 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     n_act, v_act = int(pairs["active"].sum()), int((violated & pairs["active"]).sum())
     met = pairs["active"] & ~pairs["slack_used"]          # the plan met (21d) without its slack
     n_met, v_met = int(met.sum()), int((violated & met).sum())
+    moving = pairs["active"] & (pairs["speed"] >= MOVING_SPEED)    # the rest: held near rest by the constraint
+    n_mov, v_mov = int(moving.sum()), int((violated & moving).sum())
     metrics = summarise(episodes)
     row = {"controller": controller, "scenario": sc.name, "eps": eps, "beta": beta, "episodes": len(episodes),
            "pairs": n_all, "violations_all": v_all, "violation_all": v_all / n_all,
@@ -467,6 +472,9 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
            "violation_active_met": v_met / n_met if n_met else float("nan"),
            "violation_active_met_ci95": list(wilson_interval(v_met, n_met)),
            "active_pairs_slack": n_act - n_met, "violations_active_slack": v_act - v_met,
+           "active_pairs_moving": n_mov, "violations_active_moving": v_mov,
+           "violation_active_moving": v_mov / n_mov if n_mov else float("nan"),
+           "violation_active_moving_ci95": list(wilson_interval(v_mov, n_mov)),
            "active_pairs_by_episode": by_episode[0], "violations_active_by_episode": by_episode[1],
            "violation_active_ci95_episodes": list(clustered_interval(by_episode[1], by_episode[0]))}
     keep = ("failure_rate", "failure_rate_ci95", "success_rate", "success_rate_ci95", "time_to_goal",
@@ -518,6 +526,12 @@ def pooled_cell(rows: list[dict]) -> dict:
                    violation_active_met=v_met / n_met if n_met else float("nan"),
                    violation_active_met_ci95=list(wilson_interval(v_met, n_met)),
                    active_pairs_slack=n_act - n_met, violations_active_slack=v_act - v_met)
+    if all("active_pairs_moving" in r for r in rows):
+        n_mov = sum(r["active_pairs_moving"] for r in rows)
+        v_mov = sum(r["violations_active_moving"] for r in rows)
+        out.update(active_pairs_moving=n_mov, violations_active_moving=v_mov,
+                   violation_active_moving=v_mov / n_mov if n_mov else float("nan"),
+                   violation_active_moving_ci95=list(wilson_interval(v_mov, n_mov)))
     if all("active_pairs_by_episode" in r for r in rows):
         from ..episodes.metrics import clustered_interval
 
