@@ -292,7 +292,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 episode_steps=opt["episode_steps"],
                 command=" ".join(["python -m scbf_mujoco.benchmark", *map(shlex.quote, argv)]),
                 docs=Path(a.docs) if a.docs else None, readme=Path(a.readme) if a.readme else None)
-    return run(plan, quiet=a.quiet)
+    from .learning.calibration import FitMismatchError
+
+    try:
+        return run(plan, quiet=a.quiet)
+    except FitMismatchError as err:
+        print(f"python -m scbf_mujoco.benchmark: {err}", file=sys.stderr)
+        return 2
 
 
 @dataclass(frozen=True)

@@ -137,6 +137,23 @@ def test_benchmark_rejects_unknown_names(capsys):
     assert "unknown controller 'mpc-magic'" in capsys.readouterr().err
 
 
+def test_a_cached_fit_of_another_method_is_a_one_line_error(tmp_path, capsys):
+    """A fit copied into a folder whose run asks for another method: exit 2, one line naming the
+    file and both methods, no cell made."""
+    out = tmp_path / "bench"
+    fit = out / "calibration" / "fits" / "path_planning-eps-0.3.json"
+    fit.parent.mkdir(parents=True)
+    fit.write_text(json.dumps({"scenario": "path_planning", "eps": 0.3, "beta": 1.4, "method": "monotone",
+                               "bound": "episodes"}))
+    code = benchmark.main(["--calibration-only", "--scenarios", "path_planning", "--controllers", "scbf-conformal",
+                           "--epsilons", "0.3", "--calibration-episodes", "1", "--out", str(out), "--workers", "1",
+                           "-q"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "is a fit by method monotone, bound episodes; this run asks for frequency, pairs" in err[0]
+    assert not list((out / "calibration").glob("path_planning/*.json"))
+
+
 def test_learned_is_a_source_of_theta_for_a_learnable_controller():
     assert benchmark.row_controller("scbf-onestep@learned") == ("scbf-onestep", True)
     assert benchmark.row_controller("scbf-learned") == ("scbf-cantelli", True)        # the paper's, by its old name

@@ -74,6 +74,10 @@ MOVING_SPEED = 0.05      # m/s: an active pair whose robot moved slower over its
 CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84% upper bound, not at its estimate
 
 
+class FitMismatchError(ValueError):
+    """A cached fit found where a run expected one of another method or bound."""
+
+
 def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     """Every (step, used obstacle slot) pair with a solved plan, over the episodes: the planned and
     realised (7a), its standard deviation, whether (21d) was active, whether the plan needed
@@ -580,7 +584,7 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
         record = json.loads(path.read_text())
         found = (record.get("method", METHODS[0]), record.get("bound", BOUNDS[0]))
         if found != (method, bound):
-            raise ValueError(f"{path} is a fit by method {found[0]}, bound {found[1]}; this run asks for "
+            raise FitMismatchError(f"{path} is a fit by method {found[0]}, bound {found[1]}; this run asks for "
                              f"{method}, {bound} (give another --out, or remove the file to refit)")
         return record
     path.parent.mkdir(parents=True, exist_ok=True)
