@@ -332,6 +332,10 @@ def test_a_monotone_fit_plays_its_models_root_and_says_its_method(tmp_path):
     if np.isfinite(second["root"]):
         assert record["beta"] == pytest.approx(second["root"])
         assert calibration.monotone_root(grid, upper, 0.2)[0] == pytest.approx(second["root"])
+    start = PASSING.replace(episode_steps=3)            # three steps from the start: no active pair yet
+    empty = calibration.fit(start, 0.2, episodes=1, rounds=2, workers=1, log=print, method="monotone")
+    assert [r["active_pairs"] for r in empty["rounds"]] == [0, 0] and empty["rounds"][0]["upper"] == []
+    assert empty["rounds"][1]["beta"] == pytest.approx(empty["rounds"][0]["beta"] / 2)   # less margin
     from scbf_mujoco.problem.files import write_json
 
     calibration.fit_path(tmp_path, PASSING.name, 0.2).parent.mkdir(parents=True)

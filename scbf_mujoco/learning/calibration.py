@@ -91,9 +91,8 @@ def chance_pairs(episodes: Sequence) -> dict[str, np.ndarray]:
     episode = np.concatenate([np.full(len(r), i) for i, r in indexed])
     keep = np.isfinite(rows[:, 0]) & (rows[:, 4] > 0)
     rows = rows[keep]
-    speed = rows[:, 6] if rows.shape[1] > 6 else np.full(len(rows), np.nan)     # records before the speed row
     return {"planned": rows[:, 0], "realised": rows[:, 1], "std": rows[:, 2], "active": rows[:, 3] > 0,
-            "slack_used": rows[:, 5] > 0, "speed": speed, "episode": episode[keep]}
+            "slack_used": rows[:, 5] > 0, "speed": rows[:, 6], "episode": episode[keep]}
 
 
 def scores(pairs: dict[str, np.ndarray]) -> np.ndarray:
@@ -207,18 +206,15 @@ def monotone_upper(betas: np.ndarray, violated: np.ndarray, clusters: np.ndarray
         blocks.append([i])
         while len(blocks) > 1:
             left, right = blocks[-2], blocks[-1]
-            rate = [hits[b].sum() / max(trials[b].sum(), 1e-300) for b in (left, right)]
+            rate = [hits[b].sum() / trials[b].sum() for b in (left, right)]     # every beta has a pair
             if rate[0] >= rate[1]:
                 break
             blocks[-2:] = [left + right]
     upper = np.ones(grid.size)
     for block in blocks:
         in_block = np.isin(index, block)
-        n = int(in_block.sum())
-        if not n:
-            continue
         if clusters is None:
-            upper[block] = wilson_interval(int(violated[in_block].sum()), n, z)[1]
+            upper[block] = wilson_interval(int(violated[in_block].sum()), int(in_block.sum()), z)[1]
         else:
             _, episode = np.unique(clusters[in_block], return_inverse=True)
             upper[block] = clustered_interval(np.bincount(episode, weights=violated[in_block]).astype(int),
@@ -256,8 +252,7 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
     if bound not in BOUNDS:
         raise ValueError(f"bound must be one of {', '.join(BOUNDS)}, got {bound!r}")
     if method in ("frequency", "monotone"):
-        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress, bound,
-                             model="logistic" if method == "frequency" else "monotone")
+        return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress, bound, method)
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.scenario import load
@@ -326,7 +321,7 @@ def _rounds_played(progress: Path | None, identity: dict) -> list[dict]:
 
 def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
                   workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print,
-                  progress: Path | None = None, bound: str = "pairs", model: str = "logistic") -> dict:
+                  progress: Path | None = None, bound: str = "pairs", method: str = "frequency") -> dict:
     """beta with ``v(beta) = eps``, ``v`` the share of active stage-0 pairs whose realised (7a) is
     negative, measured in MuJoCo under the controller with that beta.
 
@@ -350,7 +345,7 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     active pairs come a layout at a time; ``"pairs"`` (default, every shipped fit) treats them
     as independent.
 
-    ``model="monotone"`` (method ``monotone``): the model of ``v`` is :func:`monotone_upper`'s
+    ``method="monotone"``: the model of ``v`` is :func:`monotone_upper`'s
     bound, which only assumes that ``v`` falls with beta; a round plays its root
     (:func:`monotone_root`), or 0.75 of the smallest beta played where even that one meets eps,
     or the doubling step where none does. Rounds that play the same beta pool their pairs, so
@@ -366,8 +361,8 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
                 "theta": None if theta is None else [float(v) for v in theta]}
     if bound != "pairs":                        # a pairs fit's progress file stays what it was
         identity["bound"] = bound
-    if model != "logistic":
-        identity["model"] = model
+    if method != "frequency":
+        identity["model"] = method
     played = _rounds_played(progress, identity)
     beta = float(cbf.backoff(eps, "gaussian"))
     all_betas, all_violated, all_clusters = np.zeros(0), np.zeros(0), np.zeros(0)
@@ -388,11 +383,10 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
         all_clusters = np.concatenate([all_clusters, r * CALIBRATION_EPISODES_PER_ROUND + episode_of])
         clusters = all_clusters if bound == "episodes" else None
         a = b = math.nan
-        side = ""
-        if model == "monotone":
-            grid, upper = (monotone_upper(all_betas, all_violated, clusters) if all_violated.size
-                           else (np.zeros(0), np.zeros(0)))
-            root, side = monotone_root(grid, upper, eps) if grid.size else (math.nan, "above")
+        side, grid, upper = "", np.zeros(0), np.zeros(0)
+        if method == "monotone" and all_violated.size:        # none yet: the step down below
+            grid, upper = monotone_upper(all_betas, all_violated, clusters)
+            root, side = monotone_root(grid, upper, eps)
         elif all_violated.size and np.unique(all_betas).size > 1:
             a, b, cov = logistic_fit(all_betas, all_violated, covariance=True, clusters=clusters)
             root = confident_root(a, b, cov, eps) if b < 0 else math.nan
@@ -417,7 +411,7 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
                         "violations": int(violated.sum()), "violation_active": freq,
                         "violation_active_ci95": list(wilson_interval(int(violated.sum()), int(violated.size))),
                         "root": root, "next_beta": proposal})
-        if model == "monotone":
+        if method == "monotone":
             history[-1]["upper"] = [[float(g), float(u)] for g, u in zip(grid, upper)]
         else:
             history[-1]["logistic"] = [a, b]
@@ -431,7 +425,7 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
         beta = proposal
     fitted = float(np.clip(root, 0.0, BETA_MAX)) if np.isfinite(root) else beta
     return {"scenario": sc.name, "eps": eps, "beta": fitted,
-            "method": "frequency" if model == "logistic" else "monotone", "variance": "one_step",
+            "method": method, "variance": "one_step",
             "bound": bound,
             "episodes_per_round": episodes, "rounds": history, "seed": seed,
             "theta": None if theta is None else [float(v) for v in theta], "wall_s": time.perf_counter() - started}
