@@ -59,6 +59,22 @@ def test_calibration_matches_rk4_unicycle_within_5_percent(u):
     assert error < 0.05
 
 
+@pytest.mark.parametrize("u", [(-0.4, 0.0), (-0.3, 0.6)])
+def test_a_robot_allowed_to_back_up_drives_backwards_as_the_unicycle_does(u):
+    # crossing lets v go down to -0.5 m/s: the differential drive must follow (35) in reverse too
+    crossing = load("crossing")
+    assert crossing.inputs.v[0] < 0
+    env = open_field(noise=False)
+    env = ScbfEnv(env.scenario.replace(inputs=crossing.inputs), episode_steps=10**6, noise=False)
+    x0, _ = env.reset(seed=0)
+    for _ in range(20):
+        x, *_ = env.step(u)
+    predicted = rk4_unicycle(x0, u, 2.0)
+    error = np.linalg.norm(x[:2] - predicted[:2]) / abs(u[0] * 2.0)
+    assert x[0] < x0[0] - 0.4, "it did not move backwards"
+    assert error < 0.05
+
+
 def test_noise_statistics_match_paper_model():
     """Eq. (37) realised by the physics: std of forward-velocity and yaw-rate deviations."""
     v = 0.3

@@ -107,7 +107,8 @@ class CbfQp:
                 v_hi = min(v_hi, b / a)
         if v_lo > v_hi:
             feasible = False
-        v = self.low[0] if not feasible else float(np.clip(u_nom[0], v_lo, v_hi))
+        stop = float(np.clip(0.0, self.low[0], self.high[0]))       # where no v meets every row
+        v = stop if not feasible else float(np.clip(u_nom[0], v_lo, v_hi))
         omega = float(np.clip(u_nom[1], self.low[1], self.high[1]))
         ms = 1000 * (time.perf_counter() - started)
         self._last_stats = SolveStats(solve_ms=ms, iterations=0, status="feasible" if feasible else "infeasible",
