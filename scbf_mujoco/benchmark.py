@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .episodes.metrics import over_seeds
-from .learning.calibration import BOUNDS, EPSILONS, FIT_EPISODES, METHODS, ROUNDS
+from .learning.calibration import BOUNDS, EPSILONS, FIT_EPISODES, LEGACY_FIT, METHODS, ROUNDS
 from .problem.files import reports_os_errors
 from .reporting.leaderboard import LEARNED_SUFFIX  # a row: a learnable controller with theta learned per seed
 
@@ -363,7 +363,7 @@ def _check_identity(out: Path, plan: Plan) -> None:
     if path.is_file():
         theirs = json.loads(path.read_text())
         if theirs.get("fit_rounds") is not None:            # written before fits had a method to choose
-            theirs.setdefault("fit", f"{METHODS[0]}/{BOUNDS[0]}")
+            theirs.setdefault("fit", "/".join(LEGACY_FIT))
         differ = [k for k in mine if k in theirs and mine[k] != theirs[k] and mine[k] is not None
                   and theirs[k] is not None]
         if differ:

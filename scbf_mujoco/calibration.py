@@ -37,12 +37,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     f.add_argument("--rounds", type=int, default=ROUNDS, help=f"fits under the fitted controller (default {ROUNDS})")
     f.add_argument("--seed", type=int, default=0, help="seed of the calibration episodes (default 0)")
     f.add_argument("--method", choices=METHODS, default=METHODS[0],
-                   help="frequency: the root of the measured violation frequency under a logistic model "
-                        "(default); monotone: the same under a model that only assumes it falls with beta; "
+                   help="monotone: the root of the measured violation frequency under a model that only "
+                        "assumes it falls with beta (default); frequency: the same under a logistic model; "
                         "quantile: the split-conformal fixed point")
     f.add_argument("--bound", choices=BOUNDS, default=BOUNDS[0],
-                   help="the frequency or monotone fit's bound: pairs independent (default), or clustered by "
-                        "episode")
+                   help="the monotone or frequency fit's bound: clustered by episode (default), or pairs "
+                        "independent")
     f.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
     f.add_argument("--out", help="the fit's file (default calibration-<scenario>-eps-<eps>.json)")
     a = parser.parse_args(argv)

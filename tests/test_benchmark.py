@@ -224,8 +224,8 @@ def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(
 
     with pytest.raises(SystemExit, match="holds a benchmark of another plan .*episodes 1 there, 2 here"):
         benchmark.main([*args, "--episodes", "2"])
-    with pytest.raises(SystemExit, match="another plan .*fit frequency/pairs there, monotone/episodes here"):
-        benchmark.main([*args, "--fit-method", "monotone", "--fit-bound", "episodes"])
+    with pytest.raises(SystemExit, match="another plan .*fit monotone/episodes there, frequency/pairs here"):
+        benchmark.main([*args, "--fit-method", "frequency", "--fit-bound", "pairs"])
 
 
 def test_the_report_says_whether_learning_beats_the_best_baseline_and_how_far_the_oracle_is():

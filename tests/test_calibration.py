@@ -241,24 +241,30 @@ def test_the_logistic_model_matches_scipy_and_finds_a_known_root():
     np.testing.assert_allclose(cov, np.linalg.inv(information), rtol=1e-8)
 
 
-def test_a_frequency_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds(tmp_path):
-    """Two small rounds of the default method: each round's beta is the previous proposal, within
-    the step bounds; the fitted beta is finite and in [0, BETA_MAX]. A fit stopped after its first
-    round and started again plays only the second, and ends with the same record."""
+@pytest.mark.parametrize("method", [None, "frequency"])
+def test_a_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds(tmp_path, method):
+    """Two small rounds of the default method (monotone, bound clustered by episode) and of the
+    logistic one: each round's beta is the previous proposal, within the step bounds; the fitted
+    beta is finite and in [0, BETA_MAX]. A fit stopped after its first round and started again
+    plays only the second, and ends with the same record."""
     progress = tmp_path / "fit.rounds.json"
-    record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=print, progress=progress)
+    how = {} if method is None else {"method": method, "bound": "pairs"}
+    record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=print, progress=progress, **how)
     recorded = json.loads(progress.read_text())
     assert len(recorded["rounds"]) == 2
     recorded["rounds"] = recorded["rounds"][:1]                 # as if killed during round 1
     progress.write_text(json.dumps(recorded))
     lines: list[str] = []
-    resumed = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=lines.append, progress=progress)
+    resumed = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=lines.append, progress=progress,
+                              **how)
     assert ["recorded before" in line for line in lines] == [True, False]
     assert {k: v for k, v in resumed.items() if k != "wall_s"} == {k: v for k, v in record.items() if k != "wall_s"}
-    other = calibration.fit(PASSING, 0.3, episodes=1, rounds=1, workers=1, log=lines.append, progress=progress)
+    other = calibration.fit(PASSING, 0.3, episodes=1, rounds=1, workers=1, log=lines.append, progress=progress,
+                            **how)
     assert other["eps"] == 0.3 and "recorded before" not in lines[-1]      # another fit's rounds are not reused
-    assert record["method"] == "frequency" and len(record["rounds"]) == 2 and record["bound"] == "pairs"
-    with pytest.raises(ValueError, match="bound must be one of pairs, episodes"):
+    expected = ("monotone", "episodes") if method is None else (method, "pairs")
+    assert (record["method"], record["bound"]) == expected and len(record["rounds"]) == 2
+    with pytest.raises(ValueError, match="bound must be one of episodes, pairs"):
         calibration.fit(PASSING, 0.2, episodes=1, rounds=1, bound="layouts")
     first, second = record["rounds"]
     assert second["beta"] == first["next_beta"]
@@ -342,8 +348,9 @@ def test_a_monotone_fit_plays_its_models_root_and_says_its_method(tmp_path):
     write_json(calibration.fit_path(tmp_path, PASSING.name, 0.2), record)
     found = calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2, method="monotone", bound="episodes")
     assert json.dumps(found) == json.dumps(record)          # NaN roots compare as text
+    assert json.dumps(calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2)) == json.dumps(record)  # default
     with pytest.raises(ValueError, match="by method monotone, bound episodes; this run asks for frequency, pairs"):
-        calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2)
+        calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2, method="frequency", bound="pairs")
 
 
 def test_fit_command_rejects_bad_input_with_one_line(capsys):

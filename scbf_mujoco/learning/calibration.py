@@ -16,10 +16,13 @@ a robot that cannot back up, say) the plan gives the promise up, and no back-off
 
 The calibrated back-off (``backoff = "conformal"``, the one-step variance of
 :func:`~scbf_mujoco.control.cbf.condition_std` with a beta measured in MuJoCo) is fitted by one
-of three methods. ``frequency`` (the default, :func:`fit_frequency`): the root of the measured
-violation frequency on active steps, ``v(beta) = eps``, by rounds of calibration episodes and
-a logistic model of ``v`` fitted to every active pair of every round. ``monotone``: the same
-rounds, with a model that only assumes ``v`` falls with beta (:func:`monotone_upper`).
+of three methods, each by rounds of calibration episodes played at the beta the rounds before
+propose (:func:`fit_frequency`). ``monotone`` (the default): the measured violation frequency on
+active steps is taken to fall with beta and nothing more (:func:`monotone_upper`), each pooled
+block of it held at its one-sided upper bound clustered by episode (``bound = "episodes"``), in
+rounds of ``FIT_EPISODES`` = 100 episodes; beta is where that bound meets eps. ``frequency``:
+the same rounds with a logistic model of ``v`` (the default until it was measured above eps
+when pooled over held-out samples of a generated layout: docs/benchmark.md).
 ``quantile`` (the first
 method, kept for comparison; it was measured to stop short of the diagonal, far below eps at
 small eps and above it at eps = 0.3):
@@ -66,9 +69,10 @@ from ..episodes.seeds import calibration_seeds
 
 EPSILONS = (0.05, 0.1, 0.2, 0.3, 0.4)
 ROUNDS = 6
-FIT_EPISODES = 40
-METHODS = ("frequency", "quantile", "monotone")
-BOUNDS = ("pairs", "episodes")   # the frequency fit's standard error: pairs independent, or clustered by episode
+FIT_EPISODES = 100      # a round of 40 had 9-14 active pairs near the root: too few for an upper bound
+METHODS = ("monotone", "frequency", "quantile")      # the first is the default
+BOUNDS = ("episodes", "pairs")   # a fit's bound: clustered by episode (default), or pairs independent
+LEGACY_FIT = ("frequency", "pairs")   # what a fit or plan recorded before it named its method and bound
 BETA_MAX = 8.0           # a back-off of 8 standard deviations: beyond it the constraint only stalls the robot
 MOVING_SPEED = 0.05      # m/s: an active pair whose robot moved slower over its step is counted as at rest
 CONFIDENCE_Z = 1.0       # the fitted v(beta) is held to eps at its one-sided 84% upper bound, not at its estimate
@@ -238,14 +242,14 @@ def monotone_root(grid: np.ndarray, upper: np.ndarray, eps: float) -> tuple[floa
 
 
 def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
-        theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = "frequency",
-        progress: Path | None = None, bound: str = "pairs") -> dict:
+        theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = METHODS[0],
+        progress: Path | None = None, bound: str = BOUNDS[0]) -> dict:
     """Fit the beta of ``scenario`` at ``eps`` (module doc); the fit's record.
 
-    ``method="frequency"`` (default): the root of the measured violation frequency on active
-    steps, ``v(beta) = eps``, resumable from ``progress`` (see :func:`fit_frequency`).
-    ``"monotone"``: the same rounds, the root of a model that only assumes ``v`` falls with beta
-    (:func:`monotone_upper`) instead of the logistic one. ``"quantile"``: the split-conformal
+    ``method="monotone"`` (default): the root of the measured violation frequency on active
+    steps, ``v(beta) = eps``, under a model that only assumes ``v`` falls with beta
+    (:func:`monotone_upper`), resumable from ``progress`` (see :func:`fit_frequency`).
+    ``"frequency"``: the same rounds under a logistic model. ``"quantile"``: the split-conformal
     fixed point."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -321,7 +325,7 @@ def _rounds_played(progress: Path | None, identity: dict) -> list[dict]:
 
 def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
                   workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print,
-                  progress: Path | None = None, bound: str = "pairs", method: str = "frequency") -> dict:
+                  progress: Path | None = None, bound: str = BOUNDS[0], method: str = METHODS[0]) -> dict:
     """beta with ``v(beta) = eps``, ``v`` the share of active stage-0 pairs whose realised (7a) is
     negative, measured in MuJoCo under the controller with that beta.
 
@@ -576,7 +580,7 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
     path = fit_path(out, sc.name, eps)
     if path.is_file():
         record = json.loads(path.read_text())
-        found = (record.get("method", METHODS[0]), record.get("bound", BOUNDS[0]))
+        found = (record.get("method", LEGACY_FIT[0]), record.get("bound", LEGACY_FIT[1]))
         if found != (method, bound):
             raise FitMismatchError(f"{path} is a fit by method {found[0]}, bound {found[1]}; this run asks for "
                              f"{method}, {bound} (give another --out, or remove the file to refit)")
