@@ -143,14 +143,14 @@ def test_a_cached_fit_of_another_method_is_a_one_line_error(tmp_path, capsys):
     out = tmp_path / "bench"
     fit = out / "calibration" / "fits" / "path_planning-eps-0.3.json"
     fit.parent.mkdir(parents=True)
-    fit.write_text(json.dumps({"scenario": "path_planning", "eps": 0.3, "beta": 1.4, "method": "monotone",
-                               "bound": "episodes"}))
+    fit.write_text(json.dumps({"scenario": "path_planning", "eps": 0.3, "beta": 1.4, "method": "frequency",
+                               "bound": "pairs"}))
     code = benchmark.main(["--calibration-only", "--scenarios", "path_planning", "--controllers", "scbf-conformal",
                            "--epsilons", "0.3", "--calibration-episodes", "1", "--out", str(out), "--workers", "1",
                            "-q"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
-    assert "is a fit by method monotone, bound episodes; this run asks for frequency, pairs" in err[0]
+    assert "is a fit by method frequency, bound pairs; this run asks for monotone, episodes" in err[0]
     assert not list((out / "calibration").glob("path_planning/*.json"))
 
 
