@@ -332,7 +332,8 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     What a controller with back-off beta does where its constraint is active depends on beta
     (measured: the scores of the split-conformal fit move with it, so its quantile is not a fixed
     point), but ``v`` falls with beta. So every round plays ``episodes`` calibration episodes at
-    one beta, a logistic model ``v(beta) = 1 / (1 + exp(-(a + b beta)))`` is fitted to every
+    one beta, a model of ``v`` (``method="frequency"``: the logistic
+    ``v(beta) = 1 / (1 + exp(-(a + b beta)))``; ``"monotone"``: below) is fitted to every
     active pair of every round so far, and the next round plays the smallest beta at which the
     model's one-sided upper bound (``CONFIDENCE_Z`` standard errors) on v is eps: a promise made
     from a few hundred Bernoulli pairs is held at its upper bound, not at its estimate (measured:
@@ -344,12 +345,12 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     and started again with the same file and settings plays only the rounds it has not, and
     ends with the record of an uninterrupted fit (wall time apart).
 
-    ``bound="episodes"``: the model's standard error clustered by episode (every round's
-    episodes are clusters of their own; :func:`logistic_fit`), for a generated scenario whose
-    active pairs come a layout at a time; ``"pairs"`` (default, every shipped fit) treats them
-    as independent.
+    ``bound="episodes"`` (default): the model's standard error clustered by episode (every
+    round's episodes are clusters of their own; :func:`logistic_fit`, :func:`monotone_upper`),
+    since a generated scenario's active pairs come a layout at a time; ``"pairs"`` treats them
+    as independent (the fits made before this was the default).
 
-    ``method="monotone"``: the model of ``v`` is :func:`monotone_upper`'s
+    ``method="monotone"`` (default): the model of ``v`` is :func:`monotone_upper`'s
     bound, which only assumes that ``v`` falls with beta; a round plays its root
     (:func:`monotone_root`), or 0.75 of the smallest beta played where even that one meets eps,
     or the doubling step where none does. Rounds that play the same beta pool their pairs, so
