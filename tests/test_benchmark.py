@@ -110,7 +110,8 @@ def test_ci_sized_benchmark_writes_a_leaderboard_and_resumes(tmp_path):
     save_json(tmp_path / "learned" / "seed-1" / "theta.json", lay, theta)
     out = tmp_path / "bench"
     fit_path(out, "tracking", 0.1).parent.mkdir(parents=True)
-    fit_path(out, "tracking", 0.1).write_text(json.dumps({"eps": 0.1, "beta": 1.0}))   # a cached conformal fit
+    fit_path(out, "tracking", 0.1).write_text(json.dumps({"eps": 0.1, "beta": 1.0, "method": "monotone",
+                                                          "bound": "episodes"}))   # a cached fit of the default
     args = ["--episodes", "2", "--episode-steps", "60", "--scenarios", "tracking", "--out", str(out), "--workers",
             "1", "-q", "--learned", f"tracking={tmp_path / 'learned'}", "--learning-seeds", "1"]
     assert benchmark.main(args) == 0
