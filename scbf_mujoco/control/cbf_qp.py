@@ -49,6 +49,7 @@ class CbfQp:
         self.gamma = sc.baselines.qp_gamma
         self.footprint = robot_geometry(sc).footprint_radius
         self.low, self.high = np.array(sc.inputs.low, float), np.array(sc.inputs.high, float)
+        self.stop_speed = float(np.clip(0.0, self.low[0], self.high[0]))    # where no v meets every row
         self.spec = ControllerSpec(type(self), sc, ())
         self._last_stats: SolveStats | None = None
 
@@ -107,8 +108,7 @@ class CbfQp:
                 v_hi = min(v_hi, b / a)
         if v_lo > v_hi:
             feasible = False
-        stop = float(np.clip(0.0, self.low[0], self.high[0]))       # where no v meets every row
-        v = stop if not feasible else float(np.clip(u_nom[0], v_lo, v_hi))
+        v = self.stop_speed if not feasible else float(np.clip(u_nom[0], v_lo, v_hi))
         omega = float(np.clip(u_nom[1], self.low[1], self.high[1]))
         ms = 1000 * (time.perf_counter() - started)
         self._last_stats = SolveStats(solve_ms=ms, iterations=0, status="feasible" if feasible else "infeasible",

@@ -364,9 +364,9 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     sc = load(scenario).replace(epsilon=eps)
     identity = {"scenario": sc.name, "eps": eps, "episodes": episodes, "seed": seed,
                 "theta": None if theta is None else [float(v) for v in theta]}
-    if bound != "pairs":                        # a pairs fit's progress file stays what it was
+    if bound != LEGACY_FIT[1]:                  # a legacy fit's progress file stays what it was
         identity["bound"] = bound
-    if method != "frequency":
+    if method != LEGACY_FIT[0]:
         identity["model"] = method
     played = _rounds_played(progress, identity)
     beta = float(cbf.backoff(eps, "gaussian"))

@@ -72,6 +72,7 @@ def fits_table(fits: list[dict]) -> str:
     """The conformal fits (:func:`~scbf_mujoco.learning.calibration.fit_frequency` records) as
     markdown: every round's beta, its violated / active pairs and the beta it proposed next."""
     from ..episodes.metrics import wilson_interval
+    from ..learning.calibration import LEGACY_FIT
 
     lines = ["### Fits of the calibrated back-off", "",
              "Each round plays its own calibration episodes (seeds disjoint from every evaluation and learning "
@@ -89,7 +90,7 @@ def fits_table(fits: list[dict]) -> str:
                 root = "-" if not np.isfinite(r["root"]) else f"{r['root']:.3f}"
                 lines.append(f"| {fit['eps']:g} | {r['round']} | {r['beta']:.3f} | {r['violations']} / "
                              f"{r['active_pairs']} ({100 * lo:.1f}-{100 * hi:.1f}%) | {root} | {r['next_beta']:.3f} |")
-            how = f"{fit.get('method', 'frequency')}, bound by {fit.get('bound', 'pairs')}"
+            how = f"{fit.get('method', LEGACY_FIT[0])}, bound by {fit.get('bound', LEGACY_FIT[1])}"
             lines.append(f"| {fit['eps']:g} | fitted | **{fit['beta']:.3f}** | | | ({how}; {fit['wall_s']:.0f} s) |")
         lines.append("")
     return "\n".join(lines) + "\n"
