@@ -496,7 +496,7 @@ def _check_seeds(parser: argparse.ArgumentParser, a: argparse.Namespace, seeds: 
         parser.error(f"{err} (--seed, --seeds, --rl-steps, --eval-episodes: see scbf_mujoco/episodes/seeds.py)")
 
 
-SUBCOMMANDS = ("benchmark", "calibration", "soak", "solverbench", "bench", "gradcheck")
+SUBCOMMANDS = ("benchmark", "calibration", "soak", "solverbench", "bench", "gradcheck", "solvercheck")
 
 
 def cli(argv: Sequence[str] | None = None) -> int:

@@ -14,7 +14,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "scbf_mujoco"
 
 # From the ground up: a room may import itself and the rooms before it, never one after it.
 ROOMS = ("problem", "sim", "control", "controllers", "episodes", "learning", "reporting")
-COMMANDS = ("run", "benchmark", "soak", "solverbench", "bench", "gradcheck", "calibration")
+COMMANDS = ("run", "benchmark", "soak", "solverbench", "bench", "gradcheck", "calibration", "solvercheck")
 ALIASES = {"scbf_mujoco.bench": "scbf_mujoco.solverbench"}   # a command's former name, for users' scripts
 
 

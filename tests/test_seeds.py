@@ -24,6 +24,8 @@ STREAM_DRAWS = {
     .map(lambda t: seeds.finite_difference_seeds(t[0], t[1] + 1)[-1]),
     "soak": st.tuples(st.integers(0, seeds.SOAK_SEEDS - 1), st.integers(0, seeds.SOAK_EPISODES - 1))
     .map(lambda t: seeds.soak_seed(*t)),
+    "recording": st.tuples(st.integers(0, seeds.RECORDING_SCENARIOS - 1), st.integers(0, seeds.RECORDING_EPISODES - 1))
+    .map(lambda t: seeds.recording_seed(*t)),
 }
 
 
@@ -58,6 +60,7 @@ def test_the_extremes_lie_in_their_ranges_and_each_map_is_one_to_one():
         "calibration": [x for s in (0, 99_999) for r in (0, 9) for x in seeds.calibration_seeds(s, r, 1000)[::999]],
         "finite differences": [x for s in (0, 99_999) for x in seeds.finite_difference_seeds(s, 1000)[::999]],
         "soak": [seeds.soak_seed(s, i) for s in (0, 999) for i in (0, 999_999)],
+        "recording": [seeds.recording_seed(s, i) for s in (0, 99) for i in (0, 99_999)],
     }
     for name, values in corners.items():
         start, end = seeds.STREAMS[name]

@@ -15,6 +15,8 @@ evaluation (seed s, ep. i)    ``10**9 + 10_000 s + i``                    [10**9
 calibration (s, round r, i)   ``3 * 10**9 + 10_000 s + 1000 r + i``       [3e9, 4e9)
 finite differences (s, i)     ``4 * 10**9 + 1000 s + i``                  [4e9, 4.1e9)
 soak (s, episode i)           ``5 * 10**9 + 10**6 s + i``                 [5e9, 6e9)
+recorded states (scenario j,  ``6 * 10**9 + 10**5 j + i``                 [6e9, 6.01e9)
+episode i; solvercheck)
 ============================  ==========================================  =====================
 
 The learning formula is the one every shipped result was made with (learning seeds 0..998);
@@ -36,6 +38,7 @@ EVALUATION_BASE, EVALUATION_SEEDS, EVALUATION_EPISODES = 10 ** 9, 100_000, 10_00
 CALIBRATION_BASE, CALIBRATION_SEEDS, CALIBRATION_ROUNDS, CALIBRATION_EPISODES = 3 * 10 ** 9, 100_000, 10, 1000
 FD_BASE, FD_SEEDS, FD_EPISODES = 4 * 10 ** 9, 100_000, 1000
 SOAK_BASE, SOAK_SEEDS, SOAK_EPISODES = 5 * 10 ** 9, 1000, 10 ** 6
+RECORDING_BASE, RECORDING_SCENARIOS, RECORDING_EPISODES = 6 * 10 ** 9, 100, 10 ** 5
 GRADCHECK_LEARNING_SEED = 900   # the gradient check's DPG batches: learning seeds 900 + 10 seed + b
 
 
@@ -83,10 +86,18 @@ def gradcheck_learning_seed(seed: int, batch: int) -> int:
     return GRADCHECK_LEARNING_SEED + 10 * _index("gradient-check seed", seed, 9) + _index("DPG batch", batch, 10)
 
 
+def recording_seed(scenario: int, episode: int) -> int:
+    """The noise seed of episode ``episode`` of the ``scenario``-th scenario of a solver check's
+    recording (:mod:`scbf_mujoco.solvercheck`)."""
+    return (RECORDING_BASE + RECORDING_EPISODES * _index("recorded scenario", scenario, RECORDING_SCENARIOS)
+            + _index("recorded episode", episode, RECORDING_EPISODES))
+
+
 STREAMS = {   # name -> (first value, end of range): the ranges do not overlap
     "learning": (0, EVALUATION_BASE),
     "evaluation": (EVALUATION_BASE, 2 * EVALUATION_BASE),
     "calibration": (CALIBRATION_BASE, CALIBRATION_BASE + 10 ** 9),
     "finite differences": (FD_BASE, FD_BASE + FD_SEEDS * 1000),
     "soak": (SOAK_BASE, SOAK_BASE + SOAK_SEEDS * 10 ** 6),
+    "recording": (RECORDING_BASE, RECORDING_BASE + RECORDING_SCENARIOS * RECORDING_EPISODES),
 }
