@@ -87,17 +87,47 @@ def test_one_step_std_of_the_condition_matches_monte_carlo_near_an_obstacle():
     ctrl.close()
 
 
-def test_a_robot_at_rest_has_the_floor_as_its_standard_deviation():
-    """The noise of (37) is multiplicative in v: at rest the one-step standard deviation is the floor."""
-    from scbf_mujoco.control.cbf import CONDITION_STD_FLOOR
+def test_at_rest_the_standard_deviation_is_that_of_the_noise_at_the_speed_floor():
+    """The noise of (37) is multiplicative in v. With the paper's model (noise_speed_floor = 0) a
+    robot at rest has no variance and its one-step standard deviation is CONDITION_STD_FLOOR; with
+    the default floor f it is that of the model whose noise scales with sqrt(v^2 + f^2): against
+    10,000 draws of that model at the goal, within 10% (the std floor taken out in quadrature)."""
+    import dataclasses
 
-    ctrl = StochasticCbfMpc("path_planning", variance="one_step", backoff="gaussian", **SLOW_OK)
-    sc = ctrl.scenario
+    from scbf_mujoco.control.cbf import CONDITION_STD_FLOOR
+    from scbf_mujoco.control.dynamics import rk4_unicycle
+
+    sc = load("path_planning")
     goal = np.array([*sc.task.goal, 0.0])
-    solution = ctrl.solve(goal, 30.0)                  # long past the reference's end: it stays put
-    _, stds = (np.asarray(v) for v in ctrl.ocp.chance(solution.w, solution.p))
-    assert abs(solution.inputs[0, 0]) < 1e-3
-    assert stds[0].min() == pytest.approx(CONDITION_STD_FLOOR, rel=1e-3)
+    paper = sc.replace(controller=dataclasses.replace(sc.controller, noise_speed_floor=0.0))
+    for scenario in (paper, sc):
+        ctrl = StochasticCbfMpc(scenario, variance="one_step", backoff="gaussian", **SLOW_OK)
+        solution = ctrl.solve(goal, 30.0)                  # long past the reference's end: it stays put
+        values, stds = (np.asarray(v) for v in ctrl.ocp.chance(solution.w, solution.p))
+        u0 = solution.inputs[0]
+        assert abs(u0[0]) < 1e-3
+        floor = scenario.controller.noise_speed_floor
+        if floor == 0.0:
+            assert stds[0].min() == pytest.approx(CONDITION_STD_FLOOR, rel=1e-3)
+            continue
+        _, _, _, obstacles, _, theta = ctrl.ocp.unpack_parameters(solution.p)
+        lay = ctrl.theta_layout
+        d_bar, lam = theta[lay.index("d_bar")], theta[lay.index("Lambda")]
+        kappa = theta[lay.index("kappa")].reshape(ctrl.ocp.n_obs, -1)
+        radius = theta[lay.index("radius")] + ctrl.footprint
+        rng = np.random.default_rng(3)
+        d = d_bar[:, None] + np.sqrt(lam)[:, None] * rng.standard_normal((3, DRAWS))
+        gain, Ts = np.hypot(u0[0], floor), scenario.Ts
+        x1 = np.column_stack([np.asarray(rk4_unicycle(goal, u0 + u0[0] * d_bar[:2] + gain * (d[:2, j] - d_bar[:2]),
+                                                      Ts)).ravel() for j in range(DRAWS)])
+        x1[2] += Ts * gain * d[2]
+        for i, slot in enumerate(obstacles):
+            h0 = (goal[0] - slot[0]) ** 2 + (goal[1] - slot[1]) ** 2 - radius[i] ** 2
+            h1 = (x1[0] - slot[0]) ** 2 + (x1[1] - slot[1]) ** 2 - radius[i] ** 2
+            c0 = h1 - h0 + kappa[i, 0] * h0 + kappa[i, 1] * h0 ** 3
+            predicted = np.sqrt(stds[0, i] ** 2 - CONDITION_STD_FLOOR ** 2)
+            assert predicted > 1e-3 and predicted == pytest.approx(c0.std(ddof=1), rel=0.10), i
+        ctrl.close()
 
 
 @pytest.mark.parametrize("eps", [0.05, 0.1, 0.3])

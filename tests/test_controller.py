@@ -9,7 +9,14 @@ import scipy.stats
 from helpers import failing
 
 from scbf_mujoco.control import cbf
-from scbf_mujoco.control.dynamics import disturbed_step, lqr_gain, reference_frame_linearisation, rk4, rk4_unicycle
+from scbf_mujoco.control.dynamics import (
+    disturbed_step,
+    lqr_gain,
+    noise_gain,
+    reference_frame_linearisation,
+    rk4,
+    rk4_unicycle,
+)
 from scbf_mujoco.control.inplace import InPlace
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import ThetaError, load_json, save_json, theta_layout
@@ -47,6 +54,39 @@ def test_closed_form_rk4_is_rk4():
     rng = np.random.default_rng(0)
     for _ in range(20):
         assert np.max(np.abs(np.array(f(rng.normal(size=3), rng.normal(size=2))))) < 1e-14
+
+
+@pytest.mark.parametrize("speed", [0.0, 0.01, 0.4, -0.3])
+def test_noise_gain_is_the_jacobian_of_the_floored_model(speed):
+    """G of (21c) against central differences: with floor 0 of (36)-(37) itself; with floor f of the
+    model whose noise (37) scales with sqrt(v^2 + f^2) instead of |v|, so G Lambda G^T is the
+    paper's times (v^2 + f^2) / v^2, and not zero at rest."""
+    Ts, floor = 0.1, 0.05
+    x, u, d_bar = np.array([0.3, -0.2, 0.7]), np.array([speed, 0.4]), np.array([0.01, -0.02, 0.03])
+    Lambda = np.diag([0.04, 0.01, 0.01])
+
+    def floored(d):
+        gain = np.hypot(speed, floor)
+        moved = u + speed * d_bar[:2] + gain * (d[:2] - d_bar[:2])
+        return np.array(rk4_unicycle(x, moved, Ts)).ravel() + np.array([0.0, 0.0, Ts * gain * d[2]])
+
+    def paper(d):
+        return np.array(disturbed_step(x, u, d, Ts)).ravel()
+
+    def central(fun, h=1e-6):
+        return np.column_stack([(fun(d_bar + h * e) - fun(d_bar - h * e)) / (2 * h) for e in np.eye(3)])
+
+    xs, us = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    G = {f: np.array(ca.Function("G", [xs, us], [noise_gain(xs, us, ca.DM(d_bar), Ts, f)])(x, u)) for f in (0.0, floor)}
+    np.testing.assert_allclose(G[0.0], central(paper), atol=1e-9)
+    np.testing.assert_allclose(G[floor], central(floored), atol=1e-9)
+    spread = G[floor] @ Lambda @ G[floor].T
+    if speed:
+        np.testing.assert_allclose(spread, G[0.0] @ Lambda @ G[0.0].T * (speed ** 2 + floor ** 2) / speed ** 2,
+                                   rtol=1e-9, atol=1e-15)
+    else:
+        assert np.all(G[0.0] == 0)
+        assert spread[2, 2] >= (Ts * floor) ** 2 * Lambda[2, 2] * (1 - 1e-9)     # heading noise of (37) at speed f
 
 
 def test_lqr_gain_matches_scipy_dare():

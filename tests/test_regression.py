@@ -9,33 +9,46 @@ paper scenarios, with d pi / d theta at every step, are played again and compare
 recording. The deadline is one that no solve reaches, so that the comparison is of the
 numerics and not of which solves a slower or faster solver finishes in time.
 
+Two recordings: ``closed_loop_sensitivity_eps0.npz`` of the paper's covariance model
+(``[controller] noise_speed_floor = 0``: the noise of (37) vanishes at rest), made before the
+floor existed, so that the paper's controller is still the one it was; and
+``closed_loop_floor_0.05.npz`` of the default (the noise held at 0.05 m/s or above,
+``control/dynamics.noise_gain``), recorded when the floor was introduced.
+
 Record again (only on purpose, from the code to be trusted):
-``SCBF_MUJOCO_COMPILE=0 python tests/test_regression.py OUT.npz``.
+``SCBF_MUJOCO_COMPILE=0 python tests/test_regression.py FLOOR OUT.npz``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
 
-RECORDING = Path(__file__).parent / "data" / "closed_loop_sensitivity_eps0.npz"
+RECORDINGS = {0.0: Path(__file__).parent / "data" / "closed_loop_sensitivity_eps0.npz",
+              0.05: Path(__file__).parent / "data" / "closed_loop_floor_0.05.npz"}   # noise_speed_floor -> file
 CASES = (("tracking", 0, 150), ("path_planning", 1, 80))     # scenario, noise seed, steps
 NO_DEADLINE_MS = 5000.0
 
 
-def play_cases() -> dict[str, np.ndarray]:
-    """Poses, policy inputs and d pi / d theta (0 where undefined) of each case's episode."""
+def play_cases(floor: float) -> dict[str, np.ndarray]:
+    """Poses, policy inputs and d pi / d theta (0 where undefined) of each case's episode, with the
+    covariance model's noise held at speed ``floor`` or above."""
     out = {}
     for name, seed, steps in CASES:
-        controller = StochasticCbfMpc(name, compiled=False, deadline_ms=NO_DEADLINE_MS)
+        sc = load(name)
+        sc = sc.replace(controller=dataclasses.replace(sc.controller, noise_speed_floor=floor))
+        controller = StochasticCbfMpc(sc, compiled=False, deadline_ms=NO_DEADLINE_MS)
         noise = np.random.default_rng(seed).normal(0.0, [0.05, 0.3], size=(steps, 2))
-        episode = run_episode(ScbfEnv(name), controller, seed=seed, sensitivities=True, steps=steps,
+        episode = run_episode(ScbfEnv(sc), controller, seed=seed, sensitivities=True, steps=steps,
                               explore=lambda u, k: u + noise[k])
         controller.close()
         out[f"{name}_poses"] = episode.poses
@@ -45,9 +58,10 @@ def play_cases() -> dict[str, np.ndarray]:
     return out
 
 
-def test_closed_loop_and_sensitivities_match_the_recording():
-    recorded = np.load(RECORDING)
-    played = play_cases()
+@pytest.mark.parametrize("floor", sorted(RECORDINGS))
+def test_closed_loop_and_sensitivities_match_the_recording(floor):
+    recorded = np.load(RECORDINGS[floor])
+    played = play_cases(floor)
     for name, _, _ in CASES:
         np.testing.assert_array_equal(played[f"{name}_solvers"], recorded[f"{name}_solvers"])
         np.testing.assert_allclose(played[f"{name}_poses"], recorded[f"{name}_poses"], rtol=0, atol=1e-6)
@@ -58,4 +72,4 @@ def test_closed_loop_and_sensitivities_match_the_recording():
 
 
 if __name__ == "__main__":
-    np.savez_compressed(sys.argv[1], **play_cases())
+    np.savez_compressed(sys.argv[2], **play_cases(float(sys.argv[1])))

@@ -45,6 +45,28 @@ def disturbed_step(x, u, d, Ts: float):
     return rk4_unicycle(x, u + v * ca.vertcat(d[0], d[1]), Ts) + ca.vertcat(0, 0, Ts * v * d[2])
 
 
+def noise_gain(x, u, d_bar, Ts: float, speed_floor: float = 0.0):
+    """G = d x+ / d d of :func:`disturbed_step` at d = d_bar (the noise's gain in (21c)), with the
+    speed that scales the noise of (37) held at ``speed_floor`` or above:
+    ``sqrt(v^2 + speed_floor^2)`` in place of ``|v|`` (``speed_floor = 0``: the paper's G).
+
+    With the paper's gain a robot at rest has no noise, Sigma_k = 0 at every stage and every
+    obstacle row's square root sits at its floor, where the interior point needs 25-40
+    iterations a solve instead of 8 (docs/speed.md). The floor keeps Sigma positive there; at
+    speed v it raises the predicted standard deviation by the factor
+    ``sqrt(1 + (speed_floor / v)^2)`` (at 0.05 m/s: 0.5% at v = 0.5 m/s). Only the controller's
+    model changes; the noise of the simulated robot is that of (37)."""
+    if speed_floor == 0.0:
+        d = ca.SX.sym("d", ND) if isinstance(x, ca.SX) else ca.MX.sym("d", ND)
+        return ca.substitute(ca.jacobian(disturbed_step(x, u, d, Ts), d), d, d_bar)
+    w = ca.SX.sym("w", NU) if isinstance(x, ca.SX) else ca.MX.sym("w", NU)
+    v = u[0]
+    stepped = rk4_unicycle(x, u + v * ca.vertcat(d_bar[0], d_bar[1]) + w, Ts)
+    input_jacobian = ca.substitute(ca.jacobian(stepped, w), w, ca.DM.zeros(NU))
+    gain = ca.sqrt(v ** 2 + speed_floor ** 2)
+    return ca.horzcat(input_jacobian * gain, ca.vertcat(0, 0, Ts * gain))
+
+
 def step_function(Ts: float) -> ca.Function:
     """F(x, u, d) -> x+ and its Jacobians A = dF/dx, B = dF/du, G = dF/dd, eq. (11)."""
     x, u, d = ca.SX.sym("x", NX), ca.SX.sym("u", NU), ca.SX.sym("d", ND)

@@ -45,7 +45,7 @@ import numpy as np
 from ..problem.scenario import VARIANCES, Scenario
 from ..sim.geometry import reference_error, reference_rotation
 from . import cbf
-from .dynamics import NU, NX, disturbed_step, lqr_gain, reference_frame_linearisation
+from .dynamics import NU, NX, disturbed_step, lqr_gain, noise_gain, reference_frame_linearisation
 from .theta import ThetaLayout, theta_layout
 
 NS = NX + 6          # stage state: pose + the 6 entries of the symmetric Sigma
@@ -234,8 +234,7 @@ def stage_functions(scenario: Scenario, lay: ThetaLayout, K: np.ndarray, footpri
     u_applied = ubar + K_theta @ err
     x_next = disturbed_step(xs, u_applied, th.d_bar, Ts)                    # eq. (21b)
     A_cl = ca.jacobian(x_next, xs)                                          # eq. (22), feedback included
-    dsym = ca.SX.sym("d", 3)
-    G = ca.substitute(ca.jacobian(disturbed_step(xs, u_applied, dsym, Ts), dsym), dsym, th.d_bar)
+    G = noise_gain(xs, u_applied, th.d_bar, Ts, scenario.controller.noise_speed_floor)   # (21c), speed floored
     Sigma = sym_from_vech(Ss) if stochastic else ca.SX.zeros(3, 3)
     Sigma_next = A_cl @ Sigma @ A_cl.T + G @ Lambda @ G.T                  # eq. (21c)
     gamma_cbf = scenario.baselines.cbf_gamma

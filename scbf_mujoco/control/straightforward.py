@@ -14,7 +14,7 @@ import numpy as np
 from ..sim.geometry import reference_error, reference_rotation
 from . import cbf
 from .controller import SolveStats
-from .dynamics import disturbed_step
+from .dynamics import disturbed_step, noise_gain
 from .mpc import StochasticCbfMpc
 from .ocp import split_theta
 
@@ -36,8 +36,7 @@ class StraightforwardMpc:
         # Jacobians (22) of one step, as a function of its own symbols (Opti's variables are slices).
         xs, us, ds = ca.MX.sym("x", 3), ca.MX.sym("u", 2), ca.MX.sym("d", 3)
         step = disturbed_step(xs, us, ds, sc.Ts)
-        jac_x, jac_u, jac_d = (ca.Function(n, [xs, us, ds], [ca.jacobian(step, v)]) for n, v in
-                               (("A", xs), ("B", us), ("G", ds)))
+        jac_x, jac_u = (ca.Function(n, [xs, us, ds], [ca.jacobian(step, v)]) for n, v in (("A", xs), ("B", us)))
         xr_s = ca.MX.sym("xr", 3)
         err_jac = ca.Function("E", [xs, xr_s], [ca.jacobian(reference_error(xs, xr_s), xs)])
         Sigma = ca.MX.zeros(3, 3)
@@ -50,7 +49,7 @@ class StraightforwardMpc:
             xn = disturbed_step(xk, uk, th.d_bar, sc.Ts)
             opti.subject_to(X[:, k + 1] == xn)
             A = jac_x(xk, uk, th.d_bar) + jac_u(xk, uk, th.d_bar) @ K_theta @ err_jac(xk, x_ref[:, k])   # closed loop
-            G = jac_d(xk, uk, th.d_bar)
+            G = noise_gain(xk, uk, th.d_bar, sc.Ts, sc.controller.noise_speed_floor)
             for i in range(n_obs):
                 slot = obstacles[:, i]                              # [cx, cy, vx, vy, r, active], ocp.py
                 c_k, c_next = slot[0:2] + k * sc.Ts * slot[2:4], slot[0:2] + (k + 1) * sc.Ts * slot[2:4]

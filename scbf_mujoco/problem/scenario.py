@@ -157,6 +157,7 @@ class ControllerConfig:
     lqr_R: tuple[float, float] = (1.0, 1.0)
     lqr_speed: float = 0.5
     sigma_hat: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    noise_speed_floor: float = 0.05   # m/s: the covariance model's noise never below this speed's (dynamics.noise_gain)
     max_obstacles: int = 0        # obstacle slots of the NLP; the nearest obstacles fill them (0: none)
     theta_sharing: str = "per_obstacle"
     deadline_ms: float = 90.0     # per control step; default 1000 Ts - PHYSICS_MARGIN_MS
@@ -434,6 +435,7 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
         lqr_R=r.vector("lqr_R", 2, d.lqr_R, gt=0.0),
         lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
         sigma_hat=r.vector("sigma_hat", 3, d.sigma_hat, ge=0.0),
+        noise_speed_floor=r.number("noise_speed_floor", d.noise_speed_floor, ge=0.0, le=1.0),
         max_obstacles=r.integer("max_obstacles", slots, ge=0),
         theta_sharing=r.string("theta_sharing", sharing, choices=THETA_SHARING),
         deadline_ms=r.number("deadline_ms", default_deadline_ms(Ts), gt=0.0, le=1000.0 * Ts),
