@@ -57,9 +57,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name, row in report.items():
         print(f"{name}: {row['compared']} of {row['states']} states compared (not converged: controller "
               f"{row['unconverged']['controller']}, reference {row['unconverged']['reference']}); first input "
-              f"differs by at most {row['max_input_difference']:.1e} (median {row['median_input_difference']:.1e}), "
-              f"{row['over_tolerance']} over {INPUT_TOLERANCE:g} ("
-              + ", ".join(f"{n} over {level}" for level, n in row["over"].items()) + ")")
+              f"differs by at most {row['max_input_difference']:.1e} (median {row['median_input_difference']:.1e}); "
+              + ", ".join(f"{n} over {level}" for level, n in row["over"].items())
+              + f" (the same solution: within {INPUT_TOLERANCE:g})")
         for part in ("moving", "at_rest"):
             r = row[part]
             print(f"  {part:8} {r['compared']:5d} states, iterations median {r['iterations_median']:.0f} "
