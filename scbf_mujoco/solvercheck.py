@@ -26,6 +26,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rec = sub.add_parser("record", help="record closed-loop states (the pose, time and obstacles of every step)")
     rec.add_argument("--states", type=int, default=1000, help="at least this many per scenario (default 1000)")
     rec.add_argument("--out", type=Path, default=DEFAULT_RECORDING)
+    rec.add_argument("--noise-speed-floor", type=float, default=None,
+                     help="the controllers' noise floor (m/s; default the scenarios'; the shipped recording: 0)")
     chk = sub.add_parser("check", help="the controller's first input against the reference at the recorded states")
     chk.add_argument("--recording", type=Path, default=DEFAULT_RECORDING)
     chk.add_argument("--states", type=int, default=None, help="the first N states of each scenario (default all)")
@@ -36,7 +38,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.command == "record":
         if a.states < 1:
             parser.error(f"--states must be >= 1, got {a.states}")
-        data = record(states=a.states)
+        if a.noise_speed_floor is not None and not 0 <= a.noise_speed_floor <= 1:
+            parser.error(f"--noise-speed-floor must be in [0, 1], got {a.noise_speed_floor}")
+        data = record(states=a.states, noise_speed_floor=a.noise_speed_floor)
         a.out.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(a.out, **data)
         print(f"{len(data['t'])} states in {a.out}")

@@ -5,6 +5,7 @@ instead of stalling the suite."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -15,7 +16,7 @@ import pytest
 
 from scbf_mujoco.control.controller import solver_health
 from scbf_mujoco.control.mpc import StochasticCbfMpc, fixed_obstacles, obstacle_slots
-from scbf_mujoco.problem.scenario import ScenarioError
+from scbf_mujoco.problem.scenario import ScenarioError, load
 from scbf_mujoco.sim.env import ScbfEnv
 
 pytestmark = pytest.mark.wall_clock     # measures wall-clock time: runs alone under pytest-xdist (conftest)
@@ -43,9 +44,16 @@ def within(seconds: float, fn, *args, **kwargs):
     return box["value"]
 
 
+def captured(**controller):
+    """path_planning with the controller the hang was captured with: the paper's covariance model
+    (with the noise floor at rest, ``noise_speed_floor = 0.05``, the captured solve converges)."""
+    sc = load("path_planning")
+    return sc.replace(controller=dataclasses.replace(sc.controller, noise_speed_floor=0.0, **controller))
+
+
 @pytest.fixture(scope="module")
 def planner():
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, budget="wall")   # the real-time guarantee
+    ctrl = StochasticCbfMpc(captured(), compiled=False, budget="wall")   # the real-time guarantee
     yield ctrl
     ctrl.close()
 
@@ -104,7 +112,7 @@ def test_act_answers_the_captured_hang_within_its_deadline(planner, hang_inputs)
 
 def test_cpu_clock_cuts_off_the_captured_hang_too(hang_inputs):
     d = hang_inputs
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, budget="cpu")
+    ctrl = StochasticCbfMpc(captured(), compiled=False, budget="cpu")
     try:
         started = time.perf_counter()
         attempt = within(10, ctrl.solvers["fatrop"].solve, d["guess"], d["p"], 0.1, clock="cpu")
@@ -118,13 +126,8 @@ def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
     """Under the "iterations" budget the only time limit is the net (``net_ms`` of CPU time): it
     ends FATROP's endless loop, IPOPT then solves within its iteration limit, and the cut is
     counted as a net cut (the one thing that can make two runs differ)."""
-    from dataclasses import replace
-
-    from scbf_mujoco.problem.scenario import load
-
     d = hang_inputs
-    base = load("path_planning")
-    sc = base.replace(controller=replace(base.controller, net_ms=400.0))
+    sc = captured(net_ms=400.0)
     ctrl = StochasticCbfMpc(sc, compiled=False, budget="iterations")
     try:
         started = time.perf_counter()
@@ -141,7 +144,7 @@ def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
 
 def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
     d = hang_inputs
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, deadline_ms=600.0, budget="wall")
+    ctrl = StochasticCbfMpc(captured(), compiled=False, deadline_ms=600.0, budget="wall")
     try:
         solution = within(10, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
         st = solution.stats
@@ -341,7 +344,7 @@ def test_cpu_clock_charges_a_cut_off_solver_its_limit_not_its_overshoot(overshoo
 def test_a_failed_solve_does_not_spoil_the_next_one():
     """A failed solve (here: NaN parameters) replaces the solver process, so the next ordinary
     solve starts clean (with the failed process kept, FATROP's next solve never returned)."""
-    ctrl = StochasticCbfMpc("path_planning", compiled=False, budget="cpu")
+    ctrl = StochasticCbfMpc(captured(), compiled=False, budget="cpu")
     fatrop = ctrl.solvers["fatrop"]
     p = ctrl.parameters(np.array([0.5, -0.2, 0.1]), 0.0, ctrl.theta0)
     guess = np.asarray(ctrl.ocp.initial_guess(p)).ravel()

@@ -18,7 +18,8 @@ def test_the_shipped_recording_is_what_the_command_records():
         moving = shipped["moving"][shipped["scenario"] == j]
         assert moving.any()
     assert (~shipped["moving"][shipped["scenario"] == 1]).sum() >= 100        # path planning ends at rest
-    again = record(states=1, log=lambda _: None)                              # each scenario's first episode
+    assert shipped["noise_speed_floor"].tolist() == [0.0] * len(SCENARIOS)    # made with the paper's model
+    again = record(states=1, noise_speed_floor=0.0, log=lambda _: None)       # each scenario's first episode
     for j in range(len(SCENARIOS)):
         ours, theirs = again["scenario"] == j, shipped["scenario"] == j
         n = int(ours.sum())
@@ -34,8 +35,8 @@ def test_fatrop_and_ipopt_find_one_solution_at_tight_tolerance():
         rows = np.flatnonzero(shipped["scenario"] == j)
         moving, resting = rows[shipped["moving"][rows]], rows[~shipped["moving"][rows]]
         picked += list(moving[:: max(1, moving.size // 3)][:3]) + list(resting[:2])
-    small = {key: value[picked] for key, value in shipped.items() if key != "names"}
-    small["names"] = shipped["names"]
+    per_scenario = ("names", "noise_speed_floor")
+    small = {key: value if key in per_scenario else value[picked] for key, value in shipped.items()}
     report = check(small, make_controller=lambda name: StochasticCbfMpc(name, isolate=False, tol=1e-10),
                    log=lambda _: None)
     for name, row in report.items():

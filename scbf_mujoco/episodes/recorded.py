@@ -27,18 +27,28 @@ MAX_OBSTACLES = 12         # rows of the recording's obstacle table (NaN rows un
 DEFAULT_RECORDING = Path(__file__).resolve().parents[2] / "tests" / "data" / "recorded_states.npz"
 
 
-def record(scenarios: Sequence[str] = SCENARIOS, states: int = 1000,
+def record(scenarios: Sequence[str] = SCENARIOS, states: int = 1000, noise_speed_floor: float | None = None,
            log: Callable[[str], None] = print) -> dict[str, np.ndarray]:
     """At least ``states`` closed-loop states per scenario: whole episodes of its own controller
-    (nominal theta) on :func:`~scbf_mujoco.episodes.seeds.recording_seed` episodes."""
+    (nominal theta; ``noise_speed_floor`` in place of the scenario's, if given) on
+    :func:`~scbf_mujoco.episodes.seeds.recording_seed` episodes. The recording keeps the floor
+    it was made with (``noise_speed_floor``, one per scenario)."""
+    import dataclasses
+
     from ..control.mpc import StochasticCbfMpc
+    from ..problem.scenario import load
     from ..sim.env import ScbfEnv
     from .seeds import recording_seed
 
     rows: dict[str, list] = {"scenario": [], "pose": [], "t": [], "obstacles": [], "moving": []}
+    floors = []
     for index, name in enumerate(scenarios):
-        ctrl = StochasticCbfMpc(name, isolate=False)
-        env = ScbfEnv(name)
+        sc = load(name)
+        if noise_speed_floor is not None:
+            sc = sc.replace(controller=dataclasses.replace(sc.controller, noise_speed_floor=noise_speed_floor))
+        floors.append(sc.controller.noise_speed_floor)
+        ctrl = StochasticCbfMpc(sc, isolate=False)
+        env = ScbfEnv(sc)
         count, episode = 0, 0
         while count < states:
             ctrl.reset()
@@ -65,6 +75,7 @@ def record(scenarios: Sequence[str] = SCENARIOS, states: int = 1000,
         ctrl.close()
     out = {key: np.asarray(value) for key, value in rows.items()}
     out["names"] = np.asarray(scenarios)
+    out["noise_speed_floor"] = np.asarray(floors, dtype=float)
     return out
 
 
