@@ -92,7 +92,7 @@ def check(recording: dict[str, np.ndarray], make_controller: Callable[[str], obj
           states: int | None = None, log: Callable[[str], None] = print) -> dict[str, dict]:
     """Per scenario of the recording (its first ``states`` states, default all): states compared,
     where the controller or the reference did not converge, the largest and the median
-    first-input difference, how many exceed :data:`INPUT_TOLERANCE`, the controller's
+    first-input difference, how many exceed each of :data:`DIFFERENCE_LEVELS`, the controller's
     iterations and solve time (median), separately for the robot moving and at rest."""
     from ..control.mpc import StochasticCbfMpc
 
@@ -113,7 +113,7 @@ def check(recording: dict[str, np.ndarray], make_controller: Callable[[str], obj
             obstacles = table[~np.isnan(table[:, 0])]
             ctrl.reset()                                   # from the nominal rollout, as the reference
             solution = ctrl.solve(pose, t, theta, obstacles=obstacles)
-            p = ctrl.parameters(pose, t, theta, obstacles)
+            p = solution.p
             guess = np.asarray(ctrl.ocp.initial_guess(p)).ravel()
             result = reference(x0=guess, p=p, lbg=lbg, ubg=ubg)
             converged = bool(reference.stats()["success"])
@@ -134,7 +134,6 @@ def check(recording: dict[str, np.ndarray], make_controller: Callable[[str], obj
         row = {"states": int(len(rows)), "compared": int(d.size), "unconverged": unconverged,
                "max_input_difference": float(d.max()) if d.size else float("nan"),
                "median_input_difference": float(np.median(d)) if d.size else float("nan"),
-               "over_tolerance": int(np.sum(d > INPUT_TOLERANCE)),
                "over": {f"{level:g}": int(np.sum(d > level)) for level in DIFFERENCE_LEVELS},
                "differences": [float(v) for v in d], "moving_flags": [bool(v) for v in m]}
         for part, mask in (("moving", m), ("at_rest", ~m)):
