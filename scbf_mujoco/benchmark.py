@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from .episodes.metrics import over_seeds
-from .learning.calibration import BOUNDS, EPSILONS, FIT_EPISODES, LEGACY_FIT, METHODS, ROUNDS
+from .learning.calibration import BOUNDS, CURVE_ROUNDS_PER_EPS, EPSILONS, FIT_EPISODES, LEGACY_FIT, METHODS, ROUNDS
 from .problem.files import reports_os_errors
 from .reporting.leaderboard import LEARNED_SUFFIX  # a row: a learnable controller with theta learned per seed
 
@@ -205,7 +205,7 @@ PRESETS: dict[str, dict] = {
 DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, learning_seeds="1-5", rl_steps=None,
                 episode_steps=None, calibration=False, calibration_controllers=None,
                 epsilons=",".join(f"{e:g}" for e in EPSILONS), calibration_episodes=100, fit_episodes=FIT_EPISODES,
-                fit_rounds=ROUNDS, fit_method=METHODS[0], fit_bound=BOUNDS[0])
+                fit_rounds=None, fit_method=METHODS[0], fit_bound=BOUNDS[0])
 
 
 @reports_os_errors("python -m scbf_mujoco.benchmark",
@@ -244,7 +244,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--calibration-episodes", type=int, help="episodes per calibration cell (default 100)")
     parser.add_argument("--fit-episodes", type=int,
                         help=f"episodes per round of a conformal fit (default {FIT_EPISODES})")
-    parser.add_argument("--fit-rounds", type=int, help=f"rounds of a conformal fit (default {ROUNDS})")
+    parser.add_argument("--fit-rounds", type=int, help=f"rounds of a conformal fit (default {ROUNDS}; of a curve "
+                        f"fit, {CURVE_ROUNDS_PER_EPS} per eps)")
     parser.add_argument("--fit-method", choices=[m for m in METHODS if m != "quantile"],
                         help=f"model of a conformal fit's rounds (default {METHODS[0]}; calibration.py)")
     parser.add_argument("--fit-bound", choices=BOUNDS,
@@ -277,6 +278,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             learned_dirs[name] = Path(folder)
     except ValueError as err:
         parser.error(str(err))
+    if opt["fit_rounds"] is None:
+        opt["fit_rounds"] = CURVE_ROUNDS_PER_EPS * len(epsilons) if opt["fit_method"] == "curve" else ROUNDS
     if min(opt["episodes"], a.workers, opt["calibration_episodes"], opt["fit_episodes"], opt["fit_rounds"]) < 1:
         parser.error("--episodes, --workers, --calibration-episodes, --fit-episodes and --fit-rounds must be >= 1")
     for key in ("rl_steps", "episode_steps"):

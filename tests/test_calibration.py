@@ -479,3 +479,86 @@ def test_the_clustered_standard_error_of_the_fit_matches_a_bootstrap_over_episod
     one = np.arange(betas.size)
     _, _, per_pair = calibration.logistic_fit(betas, violated, covariance=True, clusters=one)
     assert np.allclose(np.sqrt(np.diag(per_pair)), np.sqrt(np.diag(independent)), rtol=0.15)
+
+
+def test_a_curve_fit_finds_every_eps_root_of_a_known_curve():
+    """Monte Carlo of the curve fit's schedule on a known v(beta) = 0.6 exp(-1.6 (beta - 0.3)),
+    with violations that come an episode at a time (each episode's rate a gamma draw around v):
+    12 rounds of 100 episodes put every eps's beta where the true v lies between eps / 3 and
+    1.5 eps (measured over 20 such fits: 0.34-1.35 eps), the betas fall as eps grows, and the
+    rounds cycle through the eps."""
+    rng = np.random.default_rng(0)
+
+    def v_true(beta):
+        return 0.6 * np.exp(-1.6 * max(beta - 0.3, 0.0))
+
+    def measure(beta, r):
+        pairs = rng.poisson(1.5, 100)
+        rate = np.clip(v_true(beta) * rng.gamma(2.0, 0.5, 100), 0, 1)
+        violated = np.concatenate([rng.random(k) < p for k, p in zip(pairs, rate)])
+        return violated.astype(float), np.repeat(np.arange(100), pairs)
+
+    record = calibration.fit_curve("path_planning", log=print, measure=measure)
+    assert record["method"] == "curve" and record["epsilons"] == [0.05, 0.1, 0.2, 0.3]
+    assert [r["eps"] for r in record["rounds"]] == [0.05, 0.1, 0.2, 0.3] * 3
+    assert all(b["beta"] == a["next_beta"] for a, b in zip(record["rounds"], record["rounds"][1:]))
+    betas = [record["betas"][f"{e:g}"] for e in record["epsilons"]]
+    assert betas == sorted(betas, reverse=True) and set(record["sides"].values()) == {"bracketed"}
+    for eps, beta in zip(record["epsilons"], betas):
+        assert eps / 3 <= v_true(beta) <= 1.5 * eps, (eps, beta, v_true(beta))
+        assert calibration.curve_beta(record, eps) == beta
+    between = calibration.curve_beta(record, 0.15)            # an eps it was not fitted for: the same model's root
+    assert betas[2] <= between <= betas[1]
+    with pytest.raises(ValueError, match="played no beta that meets eps = 0.001"):
+        calibration.curve_beta(record, 0.001)
+
+
+def test_a_curve_fit_in_mujoco_resumes_and_the_scenario_reads_its_eps(tmp_path):
+    """Three small rounds of the curve fit in MuJoCo over two eps: each round plays the previous
+    one's proposal; a fit killed after its first round plays only the others and ends with the
+    same record; the benchmark's cache gives each eps its beta; a scenario naming the file
+    reads the beta of its own eps and refuses another."""
+    progress = tmp_path / "curve.rounds.json"
+    record = calibration.fit_curve(PASSING, (0.3, 0.1), episodes=3, rounds=3, log=print, progress=progress)
+    assert [r["eps"] for r in record["rounds"]] == [0.1, 0.3, 0.1]
+    assert all(b["beta"] == a["next_beta"] for a, b in zip(record["rounds"], record["rounds"][1:]))
+    assert record["rounds"][0]["beta"] == pytest.approx(1.2816, abs=1e-4)      # the Gaussian quantile of 0.1
+    assert record["betas"]["0.1"] >= record["betas"]["0.3"]
+    recorded = json.loads(progress.read_text())
+    recorded["rounds"] = recorded["rounds"][:1]
+    progress.write_text(json.dumps(recorded))
+    lines: list[str] = []
+    resumed = calibration.fit_curve(PASSING, (0.1, 0.3), episodes=3, rounds=3, log=lines.append, progress=progress)
+    assert ["recorded before" in line for line in lines] == [True, False, False]
+    assert json.dumps({k: v for k, v in resumed.items() if k != "wall_s"}) == \
+        json.dumps({k: v for k, v in record.items() if k != "wall_s"})
+    from scbf_mujoco.problem.files import write_json
+
+    path = calibration.curve_path(tmp_path, PASSING.name)
+    path.parent.mkdir(parents=True)
+    write_json(path, record)
+    for eps in (0.1, 0.3):
+        found = calibration.cached_fit(tmp_path, PASSING, eps, 3, 1, print, method="curve", epsilons=(0.1, 0.3))
+        assert found["beta"] == record["betas"][f"{eps:g}"]
+    with pytest.raises(ValueError, match="by method curve, bound episodes; this run asks for curve, pairs"):
+        calibration.cached_fit(tmp_path, PASSING, 0.1, 3, 1, print, method="curve", bound="pairs", epsilons=(0.1, 0.3))
+    (tmp_path / "curve.json").write_text(json.dumps(record))
+    data = to_dict(load("path_planning"))
+    data["controller"].update(backoff="conformal", calibration="curve.json")
+    scenario_file = tmp_path / "mine.toml"
+    scenario_file.write_text("")
+    sc = parse(data, source=str(scenario_file))
+    assert fitted_beta(sc) == record["betas"]["0.3"]
+    with pytest.raises(ValueError, match="fitted for eps = 0.1, 0.3, the scenario has eps = 0.2"):
+        fitted_beta(sc.replace(epsilon=0.2))
+    with pytest.raises(ValueError, match="a curve fit covers every eps"):
+        calibration.fit(PASSING, 0.1, method="curve")
+
+
+def test_curve_command_rejects_bad_input_with_one_line(capsys):
+    from scbf_mujoco import calibration as command
+    for bad, message in ((["--epsilons", "0.1,x"], "comma list of numbers"), (["--epsilons", "0.1,1.2"], "in (0, 1)"),
+                         (["--rounds", "0"], "--rounds and --workers >= 1")):
+        with pytest.raises(SystemExit):
+            command.main(["curve", "path_planning", *bad])
+        assert message in capsys.readouterr().err

@@ -57,7 +57,7 @@ def test_the_extremes_lie_in_their_ranges_and_each_map_is_one_to_one():
     corners = {
         "learning": [seeds.learning_seed(s, i, b) for s in (0, 998) for i in (0, 999) for b in (0, 499)],
         "evaluation": [x for s in (0, 99_999) for x in seeds.evaluation_seeds(s, 10_000)[::9_999]],
-        "calibration": [x for s in (0, 99_999) for r in (0, 9) for x in seeds.calibration_seeds(s, r, 1000)[::999]],
+        "calibration": [x for s in (0, 9_999) for r in (0, 99) for x in seeds.calibration_seeds(s, r, 1000)[::999]],
         "finite differences": [x for s in (0, 99_999) for x in seeds.finite_difference_seeds(s, 1000)[::999]],
         "soak": [seeds.soak_seed(s, i) for s in (0, 999) for i in (0, 999_999)],
         "recording": [seeds.recording_seed(s, i) for s in (0, 99) for i in (0, 99_999)],
@@ -69,7 +69,7 @@ def test_the_extremes_lie_in_their_ranges_and_each_map_is_one_to_one():
     # neighbours in every index: one-to-one where the strides meet
     assert seeds.learning_seed(0, 999, 499) < seeds.learning_seed(1, 0, 0)
     assert seeds.evaluation_seeds(0, 10_000)[-1] < seeds.evaluation_seeds(1, 1)[0]
-    assert seeds.calibration_seeds(0, 9, 1000)[-1] < seeds.calibration_seeds(1, 0, 1)[0]
+    assert seeds.calibration_seeds(0, 99, 1000)[-1] < seeds.calibration_seeds(1, 0, 1)[0]
     assert seeds.calibration_seeds(0, 0, 1000)[-1] < seeds.calibration_seeds(0, 1, 1)[0]
 
 

@@ -570,10 +570,13 @@ def fitted_beta(scenario: Scenario) -> float:
         path = Path(scenario.source).parent / path
     try:
         fit = json.loads(path.read_text())
-        beta, eps = float(fit["beta"]), float(fit["eps"])
-    except (OSError, ValueError, KeyError, TypeError) as err:
+        # a curve fit (python -m scbf_mujoco.calibration curve) holds the beta of several eps
+        fitted = {float(k): float(v) for k, v in fit["betas"].items()} if "betas" in fit \
+            else {float(fit["eps"]): float(fit["beta"])}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
         raise ValueError(f"{scenario.name}: controller.calibration {name!r}: not a calibration file ({err})") from None
-    if not math.isclose(eps, scenario.epsilon) or not math.isfinite(beta):
-        raise ValueError(f"{scenario.name}: controller.calibration {name!r} was fitted for eps = {eps:g}, "
-                         f"the scenario has eps = {scenario.epsilon:g}")
+    beta = next((b for e, b in fitted.items() if math.isclose(e, scenario.epsilon)), math.nan)
+    if not math.isfinite(beta):
+        raise ValueError(f"{scenario.name}: controller.calibration {name!r} was fitted for eps = "
+                         f"{', '.join(f'{e:g}' for e in fitted)}, the scenario has eps = {scenario.epsilon:g}")
     return beta

@@ -12,7 +12,7 @@ stream                        seed                                        range
 learning (seed s, RL step i,  ``s * 1_000_003 + 1000 i + b``              [0, 10**9)
 episode b; line search too)
 evaluation (seed s, ep. i)    ``10**9 + 10_000 s + i``                    [10**9, 2 * 10**9)
-calibration (s, round r, i)   ``3 * 10**9 + 10_000 s + 1000 r + i``       [3e9, 4e9)
+calibration (s, round r, i)   ``3 * 10**9 + 100_000 s + 1000 r + i``      [3e9, 4e9)
 finite differences (s, i)     ``4 * 10**9 + 1000 s + i``                  [4e9, 4.1e9)
 soak (s, episode i)           ``5 * 10**9 + 10**6 s + i``                 [5e9, 6e9)
 recorded states (scenario j,  ``6 * 10**9 + 10**5 j + i``                 [6e9, 6.01e9)
@@ -35,7 +35,8 @@ RL_STEPS = 1000                 # RL steps 0..999 of one learning run
 EPISODES_PER_STEP = 500         # episodes 0..499 of one RL step (exploration seeds sit 500 above)
 EXPLORATION_OFFSET = 500
 EVALUATION_BASE, EVALUATION_SEEDS, EVALUATION_EPISODES = 10 ** 9, 100_000, 10_000
-CALIBRATION_BASE, CALIBRATION_SEEDS, CALIBRATION_ROUNDS, CALIBRATION_EPISODES = 3 * 10 ** 9, 100_000, 10, 1000
+# 100 rounds: a curve fit (one v(beta) for every eps of a scenario) plays more rounds than a per-eps fit's 6-10
+CALIBRATION_BASE, CALIBRATION_SEEDS, CALIBRATION_ROUNDS, CALIBRATION_EPISODES = 3 * 10 ** 9, 10_000, 100, 1000
 FD_BASE, FD_SEEDS, FD_EPISODES = 4 * 10 ** 9, 100_000, 1000
 SOAK_BASE, SOAK_SEEDS, SOAK_EPISODES = 5 * 10 ** 9, 1000, 10 ** 6
 RECORDING_BASE, RECORDING_SCENARIOS, RECORDING_EPISODES = 6 * 10 ** 9, 100, 10 ** 5
@@ -66,7 +67,7 @@ def calibration_seeds(seed: int, round_: int, episodes: int) -> list[int]:
     _index("calibration seed", seed, CALIBRATION_SEEDS)
     _index("calibration round", round_, CALIBRATION_ROUNDS)
     _index("calibration episodes", episodes, CALIBRATION_EPISODES + 1)
-    return [CALIBRATION_BASE + 10_000 * seed + 1000 * round_ + i for i in range(episodes)]
+    return [CALIBRATION_BASE + 100_000 * seed + 1000 * round_ + i for i in range(episodes)]
 
 
 def finite_difference_seeds(seed: int, episodes: int) -> list[int]:

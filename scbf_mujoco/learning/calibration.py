@@ -70,7 +70,9 @@ from ..episodes.seeds import calibration_seeds
 EPSILONS = (0.05, 0.1, 0.2, 0.3, 0.4)
 ROUNDS = 6
 FIT_EPISODES = 100      # a round of 40 had 9-14 active pairs near the root: too few for an upper bound
-METHODS = ("monotone", "frequency", "quantile")      # the first is the default
+METHODS = ("monotone", "frequency", "quantile", "curve")      # the first is the default
+CURVE_EPSILONS = (0.05, 0.1, 0.2, 0.3)   # a curve fit's eps (the calibration table's)
+CURVE_ROUNDS_PER_EPS = 3  # synthetic Monte Carlo: 12 rounds on one curve ~ six-round fits per eps, half the episodes
 BOUNDS = ("episodes", "pairs")   # a fit's bound: clustered by episode (default), or pairs independent
 LEGACY_FIT = ("frequency", "pairs")   # what a fit or plan recorded before it named its method and bound
 BETA_MAX = 8.0           # a back-off of 8 standard deviations: beyond it the constraint only stalls the robot
@@ -241,6 +243,31 @@ def monotone_root(grid: np.ndarray, upper: np.ndarray, eps: float) -> tuple[floa
     return float(grid[j - 1] + share * (grid[j] - grid[j - 1])), "bracketed"
 
 
+def first_step(beta: float, violated: np.ndarray, eps: float) -> float:
+    """The next beta where no model gives a root yet: more margin where the pairs at ``beta``
+    were violated more than eps of the time, less where none (or too few) were."""
+    return 2 * beta + 0.5 if violated.size and violated.mean() > eps else beta / 2
+
+
+def monotone_step(betas: np.ndarray, violated: np.ndarray, clusters: np.ndarray | None,
+                  eps: float) -> tuple[float, float, str, np.ndarray, np.ndarray]:
+    """The monotone model's next beta for ``eps`` from every active pair so far (at least one):
+    its root where its bound meets eps (:func:`monotone_root`), 0.75 of the smallest beta played
+    where even that one meets eps, and where none does, the largest played again (when its own
+    frequency is at or below eps only its pairs are too few, and they pool) or twice it plus
+    0.5. Returns (next beta, root, side, grid, bound); the caller clips the step."""
+    grid, upper = monotone_upper(betas, violated, clusters)
+    root, side = monotone_root(grid, upper, eps)
+    if side == "below":
+        proposal = 0.75 * root
+    elif side == "above":
+        top = betas == grid[-1]
+        proposal = 2 * grid[-1] + 0.5 if violated[top].mean() > eps else float(grid[-1])
+    else:
+        proposal = root
+    return float(proposal), root, side, grid, upper
+
+
 def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0, workers: int = 1,
         theta: np.ndarray | None = None, log: Callable[[str], None] = print, method: str = METHODS[0],
         progress: Path | None = None, bound: str = BOUNDS[0]) -> dict:
@@ -255,6 +282,9 @@ def fit(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS
         raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     if bound not in BOUNDS:
         raise ValueError(f"bound must be one of {', '.join(BOUNDS)}, got {bound!r}")
+    if method == "curve":
+        raise ValueError("a curve fit covers every eps of a scenario at once: fit_curve "
+                         "(python -m scbf_mujoco.calibration curve SCENARIO)")
     if method in ("frequency", "monotone"):
         return fit_frequency(scenario, eps, episodes, rounds, seed, workers, theta, log, progress, bound, method)
     from ..control import cbf
@@ -389,28 +419,21 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
         clusters = all_clusters if bound == "episodes" else None
         a = b = math.nan
         side, grid, upper = "", np.zeros(0), np.zeros(0)
+        proposal = math.nan
         if method == "monotone" and all_violated.size:        # none yet: the step down below
-            grid, upper = monotone_upper(all_betas, all_violated, clusters)
-            root, side = monotone_root(grid, upper, eps)
+            proposal, root, side, grid, upper = monotone_step(all_betas, all_violated, clusters, eps)
         elif all_violated.size and np.unique(all_betas).size > 1:
             a, b, cov = logistic_fit(all_betas, all_violated, covariance=True, clusters=clusters)
             root = confident_root(a, b, cov, eps) if b < 0 else math.nan
         else:                                  # one beta seen: no slope to fit yet
             root = math.nan
         freq = float(violated.mean()) if violated.size else math.nan
-        if side == "below":
-            proposal = 0.75 * root            # even the smallest beta played meets eps: look below it
-        elif side == "above":                 # no beta played meets eps at its bound
-            top = all_betas == grid[-1]
-            # where the largest one's own frequency is at or below eps, only its pairs are too
-            # few: play it again (its pairs pool); otherwise more margin
-            proposal = 2 * grid[-1] + 0.5 if all_violated[top].mean() > eps else float(grid[-1])
+        if side:                               # the monotone model's step
+            pass
         elif np.isfinite(root):
             proposal = root
-        elif violated.size and freq > eps:
-            proposal = 2 * beta + 0.5          # no falling trend seen yet: too many violations, more margin
         else:
-            proposal = beta / 2                # none, or too few: less margin until the constraint binds
+            proposal = first_step(beta, violated, eps)
         proposal = float(np.clip(proposal, max(beta / 2, 0.0), min(2 * beta + 0.5, BETA_MAX)))
         history.append({"round": r, "beta": beta, "active_pairs": int(violated.size),
                         "violations": int(violated.sum()), "violation_active": freq,
@@ -434,6 +457,129 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
             "bound": bound,
             "episodes_per_round": episodes, "rounds": history, "seed": seed,
             "theta": None if theta is None else [float(v) for v in theta], "wall_s": time.perf_counter() - started}
+
+
+def curve_epsilons(epsilons: Sequence[float]) -> list[float]:
+    """A curve fit's eps, checked: at least one, each in (0, 1), sorted, no repeats."""
+    values = sorted({float(e) for e in epsilons})
+    if not values or not all(0 < e < 1 for e in values):
+        raise ValueError(f"a curve fit needs eps in (0, 1), got {list(epsilons)}")
+    return values
+
+
+def fit_curve(scenario, epsilons: Sequence[float] = CURVE_EPSILONS, episodes: int = FIT_EPISODES,
+              rounds: int | None = None, seed: int = 0, workers: int = 1, theta: np.ndarray | None = None,
+              log: Callable[[str], None] = print, progress: Path | None = None, bound: str = BOUNDS[0],
+              measure: Callable[[float, int], tuple[np.ndarray, np.ndarray]] | None = None) -> dict:
+    """One violation curve ``v(beta)`` of ``scenario`` and the beta of every eps in ``epsilons`` on it.
+
+    eps enters the conformal controller only through its beta, so ``v`` (the share of active
+    stage-0 pairs whose realised (7a) is negative, with the back-off beta) is one function of
+    beta for a scenario, whatever eps the beta is meant for. A per-eps fit
+    (:func:`fit_frequency`) learns it again for every eps from its own rounds, and a single
+    round in which a few episodes hold most of the violations (measured: crossing, beta 2.183,
+    40 of 150 pairs in one round and 4 of 209 in another at the same beta) holds that fit's root
+    above it. Here every round adds to one monotone model (:func:`monotone_upper`, clustered
+    by episode with ``bound="episodes"``): round ``r`` plays the next beta
+    (:func:`monotone_step`) of ``epsilons[r % len(epsilons)]`` from every pair so far (round 0:
+    the Gaussian quantile of the smallest eps), on ``episodes`` fresh calibration episodes. The
+    fitted beta of each eps is that model's root after the last round (the last step where its
+    bound meets eps at no played beta). ``rounds``: default ``CURVE_ROUNDS_PER_EPS`` per eps.
+    ``progress``: as in :func:`fit_frequency` (a killed fit resumes; the record is the same).
+    ``measure(beta, r)``: round ``r``'s active pairs at ``beta``, whether each was violated and
+    its episode (default: MuJoCo episodes of ``scbf-conformal``; a known curve for a Monte Carlo
+    check of the schedule)."""
+    from ..control import cbf
+    from ..episodes.metrics import wilson_interval
+    from ..problem.files import write_json
+    from ..problem.scenario import load
+
+    if bound not in BOUNDS:
+        raise ValueError(f"bound must be one of {', '.join(BOUNDS)}, got {bound!r}")
+    targets = curve_epsilons(epsilons)
+    rounds = CURVE_ROUNDS_PER_EPS * len(targets) if rounds is None else int(rounds)
+    if rounds < 1:
+        raise ValueError(f"a curve fit needs at least one round, got {rounds}")
+    started = time.perf_counter()
+    sc = load(scenario)
+    identity = {"scenario": sc.name, "curve": targets, "episodes": episodes, "seed": seed, "bound": bound,
+                "theta": None if theta is None else [float(v) for v in theta]}
+    played = _rounds_played(progress, identity)
+    betas, violations, clusters = np.zeros(0), np.zeros(0), np.zeros(0)
+    beta = float(cbf.backoff(targets[0], "gaussian"))
+    history: list[dict] = []
+    for r in range(rounds):
+        target = targets[r % len(targets)]
+        if r < len(played):
+            violated = np.array(played[r]["violated"], dtype=float)
+            episode_of = np.array(played[r]["episode"], dtype=float)
+            beta = float(played[r]["entry"]["beta"])
+        elif measure is not None:
+            violated, episode_of = (np.asarray(a, dtype=float) for a in measure(beta, r))
+        else:
+            pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
+                                      beta=beta))
+            violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
+            episode_of = pairs["episode"][pairs["active"]].astype(float)
+        betas = np.concatenate([betas, np.full(violated.size, beta)])
+        violations = np.concatenate([violations, violated])
+        clusters = np.concatenate([clusters, r * CALIBRATION_EPISODES_PER_ROUND + episode_of])
+        upcoming = targets[(r + 1) % len(targets)]
+        if violations.size:
+            proposal = monotone_step(betas, violations, clusters if bound == "episodes" else None, upcoming)[0]
+        else:
+            proposal = first_step(beta, violated, upcoming)
+        proposal = float(np.clip(proposal, 0.0, BETA_MAX))
+        history.append({"round": r, "eps": target, "beta": beta, "active_pairs": int(violated.size),
+                        "violations": int(violated.sum()),
+                        "violation_active": float(violated.mean()) if violated.size else math.nan,
+                        "violation_active_ci95": list(wilson_interval(int(violated.sum()), int(violated.size))),
+                        "next_eps": upcoming, "next_beta": proposal})
+        log(f"curve {sc.name}, round {r} (eps {target:g}): beta {beta:.3f}: {int(violated.sum())} of "
+            f"{violated.size} active pairs violated -> next beta {proposal:.3f} (eps {upcoming:g})"
+            + (" (recorded before)" if r < len(played) else ""))
+        if progress is not None and r >= len(played):
+            played.append({"entry": history[-1], "violated": [int(v) for v in violated],
+                           "episode": [int(e) for e in episode_of]})
+            write_json(progress, {"identity": identity, "rounds": played})
+        history[-1].update(violated=[int(v) for v in violated], episode=[int(e) for e in episode_of])
+        beta = proposal
+    fitted, sides = {}, {}
+    for eps in targets:
+        if violations.size:
+            step, root, side, grid, upper = monotone_step(betas, violations,
+                                                          clusters if bound == "episodes" else None, eps)
+        else:
+            step, root, side = first_step(beta, violations, eps), math.nan, "above"
+        fitted[f"{eps:g}"] = float(np.clip(root if np.isfinite(root) else step, 0.0, BETA_MAX))
+        sides[f"{eps:g}"] = side
+    final_grid, final_upper = (monotone_upper(betas, violations, clusters if bound == "episodes" else None)
+                               if violations.size else (np.zeros(0), np.zeros(0)))
+    return {"scenario": sc.name, "epsilons": targets, "betas": fitted, "sides": sides,
+            "method": "curve", "variance": "one_step", "bound": bound,
+            "upper": [[float(g), float(u)] for g, u in zip(final_grid, final_upper)],
+            "episodes_per_round": episodes, "rounds": history, "seed": seed,
+            "theta": None if theta is None else [float(v) for v in theta], "wall_s": time.perf_counter() - started}
+
+
+def curve_beta(record: dict, eps: float) -> float:
+    """The beta of ``eps`` on a curve fit's record (:func:`fit_curve`): its fitted beta for one of
+    its eps, and for another eps the root of the same model of its rounds (an error where no
+    played beta meets that eps)."""
+    for key, beta in record["betas"].items():
+        if math.isclose(float(key), eps):
+            return float(beta)
+    rounds = record["rounds"]
+    betas = np.concatenate([np.full(len(r["violated"]), r["beta"]) for r in rounds])
+    violated = np.concatenate([np.asarray(r["violated"], dtype=float) for r in rounds])
+    clusters = np.concatenate([r["round"] * CALIBRATION_EPISODES_PER_ROUND + np.asarray(r["episode"], dtype=float)
+                               for r in rounds])
+    if violated.size:
+        _, root, side, _, _ = monotone_step(betas, violated, clusters if record["bound"] == "episodes" else None, eps)
+        if side != "above":
+            return float(np.clip(root, 0.0, BETA_MAX))
+    raise ValueError(f"the curve fit of {record.get('scenario')} (eps {', '.join(record['betas'])}) played no beta "
+                     f"that meets eps = {eps:g}: fit it with this eps among its epsilons")
 
 
 def validated_beta(history: list[dict]) -> float:
@@ -570,35 +716,46 @@ def rounds_path(fit_file: Path) -> Path:
     return fit_file.with_name(fit_file.stem + ".rounds.json")
 
 
+def curve_path(out: Path, scenario: str) -> Path:
+    return out / "calibration" / "fits" / f"{scenario}-curve.json"
+
+
 def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log: Callable[[str], None],
-               rounds: int = ROUNDS, method: str = METHODS[0], bound: str = BOUNDS[0]) -> dict:
+               rounds: int | None = None, method: str = METHODS[0], bound: str = BOUNDS[0],
+               epsilons: Sequence[float] = CURVE_EPSILONS) -> dict:
     """The conformal fit of (scenario, eps) under ``out``, fitted now when there is none; a fit
-    found there by another method or bound is an error, not a silent substitute."""
+    found there by another method or bound is an error, not a silent substitute. With
+    ``method="curve"`` the scenario's one curve over ``epsilons`` (which must hold ``eps``), its
+    record with ``beta`` that of ``eps``; ``rounds``: default the method's."""
     from ..problem.files import write_json
     from ..problem.scenario import load
 
     sc = load(scenario)
-    path = fit_path(out, sc.name, eps)
+    path = curve_path(out, sc.name) if method == "curve" else fit_path(out, sc.name, eps)
     if path.is_file():
         record = json.loads(path.read_text())
         found = (record.get("method", LEGACY_FIT[0]), record.get("bound", LEGACY_FIT[1]))
         if found != (method, bound):
             raise FitMismatchError(f"{path} is a fit by method {found[0]}, bound {found[1]}; this run asks for "
                              f"{method}, {bound} (give another --out, or remove the file to refit)")
-        return record
-    path.parent.mkdir(parents=True, exist_ok=True)
-    progress = rounds_path(path)
-    record = fit(sc, eps, episodes=episodes, rounds=rounds, workers=workers, log=log, progress=progress,
-                 method=method, bound=bound)
-    write_json(path, record)
-    progress.unlink(missing_ok=True)
-    return record
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        progress = rounds_path(path)
+        if method == "curve":
+            record = fit_curve(sc, epsilons, episodes, rounds, workers=workers, log=log, progress=progress,
+                               bound=bound)
+        else:
+            record = fit(sc, eps, episodes=episodes, rounds=ROUNDS if rounds is None else rounds, workers=workers,
+                         log=log, progress=progress, method=method, bound=bound)
+        write_json(path, record)
+        progress.unlink(missing_ok=True)
+    return {**record, "beta": curve_beta(record, eps)} if method == "curve" else record
 
 
 def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: Sequence[float], episodes: int,
           seed: int, workers: int, fit_episodes: int = FIT_EPISODES, log: Callable[[str], None] = print,
           on_cell: Callable[[], None] | None = None, code_version: str | None = None,
-          fit_rounds: int = ROUNDS, fit_method: str = METHODS[0], fit_bound: str = BOUNDS[0],
+          fit_rounds: int | None = None, fit_method: str = METHODS[0], fit_bound: str = BOUNDS[0],
           learned: Callable[[object, str], tuple[str, dict[int, np.ndarray]] | None] | None = None) -> list[dict]:
     """Every (controller, scenario, eps) cell, one atomic file each under ``out/calibration/``
     (resumable); the conformal controller's fits are cached beside them. ``scenarios``: names or
@@ -647,7 +804,7 @@ def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: 
                     beta = None
                     if base == "scbf-conformal":
                         beta = cached_fit(out, scenario, eps, fit_episodes, workers, log, fit_rounds, fit_method,
-                                          fit_bound)["beta"]
+                                          fit_bound, epsilons=epsilons)["beta"]
                     if source is None:
                         rows.append(cell(path, scenario, controller, eps, beta))
                     else:
