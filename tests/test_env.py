@@ -112,6 +112,29 @@ def test_driving_into_an_obstacle_is_a_collision():
     assert infos[0]["unsafe"] == 0.0 and not infos[0]["collision"]
 
 
+def test_the_contact_test_is_mujocos_contact_list_read_one_contact_at_a_time():
+    """At every physics sub-step of a drive into an obstacle and out of it again, the robot touches
+    an obstacle exactly when one of MuJoCo's contacts (read as structs, geom1 / geom2 / dist)
+    pairs a robot geom with an obstacle geom at a penetration."""
+    import mujoco
+
+    env = ScbfEnv("path_planning", noise=False)
+    env.reset(seed=0)
+    robot, obstacle = set(env.world.robot_geoms.tolist()), set(env.world.obstacle_geoms.tolist())
+    touching = []
+    for v in [0.8] * 30 + [-0.5] * 10:
+        target = env.wheel_speeds(v, 0.0)
+        for _ in range(env.substeps):
+            env._drive(target)
+            mujoco.mj_step(env.model, env.data)
+            expected = any({env.data.contact[i].geom1, env.data.contact[i].geom2} & robot
+                           and {env.data.contact[i].geom1, env.data.contact[i].geom2} & obstacle
+                           and env.data.contact[i].dist <= 0.0 for i in range(env.data.ncon))
+            touching.append(env._touching_obstacle())
+            assert touching[-1] == expected
+    assert any(touching) and not all(touching)
+
+
 def test_same_seed_same_actions_same_trajectory():
     actions = np.random.default_rng(3).uniform([0.0, -1.0], [1.0, 1.0], size=(40, 2))
     runs = []

@@ -144,11 +144,9 @@ class ScbfEnv(gym.Env):
         self._obstacle_circles = [(o.center[0], o.center[1], o.velocity[0], o.velocity[1], o.radius + footprint)
                                   for o in world.obstacles]
         self._moving = [(m, o) for m, o in zip(world.mocap_ids, world.obstacles) if m >= 0]
-        self._is_obstacle = np.zeros(self.model.ngeom, dtype=bool)
-        self._is_obstacle[world.obstacle_geoms] = True
-        self._is_robot = np.zeros(self.model.ngeom, dtype=bool)
-        self._is_robot[world.robot_geoms] = True
-        self._actuators = np.array(world.actuators)
+        self._obstacle_geoms = frozenset(int(g) for g in world.obstacle_geoms)
+        self._robot_geoms = frozenset(int(g) for g in world.robot_geoms)
+        self._actuator_ids = tuple(int(a) for a in world.actuators)
         self._root = world.root_qpos
         if self._renderer is not None:
             self._renderer.close()
@@ -170,19 +168,24 @@ class ScbfEnv(gym.Env):
         return self.step_count * self.scenario.Ts
 
     def _touching_obstacle(self) -> bool:
+        """Whether a robot geom penetrates an obstacle geom; plain Python over the few contacts
+        (the robot's 3-4 with the floor), as it runs at every physics sub-step (numpy's fancy
+        indexing on them cost 33 us of a 45 us sub-step)."""
         ncon = self.data.ncon
-        if ncon == 0 or self.world.obstacle_geoms.size == 0:
+        if ncon == 0 or not self._obstacle_geoms:
             return False
-        pairs = self.data.contact.geom[:ncon]
-        hits_obstacle = self._is_obstacle[pairs]
-        hits_robot = self._is_robot[pairs]
-        touching = (hits_obstacle[:, 0] & hits_robot[:, 1]) | (hits_obstacle[:, 1] & hits_robot[:, 0])
-        return bool(np.any(touching & (self.data.contact.dist[:ncon] <= 0.0)))
+        contact = self.data.contact
+        obstacle, robot = self._obstacle_geoms, self._robot_geoms
+        for i, (a, b) in enumerate(contact.geom[:ncon].tolist()):
+            if ((a in obstacle and b in robot) or (b in obstacle and a in robot)) and contact.dist[i] <= 0.0:
+                return True
+        return False
 
     def _clearance(self) -> float:
         """Smallest gap (m) between the robot's footprint and any obstacle at the current pose and
         time (inf without obstacles); plain floats, as it runs at every physics sub-step."""
-        x, y, t = self.data.qpos[self._root], self.data.qpos[self._root + 1], self.data.time
+        x, y = self.data.qpos[self._root:self._root + 2].tolist()
+        t = self.data.time
         gap = math.inf
         for cx, cy, vx, vy, r in self._obstacle_circles:
             dx, dy = x - cx - vx * t, y - cy - vy * t
@@ -229,12 +232,15 @@ class ScbfEnv(gym.Env):
         """Motor driver: move both wheel-speed set points toward the target together, at most
         ``physics.wheel_accel`` (m/s^2 at the rim) per wheel, scaling both by the same fraction so
         the ratio of the wheels, i.e. the curvature, is kept while the tyres keep their grip."""
-        ctrl = self.data.ctrl[self._actuators]
-        delta = target - ctrl
-        largest = max(abs(delta[0]), abs(delta[1]))
+        left, right = self._actuator_ids          # plain floats: this runs at every physics sub-step
+        ctrl = self.data.ctrl
+        now_left, now_right = float(ctrl[left]), float(ctrl[right])
+        delta_left, delta_right = float(target[0]) - now_left, float(target[1]) - now_right
+        largest = max(abs(delta_left), abs(delta_right))
         if largest > self._wheel_step:
-            delta *= self._wheel_step / largest
-        self.data.ctrl[self._actuators] = ctrl + delta
+            scale = self._wheel_step / largest
+            delta_left, delta_right = delta_left * scale, delta_right * scale
+        ctrl[left], ctrl[right] = now_left + delta_left, now_right + delta_right
 
     def step(self, action):
         """Apply ``action = [v, omega]`` for one control period Ts.
