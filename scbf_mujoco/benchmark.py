@@ -580,10 +580,11 @@ def _document(report: dict, scenarios: dict, figures: str, fits: list[dict] | No
 
 def _fits_used(out: Path, rows: list[dict]) -> list[dict]:
     """The conformal fits behind the calibration rows (those whose files are in ``out``)."""
-    from .learning.calibration import fit_path
+    from .learning.calibration import curve_path, fit_path
 
     keys = {(r["scenario"], float(r["eps"])) for r in rows if r["controller"].startswith("scbf-conformal")}
-    paths = [fit_path(out, s, e) for s, e in sorted(keys)]
+    curves = [curve_path(out, s) for s in sorted({s for s, _ in keys})]
+    paths = curves + [fit_path(out, s, e) for s, e in sorted(keys)]
     return [json.loads(p.read_text()) for p in paths if p.is_file()]
 
 

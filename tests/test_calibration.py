@@ -507,6 +507,14 @@ def test_a_curve_fit_finds_every_eps_root_of_a_known_curve():
     for eps, beta in zip(record["epsilons"], betas):
         assert eps / 3 <= v_true(beta) <= 1.5 * eps, (eps, beta, v_true(beta))
         assert calibration.curve_beta(record, eps) == beta
+    from scbf_mujoco.reporting.calibration import fits_table
+
+    table = fits_table([record]).splitlines()                   # the document's table: a line a round, then the fit
+    first = record["rounds"][0]
+    assert sum(line.startswith("| ") and line.split(" | ")[0][2:].isdigit() for line in table) == 12
+    assert f"| 0 | 0.05 | {first['beta']:.3f} | {first['violations']} / {first['active_pairs']} (" in table[
+        table.index("| --- | --- | --- | --- | --- |") + 1]
+    assert f"eps 0.05: **{betas[0]:.3f}**" in "\n".join(table)
     between = calibration.curve_beta(record, 0.15)            # an eps it was not fitted for: the same model's root
     assert betas[2] <= between <= betas[1]
     with pytest.raises(ValueError, match="played no beta that meets eps = 0.001"):

@@ -81,6 +81,9 @@ def fits_table(fits: list[dict]) -> str:
              "frequency; no such beta: the model's slope is not negative, and the next beta is a step up or down) "
              "or a non-increasing one (method monotone; no such beta: the largest beta played again or doubled; "
              "even the smallest beta meets eps: 0.75 of it).", ""]
+    for fit in (f for f in fits if f.get("method") == "curve"):
+        lines += curve_lines(fit)
+    fits = [f for f in fits if f.get("method") != "curve"]
     for scenario in dict.fromkeys(f["scenario"] for f in fits):
         lines += [f"{scenario}:", "", "| eps | round | beta | violated / active pairs (Wilson 95%) | "
                   "model's bound meets eps at | next beta |", "| --- | --- | --- | --- | --- | --- |"]
@@ -94,6 +97,28 @@ def fits_table(fits: list[dict]) -> str:
             lines.append(f"| {fit['eps']:g} | fitted | **{fit['beta']:.3f}** | | | ({how}; {fit['wall_s']:.0f} s) |")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def curve_lines(fit: dict) -> list[str]:
+    """A curve fit (:func:`~scbf_mujoco.learning.calibration.fit_curve`) as markdown lines: every
+    round (the eps it played for, its beta, violated / active pairs, the next round's beta), then
+    the fitted beta of every eps and the model's bound at the played betas."""
+    from ..episodes.metrics import wilson_interval
+
+    lines = [f"{fit['scenario']} (one curve for every eps: each round plays the next beta of the eps after it, "
+             f"from the model of every round so far):", "",
+             "| round | played for eps | beta | violated / active pairs (Wilson 95%) | next beta (for eps) |",
+             "| --- | --- | --- | --- | --- |"]
+    for r in fit["rounds"]:
+        lo, hi = wilson_interval(r["violations"], r["active_pairs"])
+        lines.append(f"| {r['round']} | {r['eps']:g} | {r['beta']:.3f} | {r['violations']} / {r['active_pairs']} "
+                     f"({100 * lo:.1f}-{100 * hi:.1f}%) | {r['next_beta']:.3f} ({r['next_eps']:g}) |")
+    fitted = ", ".join(f"eps {e}: **{b:.3f}**" + ("" if fit["sides"][e] == "bracketed" else f" ({fit['sides'][e]})")
+                       for e, b in fit["betas"].items())
+    bound = ", ".join(f"{g:.3f}: {100 * u:.1f}%" for g, u in fit["upper"])
+    lines += ["", f"Fitted: {fitted} (bound by {fit['bound']}; {fit['wall_s']:.0f} s). The model's one-sided upper "
+              f"bound of v at the played betas: {bound}.", ""]
+    return lines
 
 
 def calibration_figure(path: Path, rows: list[dict]) -> Path:
