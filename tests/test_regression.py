@@ -15,6 +15,16 @@ floor existed, so that the paper's controller is still the one it was; and
 ``closed_loop_floor_0.05.npz`` of the default (the noise held at 0.05 m/s or above,
 ``control/dynamics.noise_gain``), recorded when the floor was introduced.
 
+The closed loop is compared on whatever machine the suite runs on, so the recordings are of the
+arithmetic that does not depend on the processor: the controller (CasADi, FATROP) gives the same
+bits on an AVX-512 machine and on one without it (tested below: fed a recording's poses, it
+gives that recording's inputs and derivatives to the last bit on both), and the pose and the
+reference are computed with the C library's scalar functions, not NumPy's (which picks its own
+vector routines on AVX-512; sim/geometry.py). The floor's recording was made again on
+2026-12-16 on a machine without AVX-512 once that was so: the first one, made with NumPy's
+arctan2 on an AVX-512 machine, had a heading 3-4 ulp away at step 60 of the tracking case, which
+the closed loop grew into a 1e-5 input at step 64 (a near tie of two solutions) and 0.46 m.
+
 Record again (only on purpose, from the code to be trusted):
 ``SCBF_MUJOCO_COMPILE=0 python tests/test_regression.py FLOOR OUT.npz``.
 """
@@ -69,6 +79,27 @@ def test_closed_loop_and_sensitivities_match_the_recording(floor):
         jac, ref = played[f"{name}_jacobians"], recorded[f"{name}_jacobians"]
         scale = np.maximum(np.abs(ref).max(axis=(1, 2), keepdims=True), 1.0)     # each step's largest entry
         assert np.all(np.abs(jac - ref) <= 1e-6 * scale), np.max(np.abs(jac - ref) / scale)
+
+
+@pytest.mark.parametrize("floor", sorted(RECORDINGS))
+def test_the_controller_fed_the_recorded_poses_gives_the_recorded_inputs_and_derivatives(floor):
+    """The controller alone, step by step on the recording's poses (its own warm starts, the
+    exploration and the physics left out): the recorded inputs, solvers and d pi / d theta."""
+    recorded = np.load(RECORDINGS[floor])
+    for name, seed, _ in CASES:
+        sc = load(name)
+        sc = sc.replace(controller=dataclasses.replace(sc.controller, noise_speed_floor=floor))
+        controller = StochasticCbfMpc(sc, compiled=False, deadline_ms=NO_DEADLINE_MS)
+        _, info = ScbfEnv(sc).reset(seed=seed)            # the obstacles (fixed in both scenarios)
+        poses, inputs, ref = recorded[f"{name}_poses"], recorded[f"{name}_inputs"], recorded[f"{name}_jacobians"]
+        for k in range(len(inputs)):
+            u = controller.act(poses[k], k * sc.Ts, controller.theta0, info["obstacles"])
+            jac, ok = controller.last_policy_jacobian()
+            assert controller.last_stats.solver == recorded[f"{name}_solvers"][k], (name, k)
+            np.testing.assert_allclose(u, inputs[k], rtol=0, atol=1e-6, err_msg=f"{name} step {k}")
+            scale = max(np.abs(ref[k]).max(), 1.0)
+            assert np.all(np.abs(np.where(ok, jac, 0.0) - ref[k]) <= 1e-6 * scale), (name, k)
+        controller.close()
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ braking helps) the filter brakes (v at its lower bound) and reports the step as 
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -92,7 +93,7 @@ class CbfQp:
         rows = rows.reshape(-1, len(PERCEIVED_FIELDS))
         u_nom = self.nominal_input(x, t)
         Ts = self.scenario.Ts
-        d = np.array([np.cos(x[2]), np.sin(x[2])])
+        d = np.array([math.cos(x[2]), math.sin(x[2])])      # libm, as in sim/geometry.py
         v_lo, v_hi = self.low[0], self.high[0]
         feasible = True
         for cx, cy, vx, vy, radius in rows:

@@ -8,6 +8,8 @@ and zero reference input.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .scenario import Scenario
@@ -20,13 +22,13 @@ def reference(scenario: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.nda
     if task.kind == "goal":
         start = np.asarray(scenario.x0[:2])
         goal = np.asarray(task.goal)
-        heading = float(np.arctan2(*(goal - start)[::-1]))
+        heading = math.atan2(float(goal[1] - start[1]), float(goal[0] - start[0]))   # libm: sim/geometry.py
         x_ref = np.tile([goal[0], goal[1], heading], (times.size, 1))
         return x_ref, np.zeros((times.size, 2))
     points = np.asarray(task.waypoints, dtype=float)
     seg = np.diff(points, axis=0)
     seg_len = np.linalg.norm(seg, axis=1)
-    headings = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
+    headings = np.unwrap([math.atan2(dy, dx) for dx, dy in seg.tolist()])    # libm: sim/geometry.py
     arrival = np.concatenate([[0.0], np.cumsum(seg_len)]) / task.speed
     t = np.clip(times, 0.0, arrival[-1])
     idx = np.clip(np.searchsorted(arrival, t, side="right") - 1, 0, len(seg) - 1)
