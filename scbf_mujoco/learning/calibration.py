@@ -20,7 +20,11 @@ of three methods, each by rounds of calibration episodes played at the beta the 
 propose (:func:`fit_frequency`). ``monotone`` (the default): the measured violation frequency on
 active steps is taken to fall with beta and nothing more (:func:`monotone_upper`), each pooled
 block of it held at its one-sided upper bound clustered by episode (``bound = "episodes"``), in
-rounds of ``FIT_EPISODES`` = 100 episodes; beta is where that bound meets eps. ``frequency``:
+rounds of ``FIT_EPISODES`` = 100 episodes; beta is where that bound meets eps. ``curve``
+(:func:`fit_curve`): the same model, but one for the scenario, fed by the rounds of every eps
+(eps enters the controller only through beta, so ``v(beta)`` is one curve), the rounds taking
+the eps in turn; a round where a few episodes hold most of the violations then weighs less
+against the rest. ``frequency``:
 the same rounds with a logistic model of ``v`` (the default until it was measured above eps
 when pooled over held-out samples of a generated layout: docs/benchmark.md).
 ``quantile`` (the first
@@ -42,9 +46,10 @@ fitted beta is the smallest that a round played and found at or above its own sc
 (for that closed loop the split-conformal guarantee holds); every round's beta, coverage and
 quantile is kept in the fit's file.
 
-Command::
+Commands::
 
     python -m scbf_mujoco.calibration fit SCENARIO --eps E [--episodes K] [--rounds R] [--out FILE]
+    python -m scbf_mujoco.calibration curve SCENARIO [--epsilons 0.05,0.1,0.2,0.3] [--out FILE]
 
 writes the fit (name it in the scenario as ``[controller] calibration = "FILE"``); the study
 over controllers, scenarios and eps is ``python -m scbf_mujoco.benchmark --calibration``.
