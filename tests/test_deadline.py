@@ -144,12 +144,14 @@ def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
 
 def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
     d = hang_inputs
-    ctrl = StochasticCbfMpc(captured(), compiled=False, deadline_ms=600.0, budget="wall")
+    # 1.5 s on the wall clock: at 600 ms the interpreted IPOPT ran out of it on a machine whose
+    # two cores four other processes shared (2026-12-16)
+    ctrl = StochasticCbfMpc(captured(), compiled=False, deadline_ms=1500.0, budget="wall")
     try:
         solution = within(10, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
         st = solution.stats
         assert st.attempts == ("fatrop:timeout", "ipopt:success") and st.success and st.solver == "ipopt"
-        assert st.solve_ms <= 600.0
+        assert st.solve_ms <= 1500.0
     finally:
         ctrl.close()
 
