@@ -481,13 +481,10 @@ def test_the_clustered_standard_error_of_the_fit_matches_a_bootstrap_over_episod
     assert np.allclose(np.sqrt(np.diag(per_pair)), np.sqrt(np.diag(independent)), rtol=0.15)
 
 
-def test_a_curve_fit_finds_every_eps_root_of_a_known_curve():
-    """Monte Carlo of the curve fit's schedule on a known v(beta) = 0.6 exp(-1.6 (beta - 0.3)),
-    with violations that come an episode at a time (each episode's rate a gamma draw around v):
-    12 rounds of 100 episodes put every eps's beta where the true v lies between eps / 3 and
-    1.5 eps (measured over 20 such fits: 0.34-1.35 eps), the betas fall as eps grows, and the
-    rounds cycle through the eps."""
-    rng = np.random.default_rng(0)
+def known_curve_rounds(seed: int):
+    """v(beta) = 0.6 exp(-1.6 (beta - 0.3)) and rounds of 100 episodes drawn from it, each episode's
+    rate a gamma draw around v (violations come an episode at a time)."""
+    rng = np.random.default_rng(seed)
 
     def v_true(beta):
         return 0.6 * np.exp(-1.6 * max(beta - 0.3, 0.0))
@@ -498,6 +495,26 @@ def test_a_curve_fit_finds_every_eps_root_of_a_known_curve():
         violated = np.concatenate([rng.random(k) < p for k, p in zip(pairs, rate)])
         return violated.astype(float), np.repeat(np.arange(100), pairs)
 
+    return v_true, measure
+
+
+def test_a_per_eps_monotone_fit_finds_the_root_of_a_known_curve():
+    """Monte Carlo of the default fit's six rounds on the known curve at eps 0.1: the true v at
+    the fitted beta lies between eps / 3 and 1.5 eps, every round plays the previous proposal."""
+    v_true, measure = known_curve_rounds(1)
+    record = calibration.fit_frequency("path_planning", 0.1, log=print, measure=measure)
+    assert record["method"] == "monotone" and len(record["rounds"]) == calibration.ROUNDS
+    assert all(b["beta"] == a["next_beta"] for a, b in zip(record["rounds"], record["rounds"][1:]))
+    assert 0.1 / 3 <= v_true(record["beta"]) <= 0.15, record["beta"]
+
+
+def test_a_curve_fit_finds_every_eps_root_of_a_known_curve():
+    """Monte Carlo of the curve fit's schedule on a known v(beta) = 0.6 exp(-1.6 (beta - 0.3)),
+    with violations that come an episode at a time (each episode's rate a gamma draw around v):
+    12 rounds of 100 episodes put every eps's beta where the true v lies between eps / 3 and
+    1.5 eps (measured over 20 such fits: 0.34-1.35 eps), the betas fall as eps grows, and the
+    rounds cycle through the eps."""
+    v_true, measure = known_curve_rounds(0)
     record = calibration.fit_curve("path_planning", log=print, measure=measure)
     assert record["method"] == "curve" and record["epsilons"] == [0.05, 0.1, 0.2, 0.3]
     assert [r["eps"] for r in record["rounds"]] == [0.05, 0.1, 0.2, 0.3] * 3

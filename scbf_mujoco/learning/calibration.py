@@ -360,7 +360,8 @@ def _rounds_played(progress: Path | None, identity: dict) -> list[dict]:
 
 def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
                   workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print,
-                  progress: Path | None = None, bound: str = BOUNDS[0], method: str = METHODS[0]) -> dict:
+                  progress: Path | None = None, bound: str = BOUNDS[0], method: str = METHODS[0],
+                  measure: Callable[[float, int], tuple[np.ndarray, np.ndarray]] | None = None) -> dict:
     """beta with ``v(beta) = eps``, ``v`` the share of active stage-0 pairs whose realised (7a) is
     negative, measured in MuJoCo under the controller with that beta.
 
@@ -389,7 +390,7 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     bound, which only assumes that ``v`` falls with beta; a round plays its root
     (:func:`monotone_root`), or 0.75 of the smallest beta played where even that one meets eps,
     or the doubling step where none does. Rounds that play the same beta pool their pairs, so
-    the bound tightens where the fit settles."""
+    the bound tightens where the fit settles. ``measure``: as in :func:`fit_curve`."""
     from ..control import cbf
     from ..episodes.metrics import wilson_interval
     from ..problem.files import write_json
@@ -413,6 +414,8 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
             violated = np.array(played[r]["violated"], dtype=float)
             episode_of = np.array(played[r].get("episode", np.zeros(violated.size)), dtype=float)
             beta = float(played[r]["entry"]["beta"])
+        elif measure is not None:
+            violated, episode_of = (np.asarray(a, dtype=float) for a in measure(beta, r))
         else:
             pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
                                       beta=beta))
