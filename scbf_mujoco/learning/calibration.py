@@ -358,6 +358,21 @@ def _rounds_played(progress: Path | None, identity: dict) -> list[dict]:
     return record.get("rounds", []) if record.get("identity") == identity else []
 
 
+def round_pairs(played: list[dict], r: int, beta: float, measure, sc, seed: int, episodes: int, workers: int,
+                theta: np.ndarray | None) -> tuple[float, np.ndarray, np.ndarray]:
+    """Round ``r`` of a fit: (its beta, whether each active pair was violated, each pair's episode),
+    from the rounds a killed fit recorded, from ``measure`` or from MuJoCo episodes at ``beta``."""
+    if r < len(played):
+        violated = np.array(played[r]["violated"], dtype=float)
+        episode_of = np.array(played[r].get("episode", np.zeros(violated.size)), dtype=float)
+        return float(played[r]["entry"]["beta"]), violated, episode_of
+    if measure is not None:
+        violated, episode_of = (np.asarray(a, dtype=float) for a in measure(beta, r))
+        return beta, violated, episode_of
+    pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta, beta=beta))
+    return beta, (pairs["realised"][pairs["active"]] < 0).astype(float), pairs["episode"][pairs["active"]].astype(float)
+
+
 def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: int = ROUNDS, seed: int = 0,
                   workers: int = 1, theta: np.ndarray | None = None, log: Callable[[str], None] = print,
                   progress: Path | None = None, bound: str = BOUNDS[0], method: str = METHODS[0],
@@ -410,17 +425,7 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
     history: list[dict] = []
     root = math.nan
     for r in range(rounds):
-        if r < len(played):
-            violated = np.array(played[r]["violated"], dtype=float)
-            episode_of = np.array(played[r].get("episode", np.zeros(violated.size)), dtype=float)
-            beta = float(played[r]["entry"]["beta"])
-        elif measure is not None:
-            violated, episode_of = (np.asarray(a, dtype=float) for a in measure(beta, r))
-        else:
-            pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
-                                      beta=beta))
-            violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
-            episode_of = pairs["episode"][pairs["active"]].astype(float)
+        beta, violated, episode_of = round_pairs(played, r, beta, measure, sc, seed, episodes, workers, theta)
         all_betas = np.concatenate([all_betas, np.full(violated.size, beta)])
         all_violated = np.concatenate([all_violated, violated])
         all_clusters = np.concatenate([all_clusters, r * CALIBRATION_EPISODES_PER_ROUND + episode_of])
@@ -518,17 +523,7 @@ def fit_curve(scenario, epsilons: Sequence[float] = CURVE_EPSILONS, episodes: in
     history: list[dict] = []
     for r in range(rounds):
         target = targets[r % len(targets)]
-        if r < len(played):
-            violated = np.array(played[r]["violated"], dtype=float)
-            episode_of = np.array(played[r]["episode"], dtype=float)
-            beta = float(played[r]["entry"]["beta"])
-        elif measure is not None:
-            violated, episode_of = (np.asarray(a, dtype=float) for a in measure(beta, r))
-        else:
-            pairs = chance_pairs(play(sc, "scbf-conformal", calibration_seeds(seed, r, episodes), workers, theta,
-                                      beta=beta))
-            violated = (pairs["realised"][pairs["active"]] < 0).astype(float)
-            episode_of = pairs["episode"][pairs["active"]].astype(float)
+        beta, violated, episode_of = round_pairs(played, r, beta, measure, sc, seed, episodes, workers, theta)
         betas = np.concatenate([betas, np.full(violated.size, beta)])
         violations = np.concatenate([violations, violated])
         clusters = np.concatenate([clusters, r * CALIBRATION_EPISODES_PER_ROUND + episode_of])
