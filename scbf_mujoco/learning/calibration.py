@@ -441,12 +441,8 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
         else:                                  # one beta seen: no slope to fit yet
             root = math.nan
         freq = float(violated.mean()) if violated.size else math.nan
-        if side:                               # the monotone model's step
-            pass
-        elif np.isfinite(root):
-            proposal = root
-        else:
-            proposal = first_step(beta, violated, eps)
+        if not side:                           # no monotone model's step: the logistic root, or a first step
+            proposal = root if np.isfinite(root) else first_step(beta, violated, eps)
         proposal = float(np.clip(proposal, max(beta / 2, 0.0), min(2 * beta + 0.5, BETA_MAX)))
         history.append({"round": r, "beta": beta, "active_pairs": int(violated.size),
                         "violations": int(violated.sum()), "violation_active": freq,
@@ -496,8 +492,9 @@ def fit_curve(scenario, epsilons: Sequence[float] = CURVE_EPSILONS, episodes: in
     by episode with ``bound="episodes"``): round ``r`` plays the next beta
     (:func:`monotone_step`) of ``epsilons[r % len(epsilons)]`` from every pair so far (round 0:
     the Gaussian quantile of the smallest eps), on ``episodes`` fresh calibration episodes. The
-    fitted beta of each eps is that model's root after the last round (the last step where its
-    bound meets eps at no played beta). ``rounds``: default ``CURVE_ROUNDS_PER_EPS`` per eps.
+    fitted beta of each eps is that model's root after the last round (where no played beta
+    meets that eps, the step the model would play next). A step is held within [0, BETA_MAX]
+    only: the next round's eps is another than this one's. ``rounds``: default ``CURVE_ROUNDS_PER_EPS`` per eps.
     ``progress``: as in :func:`fit_frequency` (a killed fit resumes; the record is the same).
     ``measure(beta, r)``: round ``r``'s active pairs at ``beta``, whether each was violated and
     its episode (default: MuJoCo episodes of ``scbf-conformal``; a known curve for a Monte Carlo
@@ -521,6 +518,13 @@ def fit_curve(scenario, epsilons: Sequence[float] = CURVE_EPSILONS, episodes: in
     betas, violations, clusters = np.zeros(0), np.zeros(0), np.zeros(0)
     beta = float(cbf.backoff(targets[0], "gaussian"))
     history: list[dict] = []
+
+    def step(eps: float) -> tuple[float, float, str, np.ndarray, np.ndarray]:
+        """The model's next beta for eps, its root, side, grid and bound (no pair yet: a first step)."""
+        if not violations.size:
+            return first_step(beta, violations, eps), math.nan, "above", np.zeros(0), np.zeros(0)
+        return monotone_step(betas, violations, clusters if bound == "episodes" else None, eps)
+
     for r in range(rounds):
         target = targets[r % len(targets)]
         beta, violated, episode_of = round_pairs(played, r, beta, measure, sc, seed, episodes, workers, theta)
@@ -528,11 +532,7 @@ def fit_curve(scenario, epsilons: Sequence[float] = CURVE_EPSILONS, episodes: in
         violations = np.concatenate([violations, violated])
         clusters = np.concatenate([clusters, r * CALIBRATION_EPISODES_PER_ROUND + episode_of])
         upcoming = targets[(r + 1) % len(targets)]
-        if violations.size:
-            proposal = monotone_step(betas, violations, clusters if bound == "episodes" else None, upcoming)[0]
-        else:
-            proposal = first_step(beta, violated, upcoming)
-        proposal = float(np.clip(proposal, 0.0, BETA_MAX))
+        proposal = float(np.clip(step(upcoming)[0], 0.0, BETA_MAX))
         history.append({"round": r, "eps": target, "beta": beta, "active_pairs": int(violated.size),
                         "violations": int(violated.sum()),
                         "violation_active": float(violated.mean()) if violated.size else math.nan,
@@ -549,15 +549,9 @@ def fit_curve(scenario, epsilons: Sequence[float] = CURVE_EPSILONS, episodes: in
         beta = proposal
     fitted, sides = {}, {}
     for eps in targets:
-        if violations.size:
-            step, root, side, grid, upper = monotone_step(betas, violations,
-                                                          clusters if bound == "episodes" else None, eps)
-        else:
-            step, root, side = first_step(beta, violations, eps), math.nan, "above"
-        fitted[f"{eps:g}"] = float(np.clip(root if np.isfinite(root) else step, 0.0, BETA_MAX))
+        proposal, root, side, final_grid, final_upper = step(eps)
+        fitted[f"{eps:g}"] = float(np.clip(root if np.isfinite(root) else proposal, 0.0, BETA_MAX))
         sides[f"{eps:g}"] = side
-    final_grid, final_upper = (monotone_upper(betas, violations, clusters if bound == "episodes" else None)
-                               if violations.size else (np.zeros(0), np.zeros(0)))
     return {"scenario": sc.name, "epsilons": targets, "betas": fitted, "sides": sides,
             "method": "curve", "variance": "one_step", "bound": bound,
             "upper": [[float(g), float(u)] for g, u in zip(final_grid, final_upper)],
@@ -728,8 +722,8 @@ def cached_fit(out: Path, scenario, eps: float, episodes: int, workers: int, log
                epsilons: Sequence[float] = CURVE_EPSILONS) -> dict:
     """The conformal fit of (scenario, eps) under ``out``, fitted now when there is none; a fit
     found there by another method or bound is an error, not a silent substitute. With
-    ``method="curve"`` the scenario's one curve over ``epsilons`` (which must hold ``eps``), its
-    record with ``beta`` that of ``eps``; ``rounds``: default the method's."""
+    ``method="curve"`` the scenario's one curve, fitted over ``epsilons`` where there is none, its
+    record with ``beta`` that of ``eps`` (:func:`curve_beta`); ``rounds``: default the method's."""
     from ..problem.files import write_json
     from ..problem.scenario import load
 
