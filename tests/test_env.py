@@ -112,27 +112,70 @@ def test_driving_into_an_obstacle_is_a_collision():
     assert infos[0]["unsafe"] == 0.0 and not infos[0]["collision"]
 
 
-def test_the_contact_test_is_mujocos_contact_list_read_one_contact_at_a_time():
-    """At every physics sub-step of a drive into an obstacle and out of it again, the robot touches
-    an obstacle exactly when one of MuJoCo's contacts (read as structs, geom1 / geom2 / dist)
-    pairs a robot geom with an obstacle geom at a penetration."""
+def _contact_list_touches(env) -> bool:
+    """Whether one of MuJoCo's contacts (read as structs: geom1 / geom2 / dist) pairs a robot geom
+    with an obstacle geom at a penetration."""
+    robot, obstacle = set(env.world.robot_geoms.tolist()), set(env.world.obstacle_geoms.tolist())
+    contacts = (env.data.contact[i] for i in range(env.data.ncon))
+    return any({c.geom1, c.geom2} & robot and {c.geom1, c.geom2} & obstacle and c.dist <= 0.0 for c in contacts)
+
+
+def test_the_contact_sensors_are_mujocos_contact_list_read_one_contact_at_a_time():
+    """At every physics sub-step of a drive into an obstacle and out of it again, the obstacles'
+    contact sensors say the robot touches exactly when MuJoCo's contact list does."""
     import mujoco
 
     env = ScbfEnv("path_planning", noise=False)
     env.reset(seed=0)
-    robot, obstacle = set(env.world.robot_geoms.tolist()), set(env.world.obstacle_geoms.tolist())
     touching = []
     for v in [0.8] * 30 + [-0.5] * 10:
-        target = env.wheel_speeds(v, 0.0)
-        for _ in range(env.substeps):
-            env._drive(target)
+        for row in env.substep_controls(env.wheel_speeds(v, 0.0)).copy():
+            env.data.ctrl[:] = row[:env.model.nu]
             mujoco.mj_step(env.model, env.data)
-            expected = any({env.data.contact[i].geom1, env.data.contact[i].geom2} & robot
-                           and {env.data.contact[i].geom1, env.data.contact[i].geom2} & obstacle
-                           and env.data.contact[i].dist <= 0.0 for i in range(env.data.ncon))
-            touching.append(env._touching_obstacle())
-            assert touching[-1] == expected
+            touching.append(bool(env.touching(env.data.sensordata[None])[0]))
+            assert touching[-1] == _contact_list_touches(env)
     assert any(touching) and not all(touching)
+
+
+@pytest.mark.parametrize("scenario", ["tracking", "crossing"])      # static obstacles; moving ones
+def test_a_step_is_mj_step_after_mj_step_to_the_last_bit(scenario):
+    """A control step's sub-steps run in mujoco.rollout: against the plain loop (set the wheel
+    set points and the moving obstacles, mj_step, read the contact list and the clearance, 50
+    times), the same state, warm start, contact flag and clearance to the last bit, step by step
+    through contact and out of it."""
+    import math
+
+    import mujoco
+
+    actions = np.random.default_rng(0).uniform([0.0, -1.0], [1.0, 1.0], size=(120, 2))
+    env, plain = ScbfEnv(scenario), ScbfEnv(scenario)
+    env.reset(seed=3)
+    plain.reset(seed=3)
+    collisions = 0
+    for u in actions:
+        info = env.step(u)[-1]
+        noise = plain.scenario.noise
+        d1, d2 = plain.np_random.normal(0.0, noise.sigma1), plain.np_random.normal(0.0, noise.sigma2)
+        controls = plain.substep_controls(plain.wheel_speeds(u[0] + u[0] * d1, u[1] + u[0] * d2 + u[0] * d2)).copy()
+        touched, gap = False, math.inf
+        for row in controls:
+            plain.data.ctrl[:] = row[:plain.model.nu]
+            for m, o in plain._moving:
+                plain.data.mocap_pos[m, :2] = o.center_at(plain.data.time)
+            mujoco.mj_step(plain.model, plain.data)
+            touched = touched or _contact_list_touches(plain)
+            x, y = plain.data.qpos[plain._root:plain._root + 2].tolist()
+            t = plain.data.time
+            for cx, cy, vx, vy, r in plain._obstacle_circles.tolist():
+                dx, dy = x - cx - vx * t, y - cy - vy * t
+                gap = min(gap, math.sqrt(dx * dx + dy * dy) - r)
+        for m, o in plain._moving:                          # where the frame shows them after the step
+            plain.data.mocap_pos[m, :2] = o.center_at(plain.data.time)
+        for field in ("qpos", "qvel", "qacc_warmstart", "ctrl", "mocap_pos"):
+            np.testing.assert_array_equal(getattr(env.data, field), getattr(plain.data, field), err_msg=field)
+        assert info["collision"] == touched and info["min_clearance"] == gap
+        collisions += touched
+    assert 0 < collisions < len(actions)
 
 
 def test_same_seed_same_actions_same_trajectory():

@@ -32,13 +32,13 @@ benchmark's oracle); ``env.obstacles`` the true ones of the episode.
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Any, TypedDict
 
 import gymnasium as gym
 import mujoco
 import numpy as np
+from mujoco import rollout as mj_rollout
 
 from ..problem.layouts import episode_obstacles, perceived_obstacles
 from ..problem.reference import reference
@@ -140,14 +140,26 @@ class ScbfEnv(gym.Env):
         self.model = world.model
         self.data = mujoco.MjData(self.model)
         footprint = world.geometry.footprint_radius
-        # per physics sub-step, in plain floats and lookup tables (50 sub-steps per control step)
-        self._obstacle_circles = [(o.center[0], o.center[1], o.velocity[0], o.velocity[1], o.radius + footprint)
-                                  for o in world.obstacles]
+        self._obstacle_circles = np.array([(o.center[0], o.center[1], o.velocity[0], o.velocity[1],
+                                            o.radius + footprint) for o in world.obstacles]).reshape(-1, 5)
         self._moving = [(m, o) for m, o in zip(world.mocap_ids, world.obstacles) if m >= 0]
-        self._obstacle_geoms = frozenset(int(g) for g in world.obstacle_geoms)
-        self._robot_geoms = frozenset(int(g) for g in world.robot_geoms)
         self._actuator_ids = tuple(int(a) for a in world.actuators)
         self._root = world.root_qpos
+        # The physics sub-steps of a control step run in C (mujoco.rollout, on this thread): the
+        # same mj_step calls as a Python loop, the same numbers to the last bit (tested), without
+        # 50 rounds of Python per control step.
+        self._state_spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+        self._control_spec = mujoco.mjtState.mjSTATE_CTRL.value | (
+            mujoco.mjtState.mjSTATE_MOCAP_POS.value if self._moving else 0)
+        n_state = mujoco.mj_stateSize(self.model, self._state_spec)
+        n_control = mujoco.mj_stateSize(self.model, self._control_spec)
+        substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
+        self._state0 = np.empty((1, n_state))
+        self._controls = np.empty((1, substeps, n_control))
+        self._states = np.empty((1, substeps, n_state))
+        self._sensed = np.empty((1, substeps, self.model.nsensordata))
+        if not hasattr(self, "_rollout"):
+            self._rollout = mj_rollout.Rollout(nthread=0)
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -167,29 +179,24 @@ class ScbfEnv(gym.Env):
     def time(self) -> float:
         return self.step_count * self.scenario.Ts
 
-    def _touching_obstacle(self) -> bool:
-        """Whether a robot geom penetrates an obstacle geom; plain Python over the few contacts
-        (the robot's 3-4 with the floor), as it runs at every physics sub-step (numpy's fancy
-        indexing on them cost 33 us of a 45 us sub-step)."""
-        ncon = self.data.ncon
-        if ncon == 0 or not self._obstacle_geoms:
-            return False
-        contact = self.data.contact
-        obstacle, robot = self._obstacle_geoms, self._robot_geoms
-        for i, (a, b) in enumerate(contact.geom[:ncon].tolist()):
-            if ((a in obstacle and b in robot) or (b in obstacle and a in robot)) and contact.dist[i] <= 0.0:
-                return True
-        return False
+    def touching(self, sensed: np.ndarray) -> np.ndarray:
+        """Per physics sub-step (rows of sensor data): whether a robot geom penetrates an obstacle
+        geom, i.e. MuJoCo found a contact between them at a distance <= 0 (each obstacle's contact
+        sensor gives the contacts found and the smallest distance among them)."""
+        adr = self.world.contact_sensors
+        if adr.size == 0:
+            return np.zeros(len(sensed), dtype=bool)
+        return np.any((sensed[:, adr] > 0) & (sensed[:, adr + 1] <= 0.0), axis=1)
 
-    def _clearance(self) -> float:
-        """Smallest gap (m) between the robot's footprint and any obstacle at the current pose and
-        time (inf without obstacles); plain floats, as it runs at every physics sub-step."""
-        x, y = self.data.qpos[self._root:self._root + 2].tolist()
-        t = self.data.time
-        gap = math.inf
-        for cx, cy, vx, vy, r in self._obstacle_circles:
+    def clearance(self, states: np.ndarray) -> np.ndarray:
+        """Per physics sub-step (rows of full physics states): the smallest gap (m) between the
+        robot's footprint and any obstacle at that pose and time (inf without obstacles)."""
+        t = states[:, 0]                                   # mjSTATE_TIME, then mjSTATE_QPOS
+        x, y = states[:, 1 + self._root], states[:, 2 + self._root]
+        gap = np.full(len(states), np.inf)
+        for cx, cy, vx, vy, r in self._obstacle_circles.tolist():
             dx, dy = x - cx - vx * t, y - cy - vy * t
-            gap = min(gap, math.sqrt(dx * dx + dy * dy) - r)
+            gap = np.minimum(gap, np.sqrt(dx * dx + dy * dy) - r)
         return gap
 
     def _place_moving(self) -> None:
@@ -228,19 +235,48 @@ class ScbfEnv(gym.Env):
         half = g.track_width / 2
         return np.array([v - omega * half, v + omega * half]) / g.wheel_radius
 
-    def _drive(self, target: np.ndarray) -> None:
-        """Motor driver: move both wheel-speed set points toward the target together, at most
-        ``physics.wheel_accel`` (m/s^2 at the rim) per wheel, scaling both by the same fraction so
-        the ratio of the wheels, i.e. the curvature, is kept while the tyres keep their grip."""
-        left, right = self._actuator_ids          # plain floats: this runs at every physics sub-step
-        ctrl = self.data.ctrl
-        now_left, now_right = float(ctrl[left]), float(ctrl[right])
-        delta_left, delta_right = float(target[0]) - now_left, float(target[1]) - now_right
-        largest = max(abs(delta_left), abs(delta_right))
-        if largest > self._wheel_step:
-            scale = self._wheel_step / largest
-            delta_left, delta_right = delta_left * scale, delta_right * scale
-        ctrl[left], ctrl[right] = now_left + delta_left, now_right + delta_right
+    def substep_controls(self, target: np.ndarray) -> np.ndarray:
+        """What is set before each physics sub-step of one control step, rows in the layout of
+        ``mjSTATE_CTRL`` (and ``mjSTATE_MOCAP_POS`` with moving obstacles).
+
+        The motor driver moves both wheel-speed set points toward the target together, at most
+        ``physics.wheel_accel`` (m/s^2 at the rim) per wheel and sub-step, scaling both by the
+        same fraction so the ratio of the wheels, i.e. the curvature, is kept while the tyres keep
+        their grip. A moving obstacle's mocap body is placed where it is at the sub-step's start."""
+        left, right = self._actuator_ids
+        controls = self._controls[0]
+        controls[:, :self.model.nu] = self.data.ctrl
+        now_left, now_right = float(self.data.ctrl[left]), float(self.data.ctrl[right])
+        target_left, target_right = float(target[0]), float(target[1])
+        for row in controls:
+            delta_left, delta_right = target_left - now_left, target_right - now_right
+            largest = max(abs(delta_left), abs(delta_right))
+            if largest > self._wheel_step:
+                scale = self._wheel_step / largest
+                delta_left, delta_right = delta_left * scale, delta_right * scale
+            now_left, now_right = now_left + delta_left, now_right + delta_right
+            row[left], row[right] = now_left, now_right
+        if self._moving:
+            mocap = self.data.mocap_pos.copy()
+            t, dt = self.data.time, self.model.opt.timestep
+            for row in controls:
+                for m, o in self._moving:
+                    mocap[m, :2] = o.center_at(t)
+                row[self.model.nu:] = mocap.ravel()
+                t = t + dt                                 # as mj_step advances data.time
+        return controls
+
+    def _substeps(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Run one control step's physics sub-steps; the state after each, and its sensor data."""
+        self.substep_controls(target)
+        mujoco.mj_getState(self.model, self.data, self._state0[0], self._state_spec)
+        # the solver's warm start is not part of the state: handed over so that the sub-steps go
+        # on exactly as one mj_step after another would
+        self._rollout.rollout([self.model], [self.data], self._state0, self._controls,
+                              control_spec=self._control_spec, skip_checks=True, nstep=self.substeps,
+                              initial_warmstart=self.data.qacc_warmstart[None].copy(),
+                              state=self._states, sensordata=self._sensed)
+        return self._states[0], self._sensed[0]
 
     def step(self, action):
         """Apply ``action = [v, omega]`` for one control period Ts.
@@ -270,15 +306,9 @@ class ScbfEnv(gym.Env):
         applied = np.array([v + gamma1[0], omega + gamma1[1] + gamma2_rate])
         target = self.wheel_speeds(*applied)
 
-        collision = False
-        min_gap = np.inf
-        for _ in range(self.substeps):
-            self._drive(target)
-            if self._moving:
-                self._place_moving()
-            mujoco.mj_step(self.model, self.data)
-            collision = collision or self._touching_obstacle()
-            min_gap = min(min_gap, self._clearance())
+        states, sensed = self._substeps(target)
+        collision = bool(np.any(self.touching(sensed)))
+        min_gap = float(np.min(self.clearance(states)))
         self.step_count += 1
 
         pose = self.pose()

@@ -2,7 +2,10 @@
 ``scbf_mujoco.models``) plus an episode's cylinder obstacles, friction and time step (via MjSpec).
 
 A static obstacle is a world geom; a moving one a geom of a mocap body, which the env moves
-along its constant velocity at every physics step (contacts follow it)."""
+along its constant velocity at every physics step (contacts follow it). Each obstacle has a
+contact sensor against the robot (the chassis' subtree): how many contacts MuJoCo found between
+them and the smallest distance among those, read at every physics step without leaving C (the
+env's sub-steps run in ``mujoco.rollout``); sensors do not change the dynamics."""
 
 from __future__ import annotations
 
@@ -19,6 +22,9 @@ from .geometry import quat_of_yaw
 ROBOT_MODEL = "diffdrive.xml"
 OBSTACLE_PREFIX = "obstacle_"
 WHEEL_NAMES = ("left_wheel", "right_wheel")
+# A contact sensor's settings (MJCF: data="found dist" reduce="mindist" num="1"): its data fields
+# are bits of intprm[0] (found 1, force 2, torque 4, dist 8, ...), its reduction intprm[1].
+CONTACT_FOUND, CONTACT_DIST, CONTACT_REDUCE_MINDIST = 1, 8, 1
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,7 @@ class World:
     obstacle_geoms: np.ndarray
     obstacles: tuple[Obstacle, ...]          # of this world, in the order of obstacle_geoms
     mocap_ids: tuple[int, ...]               # per obstacle: its mocap index, -1 for a static one
+    contact_sensors: np.ndarray              # per obstacle: sensordata address of (found, min dist)
 
 
 def _robot_geometry(spec: mujoco.MjSpec) -> RobotGeometry:
@@ -105,6 +112,12 @@ def build_world(scenario: Scenario, model_path: str | Path | None = None,
         geom.type = mujoco.mjtGeom.mjGEOM_CYLINDER
         geom.size = [obstacle.radius, obstacle.height / 2, 0.0]
         geom.rgba = [0.85, 0.45, 0.1, 1.0] if obstacle.moving else [0.85, 0.2, 0.15, 1.0]
+        sensor = spec.add_sensor()
+        sensor.name = f"{OBSTACLE_PREFIX}contact_{i}"
+        sensor.type = mujoco.mjtSensor.mjSENS_CONTACT
+        sensor.objtype, sensor.objname = mujoco.mjtObj.mjOBJ_GEOM, geom.name
+        sensor.reftype, sensor.refname = mujoco.mjtObj.mjOBJ_XBODY, "chassis"     # the robot's subtree
+        sensor.intprm[:3] = [CONTACT_FOUND | CONTACT_DIST, CONTACT_REDUCE_MINDIST, 1]
 
     model = spec.compile()
     x0, y0, psi0 = scenario.x0
@@ -116,7 +129,10 @@ def build_world(scenario: Scenario, model_path: str | Path | None = None,
     robot_geoms = np.array([g for g in range(model.ngeom) if model.geom_bodyid[g] in robot_bodies])
     obstacle_geoms = np.array([model.geom(f"{OBSTACLE_PREFIX}{i}").id for i in range(len(obstacles))], dtype=int)
     mocap_ids = tuple(int(model.body_mocapid[model.geom_bodyid[g]]) for g in obstacle_geoms)
+    contact_sensors = np.array([model.sensor(f"{OBSTACLE_PREFIX}contact_{i}").adr[0] for i in range(len(obstacles))],
+                               dtype=int)
     return World(model=model, geometry=geometry, root_qpos=int(joint.qposadr[0]),
                  chassis_body=chassis_body,
                  actuators=(model.actuator("left_wheel").id, model.actuator("right_wheel").id),
-                 robot_geoms=robot_geoms, obstacle_geoms=obstacle_geoms, obstacles=obstacles, mocap_ids=mocap_ids)
+                 robot_geoms=robot_geoms, obstacle_geoms=obstacle_geoms, obstacles=obstacles, mocap_ids=mocap_ids,
+                 contact_sensors=contact_sensors)
