@@ -156,3 +156,34 @@ def test_where_a_file_says_nothing_the_learner_takes_the_shipped_scenarios_setti
     del data["learning"]
     assert parse(data, source="rare.toml").learning.episodes_per_step == 2 * bare.learning.episodes_per_step
     assert "learning" not in tomllib.loads((scenario_dir() / "heldout" / "goal4_exact.toml").read_text())
+
+
+def test_the_reference_follows_the_waypoints_at_the_tasks_speed_and_one_time_is_the_vector_to_the_bit():
+    """Tracking references against np.interp of the waypoints over their arrival times (held at
+    the last one, the heading of the segment, the task's speed until arrival); the path for one
+    time, asked for at every control step, gives the vector path's values to the last bit."""
+    import math
+
+    import numpy as np
+
+    from scbf_mujoco.problem.reference import reference
+
+    for name in ("tracking", "sidewalk"):
+        sc = load(name)
+        points = np.asarray(sc.task.waypoints, dtype=float)
+        lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        arrival = np.concatenate([[0.0], np.cumsum(lengths)]) / sc.task.speed
+        times = np.concatenate([np.linspace(-1.0, arrival[-1] + 5.0, 2001), arrival])
+        x_ref, u_ref = reference(sc, times)
+        for axis in (0, 1):
+            np.testing.assert_allclose(x_ref[:, axis], np.interp(times, arrival, points[:, axis]), atol=1e-12)
+        inside = (times > 0) & (times < arrival[-1])
+        segment = np.searchsorted(arrival, times[inside], side="right") - 1
+        d = np.diff(points, axis=0)[segment]
+        heading = np.array([math.atan2(dy, dx) for dx, dy in d])
+        np.testing.assert_allclose(np.cos(x_ref[inside, 2]), np.cos(heading), atol=1e-12)
+        np.testing.assert_allclose(np.sin(x_ref[inside, 2]), np.sin(heading), atol=1e-12)
+        np.testing.assert_array_equal(u_ref[:, 0], np.where(times < arrival[-1], sc.task.speed, 0.0))
+        for k, t in enumerate(times):
+            one_x, one_u = reference(sc, np.array([t]))
+            assert np.array_equal(one_x[0], x_ref[k]) and np.array_equal(one_u[0], u_ref[k]), (name, t)

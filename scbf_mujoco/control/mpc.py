@@ -194,6 +194,8 @@ class StochasticCbfMpc:
         p_start = self.parameters(np.array(self.scenario.x0), 0.0, self.theta0, self._default_obstacles(0.0))
         warm_up = (np.asarray(self.ocp.initial_guess(p_start)).ravel(), p_start)
         self._outputs = InPlace(self.ocp.outputs)
+        # the chance record's two functions, called at every step on NumPy buffers
+        self._chance = None if self.ocp.chance is None else (InPlace(self.ocp.chance), InPlace(self.ocp.condition0))
         self._plan(*warm_up)                       # first calls are slow; not inside a deadline
         self._sigma_hat = warm_up[0][self.ocp.state_index[0][NX:]]    # Sigma_0 = Sigma_hat of (21c)
         self.solvers: dict[str, BoundedSolver] = {
@@ -535,16 +537,17 @@ class StochasticCbfMpc:
         ACTIVE_RESIDUAL: there the plan itself gave the promise up (no input met (21d))."""
         if self.ocp.chance is None or not solution.stats.success:
             return None
-        values, stds = self.ocp.chance(solution.w, solution.p)
+        chance, condition0 = self._chance
+        chance(w=solution.w, p=solution.p)
+        planned, std = chance.dense("values")[0], chance.dense("stds")[0]
         x_next = np.asarray(x_next, dtype=float).reshape(NX).copy()
         x0 = solution.p[:NX]
         x_next[2] += 2 * np.pi * np.round((x0[2] - x_next[2]) / (2 * np.pi))        # same branch as the plan
-        realised = np.asarray(self.ocp.condition0(x0, x_next, solution.p)).ravel()
+        realised = condition0(x0=x0, x1=x_next, p=solution.p)["values"].copy()
         rows = self.ocp.cbf_index[0]
         _, _, _, slots, beta, _ = self.ocp.unpack_parameters(solution.p)
         used = slots[:, 5]
         active = (solution.g[rows] <= ACTIVE_RESIDUAL) | (solution.lam_g[rows] < -ACTIVE_MULTIPLIER)
-        planned, std = np.asarray(values)[0], np.asarray(stds)[0]
         slack_used = planned - beta * std < -ACTIVE_RESIDUAL
         speed = np.full(planned.shape, np.hypot(*(x_next[:2] - x0[:2])) / self.scenario.Ts)
         return np.vstack([planned, realised, std, active & (used > 0), used, slack_used & (used > 0), speed])

@@ -8,11 +8,26 @@ and zero reference input.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from .scenario import Scenario
+
+
+@functools.lru_cache(maxsize=64)
+def _path(task) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A tracking task's segments, computed once per task (a reference is asked for several times
+    at every control step): waypoints, segment vectors and lengths, headings, arrival times."""
+    points = np.asarray(task.waypoints, dtype=float)
+    seg = np.diff(points, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    headings = np.unwrap([math.atan2(dy, dx) for dx, dy in seg.tolist()])    # libm: sim/geometry.py
+    arrival = np.concatenate([[0.0], np.cumsum(seg_len)]) / task.speed
+    for array in (points, seg, seg_len, headings, arrival):
+        array.flags.writeable = False                 # shared by every later call
+    return points, seg, seg_len, headings, arrival
 
 
 def reference(scenario: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -25,11 +40,15 @@ def reference(scenario: Scenario, times: np.ndarray) -> tuple[np.ndarray, np.nda
         heading = math.atan2(float(goal[1] - start[1]), float(goal[0] - start[0]))   # libm: sim/geometry.py
         x_ref = np.tile([goal[0], goal[1], heading], (times.size, 1))
         return x_ref, np.zeros((times.size, 2))
-    points = np.asarray(task.waypoints, dtype=float)
-    seg = np.diff(points, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1)
-    headings = np.unwrap([math.atan2(dy, dx) for dx, dy in seg.tolist()])    # libm: sim/geometry.py
-    arrival = np.concatenate([[0.0], np.cumsum(seg_len)]) / task.speed
+    points, seg, seg_len, headings, arrival = _path(task)
+    if times.size == 1:                   # the common call, once per control step: the same IEEE operations
+        time_ = float(times[0])
+        t_clip = min(max(time_, 0.0), float(arrival[-1]))
+        i = min(max(int(np.searchsorted(arrival, t_clip, side="right")) - 1, 0), len(seg) - 1)
+        frac = (t_clip - float(arrival[i])) * task.speed / float(seg_len[i])
+        (px, py), (sx, sy) = points[i].tolist(), seg[i].tolist()
+        return (np.array([[px + frac * sx, py + frac * sy, float(headings[i])]]),
+                np.array([[task.speed if time_ < arrival[-1] else 0.0, 0.0]]))
     t = np.clip(times, 0.0, arrival[-1])
     idx = np.clip(np.searchsorted(arrival, t, side="right") - 1, 0, len(seg) - 1)
     frac = (t - arrival[idx]) * task.speed / seg_len[idx]
