@@ -123,7 +123,6 @@ class ScbfEnv(gym.Env):
         self._use_world(build_world(self.scenario))
         self.layout_seed: int | None = None     # the seed of the current generated layout
         self.rebuild_ms: list[float] = []       # MjSpec recompiles of generated layouts
-        self.substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
         self.footprint = self.world.geometry.footprint_radius
         self._wheel_step = (self.scenario.physics.wheel_accel * self.model.opt.timestep
                             / self.world.geometry.wheel_radius)
@@ -153,11 +152,11 @@ class ScbfEnv(gym.Env):
             mujoco.mjtState.mjSTATE_MOCAP_POS.value if self._moving else 0)
         n_state = mujoco.mj_stateSize(self.model, self._state_spec)
         n_control = mujoco.mj_stateSize(self.model, self._control_spec)
-        substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
+        self.substeps = int(round(self.scenario.Ts / self.model.opt.timestep))
         self._state0 = np.empty((1, n_state))
-        self._controls = np.empty((1, substeps, n_control))
-        self._states = np.empty((1, substeps, n_state))
-        self._sensed = np.empty((1, substeps, self.model.nsensordata))
+        self._controls = np.empty((1, self.substeps, n_control))
+        self._states = np.empty((1, self.substeps, n_state))
+        self._sensed = np.empty((1, self.substeps, self.model.nsensordata))
         if not hasattr(self, "_rollout"):
             self._rollout = mj_rollout.Rollout(nthread=0)
         if self._renderer is not None:
