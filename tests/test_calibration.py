@@ -20,9 +20,9 @@ from scbf_mujoco.sim.geometry import reference_error
 
 SLOW_OK = {"compiled": False, "deadline_ms": 5000.0, "isolate": False}   # solutions, not timing
 DRAWS = 10_000
-# path planning as far as past both obstacles (x = 1.8 and 3.5 m; the goal is at 5 m): where the
-# chance constraint is active, at half the episode
-PASSING = load("path_planning").replace(episode_steps=60)
+# path planning as far as past both obstacles (x = 1.8 and 3.5 m, passed by steps 20 and 40; the
+# goal is at 5 m): the chance constraint is active between them
+PASSING = load("path_planning").replace(episode_steps=45)
 
 
 def closed_loop_step(ctrl: StochasticCbfMpc) -> ca.Function:
@@ -190,8 +190,8 @@ def test_a_cell_splits_its_active_pairs_by_slack_and_by_whether_the_robot_moved(
     met without slack plus those with it are all of them, and the moving ones are those whose
     robot covered at least MOVING_SPEED x Ts over the step."""
     seeds = [1, 2, 3]                                           # 4 active pairs, 3 of them violated
-    row = calibration.study_cell(PASSING, "scbf-onestep", 0.3, seeds, workers=1)
     episodes = calibration.play(PASSING.replace(epsilon=0.3), "scbf-onestep", seeds, workers=1)
+    row = calibration.cell_row(PASSING.replace(epsilon=0.3), "scbf-onestep", None, episodes)
     active = violated = moving = moving_violated = 0
     for ep in episodes:
         speed = np.hypot(*(np.diff(ep.poses[:, :2], axis=0).T)) / PASSING.Ts
@@ -276,7 +276,9 @@ def test_a_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds(tmp_path,
     """Two small rounds of the default method (monotone, bound clustered by episode) and of the
     logistic one: each round's beta is the previous proposal, within the step bounds; the fitted
     beta is finite and in [0, BETA_MAX]. A fit stopped after its first round and started again
-    plays only the second, and ends with the same record."""
+    plays only the second, and ends with the same record. The monotone fit keeps every round's
+    bound and plays its model's root; with no active pair it takes less margin; the benchmark's
+    cache hands its record back and refuses another method's."""
     progress = tmp_path / "fit.rounds.json"
     how = {} if method is None else {"method": method, "bound": "pairs"}
     record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=print, progress=progress, **how)
@@ -309,6 +311,33 @@ def test_a_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds(tmp_path,
     assert [row.split(" | ")[1] for row in rows] == ["0", "1", "fitted"]
     assert f"| {first['beta']:.3f} | {first['violations']} / {first['active_pairs']} (" in rows[0]
     assert f"**{record['beta']:.3f}**" in rows[2]
+    if method is None:
+        monotone_fit_checks(record, tmp_path)
+
+
+def monotone_fit_checks(record: dict, tmp_path) -> None:
+    first, second = record["rounds"]
+    for r in record["rounds"]:
+        bound = np.array(r["upper"])
+        assert bound.ndim == 2 and np.all(np.diff(bound[:, 1]) <= 1e-12)
+    grid, upper = np.array(second["upper"]).T
+    if np.isfinite(second["root"]):
+        assert record["beta"] == pytest.approx(second["root"])
+        assert calibration.monotone_root(grid, upper, 0.2)[0] == pytest.approx(second["root"])
+    start = PASSING.replace(episode_steps=3)            # three steps from the start: no active pair yet
+    empty = calibration.fit(start, 0.2, episodes=1, rounds=2, workers=1, log=print, method="monotone")
+    assert [r["active_pairs"] for r in empty["rounds"]] == [0, 0] and empty["rounds"][0]["upper"] == []
+    assert empty["rounds"][1]["beta"] == pytest.approx(empty["rounds"][0]["beta"] / 2)   # less margin
+    from scbf_mujoco.problem.files import write_json
+
+    cache = tmp_path / "cache"
+    calibration.fit_path(cache, PASSING.name, 0.2).parent.mkdir(parents=True)
+    write_json(calibration.fit_path(cache, PASSING.name, 0.2), record)
+    found = calibration.cached_fit(cache, PASSING, 0.2, 6, 1, print, 2, method="monotone", bound="episodes")
+    assert json.dumps(found) == json.dumps(record)          # NaN roots compare as text
+    assert json.dumps(calibration.cached_fit(cache, PASSING, 0.2, 6, 1, print, 2)) == json.dumps(record)  # default
+    with pytest.raises(ValueError, match="by method monotone, bound episodes; this run asks for frequency, pairs"):
+        calibration.cached_fit(cache, PASSING, 0.2, 6, 1, print, 2, method="frequency", bound="pairs")
 
 
 def test_the_monotone_model_is_scipys_isotonic_regression_and_its_bound_finds_a_known_root():
@@ -350,37 +379,6 @@ def test_the_monotone_model_is_scipys_isotonic_regression_and_its_bound_finds_a_
     assert calibration.monotone_root(np.array([2.0, 3.0]), np.array([0.05, 0.01]), 0.1) == (2.0, "below")
     nan_root, above = calibration.monotone_root(np.array([2.0]), np.array([0.3]), 0.1)
     assert np.isnan(nan_root) and above == "above"
-
-
-def test_a_monotone_fit_plays_its_models_root_and_says_its_method(tmp_path):
-    """Two small rounds of the monotone method in MuJoCo: the second round plays the first one's
-    proposal, the record names its method and keeps every round's bound."""
-    record = calibration.fit(PASSING, 0.2, episodes=4, rounds=2, workers=1, log=print, method="monotone",
-                             bound="episodes", progress=tmp_path / "fit.rounds.json")
-    first, second = record["rounds"]
-    assert record["method"] == "monotone" and record["bound"] == "episodes"
-    assert second["beta"] == first["next_beta"]
-    assert first["beta"] / 2 <= first["next_beta"] <= 2 * first["beta"] + 0.5
-    for r in record["rounds"]:
-        bound = np.array(r["upper"])
-        assert bound.ndim == 2 and np.all(np.diff(bound[:, 1]) <= 1e-12)
-    grid, upper = np.array(second["upper"]).T
-    if np.isfinite(second["root"]):
-        assert record["beta"] == pytest.approx(second["root"])
-        assert calibration.monotone_root(grid, upper, 0.2)[0] == pytest.approx(second["root"])
-    start = PASSING.replace(episode_steps=3)            # three steps from the start: no active pair yet
-    empty = calibration.fit(start, 0.2, episodes=1, rounds=2, workers=1, log=print, method="monotone")
-    assert [r["active_pairs"] for r in empty["rounds"]] == [0, 0] and empty["rounds"][0]["upper"] == []
-    assert empty["rounds"][1]["beta"] == pytest.approx(empty["rounds"][0]["beta"] / 2)   # less margin
-    from scbf_mujoco.problem.files import write_json
-
-    calibration.fit_path(tmp_path, PASSING.name, 0.2).parent.mkdir(parents=True)
-    write_json(calibration.fit_path(tmp_path, PASSING.name, 0.2), record)
-    found = calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2, method="monotone", bound="episodes")
-    assert json.dumps(found) == json.dumps(record)          # NaN roots compare as text
-    assert json.dumps(calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2)) == json.dumps(record)  # default
-    with pytest.raises(ValueError, match="by method monotone, bound episodes; this run asks for frequency, pairs"):
-        calibration.cached_fit(tmp_path, PASSING, 0.2, 4, 1, print, 2, method="frequency", bound="pairs")
 
 
 def test_fit_command_rejects_bad_input_with_one_line(capsys):

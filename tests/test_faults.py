@@ -1,6 +1,8 @@
 """Faults anywhere: a command killed with SIGKILL at a random moment, then run again, leaves the
-same files as a run that was never interrupted (apart from the timing fields); a full disk or a
-read-only output folder stops a run with one line, and loses nothing."""
+same files as a run that was never interrupted (apart from the timing fields), the killed one with
+compiled callbacks and the uninterrupted one with interpreted ones (the same arithmetic, about 2x
+slower, as a slower machine would be: a benchmark and a run over seeds give the same numbers on
+either); a full disk or a read-only output folder stops a run with one line, and loses nothing."""
 
 from __future__ import annotations
 
@@ -22,21 +24,22 @@ from scbf_mujoco.problem.files import EXIT_IO_ERROR
 RNG = np.random.default_rng(20261215)          # the moments of the kills, fixed so a failure repeats
 
 
-def start(args: list[str]) -> subprocess.Popen:
+def start(args: list[str], compiled: bool = False) -> subprocess.Popen:
+    env = {**os.environ, "SCBF_MUJOCO_COMPILE": "1" if compiled else "0"}
     return subprocess.Popen([sys.executable, "-m", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)      # its own process group: the kill takes its workers too
+                            start_new_session=True, env=env)    # its own process group: the kill takes its workers too
 
 
-def finish(args: list[str]) -> None:
-    proc = start(args)
+def finish(args: list[str], compiled: bool = False) -> None:
+    proc = start(args, compiled)
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err.decode()[-2000:]
 
 
-def killed_and_rerun(args: list[str], out: Path, marker: str) -> None:
+def killed_and_rerun(args: list[str], out: Path, marker: str, compiled: bool) -> None:
     """SIGKILL the command and all its processes at a random moment after its first piece of
     work is on disk (``marker``, a glob under ``out``), then run it again to the end."""
-    proc = start(args)
+    proc = start(args, compiled)
     deadline = time.monotonic() + 600
     while not any(out.glob(marker)) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -45,7 +48,7 @@ def killed_and_rerun(args: list[str], out: Path, marker: str) -> None:
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
-    finish(args)
+    finish(args, compiled)
 
 
 @pytest.mark.slow
@@ -59,8 +62,8 @@ def killed_and_rerun(args: list[str], out: Path, marker: str) -> None:
 ], ids=["run-seeds", "benchmark", "soak"])
 def test_a_command_killed_at_a_random_moment_finishes_with_the_same_files(tmp_path, command, marker):
     whole, resumed = tmp_path / "whole", tmp_path / "resumed"
-    killed_and_rerun([*command, "--out", str(resumed)], resumed, marker)
-    finish([*command, "--out", str(whole)])
+    killed_and_rerun([*command, "--out", str(resumed)], resumed, marker, compiled=True)
+    finish([*command, "--out", str(whole)], compiled=False)
     expected = run_results(whole)
     assert expected, "the command wrote no results"
     assert run_results(resumed) == expected

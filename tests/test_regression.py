@@ -68,24 +68,9 @@ def play_cases(floor: float) -> dict[str, np.ndarray]:
     return out
 
 
-@pytest.mark.parametrize("floor", sorted(RECORDINGS))
-def test_closed_loop_and_sensitivities_match_the_recording(floor):
-    recorded = np.load(RECORDINGS[floor])
-    played = play_cases(floor)
-    for name, _, _ in CASES:
-        np.testing.assert_array_equal(played[f"{name}_solvers"], recorded[f"{name}_solvers"])
-        np.testing.assert_allclose(played[f"{name}_poses"], recorded[f"{name}_poses"], rtol=0, atol=1e-6)
-        np.testing.assert_allclose(played[f"{name}_inputs"], recorded[f"{name}_inputs"], rtol=0, atol=1e-6)
-        jac, ref = played[f"{name}_jacobians"], recorded[f"{name}_jacobians"]
-        scale = np.maximum(np.abs(ref).max(axis=(1, 2), keepdims=True), 1.0)     # each step's largest entry
-        assert np.all(np.abs(jac - ref) <= 1e-6 * scale), np.max(np.abs(jac - ref) / scale)
-
-
-@pytest.mark.parametrize("floor", sorted(RECORDINGS))
-def test_the_controller_fed_the_recorded_poses_gives_the_recorded_inputs_and_derivatives(floor):
+def fed_the_recorded_poses(floor: float, recorded) -> None:
     """The controller alone, step by step on the recording's poses (its own warm starts, the
     exploration and the physics left out): the recorded inputs, solvers and d pi / d theta."""
-    recorded = np.load(RECORDINGS[floor])
     for name, seed, _ in CASES:
         sc = load(name)
         sc = sc.replace(controller=dataclasses.replace(sc.controller, noise_speed_floor=floor))
@@ -100,6 +85,28 @@ def test_the_controller_fed_the_recorded_poses_gives_the_recorded_inputs_and_der
             scale = max(np.abs(ref[k]).max(), 1.0)
             assert np.all(np.abs(np.where(ok, jac, 0.0) - ref[k]) <= 1e-6 * scale), (name, k)
         controller.close()
+
+
+@pytest.mark.parametrize("floor", sorted(RECORDINGS))
+def test_closed_loop_and_sensitivities_match_the_recording(floor):
+    """The closed loop against the recording; and the controller fed the recorded poses, which
+    separates the controller from the physics. Where the closed loop's poses are the recorded ones
+    to the last bit, the controller was fed exactly those poses in that order, so its inputs,
+    solvers and derivatives, compared below, are the fed controller's; only where they differ is
+    the controller fed the recording separately (first, so that a failure names its part)."""
+    recorded = np.load(RECORDINGS[floor])
+    played = play_cases(floor)
+    apart = {name: float(np.max(np.abs(played[f"{name}_poses"] - recorded[f"{name}_poses"]))) for name, _, _ in CASES}
+    print("closed-loop poses, largest difference from the recording:", apart)
+    if any(apart.values()):
+        fed_the_recorded_poses(floor, recorded)
+    for name, _, _ in CASES:
+        np.testing.assert_array_equal(played[f"{name}_solvers"], recorded[f"{name}_solvers"])
+        np.testing.assert_allclose(played[f"{name}_poses"], recorded[f"{name}_poses"], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(played[f"{name}_inputs"], recorded[f"{name}_inputs"], rtol=0, atol=1e-6)
+        jac, ref = played[f"{name}_jacobians"], recorded[f"{name}_jacobians"]
+        scale = np.maximum(np.abs(ref).max(axis=(1, 2), keepdims=True), 1.0)     # each step's largest entry
+        assert np.all(np.abs(jac - ref) <= 1e-6 * scale), np.max(np.abs(jac - ref) / scale)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """Same command, same numbers: with the "iterations" budget a run's files do not depend on the
 machine's speed (compiled against interpreted callbacks: the same arithmetic, about 2x slower,
 as a slower machine would be) nor on its load (two busy processes beside it), apart from the
-documented timing fields (:data:`scbf_mujoco.episodes.timing.TIMING_FIELDS`)."""
+documented timing fields (:data:`scbf_mujoco.episodes.timing.TIMING_FIELDS`). A benchmark and a run
+over seeds, compiled against interpreted: ``tests/test_faults.py`` (killed and run again compiled,
+against an uninterrupted interpreted run)."""
 
 from __future__ import annotations
 
@@ -56,18 +58,6 @@ def test_the_main_command_gives_the_same_files_on_a_slow_and_a_busy_machine(tmp_
         assert files[name] == files["compiled"], name
     metrics = files["compiled"]["metrics.json"]
     assert metrics["controllers"]["nominal"]["solver_health"]["net_cuts"] == 0
-
-
-@pytest.mark.slow
-def test_a_benchmark_cell_and_two_learning_seeds_are_the_same_compiled_and_interpreted(tmp_path):
-    for name, compiled in (("compiled", True), ("interpreted", False)):
-        command(["scbf_mujoco.benchmark", "--scenarios", "tracking", "--controllers", "scbf-cantelli,cbf",
-                 "--episodes", "2", "--workers", "2", "-q", "--out", str(tmp_path / name / "bench")], compiled)
-        command(["scbf_mujoco.run", "tracking", *SHORT, "--seeds", "1-2", "--workers", "2",
-                 "--out", str(tmp_path / name / "seeds")], compiled)
-    compiled, interpreted = run_results(tmp_path / "compiled"), run_results(tmp_path / "interpreted")
-    assert any(k.startswith("bench/cells/") for k in compiled) and any(k.startswith("seeds/seed-2") for k in compiled)
-    assert compiled == interpreted
 
 
 @pytest.mark.slow

@@ -591,13 +591,22 @@ def validated_beta(history: list[dict]) -> float:
 def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers: int, beta: float | None = None,
                theta: np.ndarray | None = None) -> dict:
     """One row of the calibration study: ``controller`` on ``scenario`` at ``eps`` (module doc)."""
-    from ..episodes.metrics import clustered_interval, summarise, wilson_interval
     from ..problem.scenario import load
 
     started = time.perf_counter()
     sc = load(scenario).replace(epsilon=eps)
     options = {} if beta is None else {"beta": beta}
-    episodes = play(sc, controller, seeds, workers, theta, **options)
+    row = cell_row(sc, controller, beta, play(sc, controller, seeds, workers, theta, **options))
+    row["wall_s"] = time.perf_counter() - started
+    return row
+
+
+def cell_row(scenario, controller: str, beta: float | None, episodes: list) -> dict:
+    """The study row of ``controller``'s ``episodes`` on ``scenario`` (its eps the cell's), without
+    its wall time."""
+    from ..episodes.metrics import clustered_interval, summarise, wilson_interval
+
+    sc, eps = scenario, scenario.epsilon
     pairs = chance_pairs(episodes)
     by_episode = active_counts_by_episode(pairs, len(episodes))
     violated = pairs["realised"] < 0
@@ -626,7 +635,6 @@ def study_cell(scenario, controller: str, eps: float, seeds: list[int], workers:
     keep = ("failure_rate", "failure_rate_ci95", "success_rate", "success_rate_ci95", "time_to_goal",
             "final_distance", "tracking_rmse", "solver_health")
     row.update({k: metrics[k] for k in keep if k in metrics})
-    row["wall_s"] = time.perf_counter() - started
     return row
 
 
