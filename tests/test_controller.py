@@ -1,5 +1,7 @@
 """The stochastic CBF-MPC against independent references: scipy, Monte Carlo, finite differences."""
 
+import os
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -418,3 +420,30 @@ def test_parameter_vector_packs_and_unpacks(planner):
     np.testing.assert_array_equal(obstacles_s.T, obstacles)
     assert beta_s.item() == beta
     np.testing.assert_array_equal(theta_s.ravel(), theta)
+
+
+def test_processes_that_need_one_library_at_once_compile_it_once(tmp_path):
+    """Four processes ask for the same uncached library together (as the workers of one run do):
+    one compiles it, the others wait for it, and all load it."""
+    import subprocess
+    import sys
+
+    script = (
+        "import casadi as ca\n"
+        "from scbf_mujoco.control import codegen\n"
+        "def build():\n"
+        "    x = ca.SX.sym('x', 40)\n"
+        "    y = x\n"
+        "    for k in range(60):\n"
+        "        y = ca.sin(y * 1.01 + k) + ca.cos(ca.mtimes(ca.DM.ones(40, 40), y) / 40)\n"
+        "    return ca.Function('busy', [x], [ca.sum1(y), ca.jacobian(ca.sum1(y), x)])\n"
+        "f = codegen.compiled_function_of('busy', b'one-library-test', build)\n"
+        "print(float(f(ca.DM.ones(40))[0]))\n")
+    env = {**os.environ, "SCBF_MUJOCO_CACHE": str(tmp_path), "SCBF_MUJOCO_COMPILE": "1"}
+    procs = [subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    results = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [err[-1000:] for _, err in results]
+    assert len({out for out, _ in results}) == 1 and np.isfinite(float(results[0][0]))
+    assert sum("compiling busy once" in err for _, err in results) == 1
+    assert len(list(tmp_path.glob("busy_*.so"))) == 1

@@ -12,6 +12,7 @@ of the cache key).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -90,6 +91,28 @@ def _cached_build(prefix: str, material: bytes, write_source, quiet: bool) -> Pa
     library = directory / f"{prefix}_{cache_key(material, flags)}.so"
     if library.exists():
         return library
+    with _one_compiler(library):
+        if not library.exists():             # the process that held the lock compiled it
+            _generate_and_compile(prefix, write_source, library, directory, flags, quiet)
+    return library
+
+
+@contextlib.contextmanager
+def _one_compiler(library: Path):
+    """Hold ``library``'s lock file: processes that need the same library at once (workers of one
+    run, two runs sharing the cache) wait for the first one's compile instead of each compiling it."""
+    try:
+        import fcntl
+    except ImportError:                      # no POSIX locks: each compiles, atomic_path keeps it whole
+        yield
+        return
+    with open(library.with_name(library.name + ".lock"), "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+
+
+def _generate_and_compile(prefix: str, write_source, library: Path, directory: Path, flags: list[str],
+                          quiet: bool) -> None:
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         cwd = os.getcwd()
         os.chdir(tmp)                      # CasADi writes generated files into the cwd
@@ -105,7 +128,6 @@ def _cached_build(prefix: str, material: bytes, write_source, quiet: bool) -> Pa
             # One temporary name per process: two may compile the same library at once.
             with atomic_path(library, suffix=f".{os.getpid()}.tmp") as partial:   # never half-written
                 _compile(source, partial, flags)
-    return library
 
 
 def _compile(source: Path, library: Path, flags: list[str]) -> None:
