@@ -87,6 +87,12 @@ def fed_the_recorded_poses(floor: float, recorded) -> None:
         controller.close()
 
 
+def pose_gap(played: np.ndarray, recorded: np.ndarray) -> float:
+    """The largest difference of two pose sequences; infinite where their lengths differ (an
+    episode that ended at another step)."""
+    return float(np.max(np.abs(played - recorded))) if played.shape == recorded.shape else float("inf")
+
+
 @pytest.mark.parametrize("floor", sorted(RECORDINGS))
 def test_closed_loop_and_sensitivities_match_the_recording(floor):
     """The closed loop against the recording; and the controller fed the recorded poses, which
@@ -96,7 +102,7 @@ def test_closed_loop_and_sensitivities_match_the_recording(floor):
     the controller fed the recording separately (first, so that a failure names its part)."""
     recorded = np.load(RECORDINGS[floor])
     played = play_cases(floor)
-    apart = {name: float(np.max(np.abs(played[f"{name}_poses"] - recorded[f"{name}_poses"]))) for name, _, _ in CASES}
+    apart = {name: pose_gap(played[f"{name}_poses"], recorded[f"{name}_poses"]) for name, _, _ in CASES}
     print("closed-loop poses, largest difference from the recording:", apart)
     if any(apart.values()):
         fed_the_recorded_poses(floor, recorded)
