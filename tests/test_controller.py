@@ -447,3 +447,39 @@ def test_processes_that_need_one_library_at_once_compile_it_once(tmp_path):
     assert len({out for out, _ in results}) == 1 and np.isfinite(float(results[0][0]))
     assert sum("compiling busy once" in err for _, err in results) == 1
     assert len(list(tmp_path.glob("busy_*.so"))) == 1
+
+
+def test_the_interpreted_policy_jacobian_is_built_once_and_loaded_from_the_cache(tmp_path, monkeypatch):
+    """Built once, the interpreted KKT derivative (34) is kept in the cache serialized; the next
+    controller loads it without building the KKT system and gets the same derivative to the last
+    bit; a damaged file is built again, and a cache that cannot be written costs only the build."""
+    from scbf_mujoco.control import sensitivity
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("SCBF_MUJOCO_CACHE", str(cache))
+    built = StochasticCbfMpc("tracking", compiled=False)
+    solution = built.solve(np.array([0.3, 0.2, 0.1]), 0.0)
+    built.prepare_sensitivity()
+    stored = list(cache.glob("policy_jacobian_*.casadi"))
+    assert len(stored) == 1
+    expected = built.policy_jacobian_of(solution)[0]
+    assert np.all(np.isfinite(expected)) and np.abs(expected).max() > 0
+
+    def derivative(where, *, builds: bool) -> np.ndarray:
+        controller = StochasticCbfMpc("tracking", compiled=False)
+        with monkeypatch.context() as patch:
+            patch.setenv("SCBF_MUJOCO_CACHE", str(where))
+            if not builds:
+                def no_build(ocp):
+                    raise AssertionError("the KKT system was built, not loaded")
+                patch.setattr(sensitivity, "_jacobian_function", no_build)
+            controller.prepare_sensitivity()
+        return controller.policy_jacobian_of(solution)[0]
+
+    np.testing.assert_array_equal(derivative(cache, builds=False), expected)
+    stored[0].write_bytes(stored[0].read_bytes()[:1000])            # damaged
+    np.testing.assert_array_equal(derivative(cache, builds=True), expected)
+    np.testing.assert_array_equal(derivative(cache, builds=False), expected)   # written whole again
+    (tmp_path / "a-file").write_text("")
+    unwritable = tmp_path / "a-file" / "cache"                      # no folder can be made there
+    np.testing.assert_array_equal(derivative(unwritable, builds=True), expected)

@@ -179,6 +179,27 @@ def compiled_function_of(name: str, material: bytes, build, quiet: bool = False)
     return ca.external(name, str(library))
 
 
+def stored_function_of(name: str, material: bytes, build) -> ca.Function:
+    """The function ``name`` that ``material`` identifies, for interpreted use: built by ``build()``
+    once per machine and kept in the cache serialized. Loading it takes a fifth of building it
+    (0.5 s against 2.7 s for the policy Jacobian (34) of tracking, whose merging of common
+    subexpressions is what costs) and gives the same function, to the last bit. Where the cache
+    cannot be written, the function is built each time."""
+    path = cache_dir() / f"{name}_{cache_key(material, [])}.casadi"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with _one_compiler(path):            # processes that need it at once: one builds, the others load
+            if path.exists():
+                with contextlib.suppress(RuntimeError):          # unreadable (another CasADi?): built again
+                    return ca.Function.load(str(path))
+            function = build()
+            with atomic_path(path, suffix=f".{os.getpid()}.tmp") as partial:   # never half-written
+                function.save(str(partial))
+            return function
+    except OSError:                          # a read-only or full cache: nothing kept, nothing lost
+        return build()
+
+
 def nlp_identity(solver: ca.Function) -> bytes:
     """What determines an nlpsol's problem: its oracle (x, p -> f, g), serialized."""
     return solver.oracle().serialize().encode()

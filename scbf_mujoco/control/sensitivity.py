@@ -65,18 +65,19 @@ class PolicySensitivity:
     def __init__(self, ocp: Ocp, degenerate_tol: float = 1e-5, compiled: bool = False,
                  identity: bytes | None = None):
         """``identity``: what determines the NLP (its serialized oracle; default: serialized here
-        from the OCP); with ``compiled``, a library in the cache is found from it without building
-        the symbolic KKT system (seconds of common-subexpression merging)."""
+        from the OCP). It finds the function in the cache without building the symbolic KKT system
+        (seconds of common-subexpression merging): with ``compiled`` a library, without it the
+        function serialized."""
         self.ocp = ocp
         self.degenerate_tol = degenerate_tol
+        if identity is None:
+            identity = ca.Function("nlp", [ocp.w, ocp.p], [ocp.f, ocp.g]).serialize().encode()
+        material = (SENSITIVITY_RECIPE + identity + ocp.outputs.serialize().encode()
+                    + repr((ocp.theta_offset, ocp.theta_layout.size, NU)).encode())
         if compiled:
-            if identity is None:
-                identity = ca.Function("nlp", [ocp.w, ocp.p], [ocp.f, ocp.g]).serialize().encode()
-            material = (SENSITIVITY_RECIPE + identity + ocp.outputs.serialize().encode()
-                        + repr((ocp.theta_offset, ocp.theta_layout.size, NU)).encode())
             self._jacobian = codegen.compiled_function_of("policy_jacobian", material, lambda: _jacobian_function(ocp))
         else:
-            self._jacobian = _jacobian_function(ocp)
+            self._jacobian = codegen.stored_function_of("policy_jacobian", material, lambda: _jacobian_function(ocp))
         self._call = InPlace(self._jacobian)
         self.n_theta = ocp.theta_layout.size
 
