@@ -104,7 +104,8 @@ def _stopped_by(proc: subprocess.Popen, out: Path, fault: str, disk: Path) -> No
     else:
         subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
     _, err = proc.communicate(timeout=600)
-    message = err.decode().strip().splitlines()
+    # one line, besides the notices of a first compile (an empty cache) that came before the fault
+    message = [line for line in err.decode().strip().splitlines() if not line.startswith("scbf_mujoco: compiling ")]
     assert proc.returncode == EXIT_IO_ERROR, err.decode()[-2000:]
     assert len(message) == 1 and "Traceback" not in message[0], message
     assert str(out) in message[0] and "--resume" in message[0], message[0]
@@ -127,11 +128,12 @@ def test_a_full_disk_or_a_read_only_folder_stops_a_run_with_one_line_and_loses_n
         pytest.skip("mounting a small tmpfs needs root (CI runs as root)")
     try:
         out = disk / "run"
-        _stopped_by(start([*RUN, "--out", str(out)]), out, "full disk", disk)
-        _stopped_by(start([*RUN, "--resume", str(out)]), out, "read-only folder", disk)
-        finish([*RUN, "--resume", str(out)])
+        # compiled callbacks: half the time of interpreted ones, and the same files (the kill test)
+        _stopped_by(start([*RUN, "--out", str(out)], compiled=True), out, "full disk", disk)
+        _stopped_by(start([*RUN, "--resume", str(out)], compiled=True), out, "read-only folder", disk)
+        finish([*RUN, "--resume", str(out)], compiled=True)
         whole = tmp_path / "whole"
-        finish([*RUN, "--out", str(whole)])
+        finish([*RUN, "--out", str(whole)], compiled=True)
         assert run_results(out) == run_results(whole)
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
