@@ -6,9 +6,11 @@ random noise seeds, and theta drawn near its initial values (``--theta near``: t
 realistic case, each entry within about 20% of its scale of theta0, which covers what the
 shipped scenarios learn) or uniformly anywhere in its bounds (``--theta anywhere``, the
 default: the adversarial case, where the projected DPG step may put it). Expected: no exception, no NaN, no
-step past its deadline. Every episode's outcome is appended to ``episodes.jsonl``
-as it ends (an interrupted soak keeps what it did); ``soak.json`` holds the counts
-of each solver outcome, the solve-time median, p99 and max, and the wall time.
+step past its deadline that a stall of the machine does not explain. Every episode's outcome is appended to
+``episodes.jsonl`` as it ends (an interrupted soak keeps what it did), with its late steps; one probe per core
+appends the machine's stalls to ``stalls.jsonl`` meanwhile (:mod:`scbf_mujoco.episodes.stalls`); ``soak.json``
+holds the counts of each solver outcome, the solve-time median, p99 and max, the late steps that stalls
+explain and each one they do not, and the wall time.
 
 Episode i of a suite with scenarios S and noise scales A uses scenario ``S[i % len(S)]``,
 noise scale ``A[(i // len(S)) % len(A)]`` and seed
@@ -100,13 +102,25 @@ def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wal
         if ep.layout_seed is not None:
             record["obstacles"] = len(ep.obstacles)
         solve_ms = [s.solve_ms for s in ep.stats]
+        misses = [[k, s.started, s.solve_ms, s.deadline_ms] for k, s in enumerate(ep.stats) if s.deadline_missed]
         finite = bool(np.all(np.isfinite(ep.poses)) and np.all(np.isfinite(ep.inputs)))
         record.update(ok=True, steps=len(ep.stats), nan=not finite, failed=ep.metrics["failed"],
-                      health=ep.metrics["solver_health"], solve_ms=solve_ms)
+                      health=ep.metrics["solver_health"], solve_ms=solve_ms, misses=misses)
     except Exception as err:           # a soak records what breaks instead of stopping
         record.update(ok=False, error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc())
     record["wall_s"] = time.perf_counter() - started
     return record
+
+
+def late_steps(records: list[dict], stalls: list[tuple[float, float]]) -> dict:
+    """The late steps of ``records`` against the machine's stalls: how many a stall explains,
+    and each one that none does (module doc of :mod:`scbf_mujoco.episodes.stalls`)."""
+    from .episodes.stalls import explained, stall_summary
+    late = [(r["index"], r["scenario"], *m) for r in records if r.get("ok") for m in r.get("misses", [])]
+    unexplained = [{"episode": i, "scenario": name, "step": k, "solve_ms": ms}
+                   for i, name, k, started, ms, deadline in late if not explained(started, ms, deadline, stalls)]
+    return {"machine": stall_summary(stalls), "late_steps": len(late),
+            "late_steps_in_machine_stalls": len(late) - len(unexplained), "late_steps_unexplained": unexplained}
 
 
 def summarise(records: list[dict], wall_s: float) -> dict:
@@ -198,10 +212,15 @@ def main(argv: list[str] | None = None) -> int:
                 tqdm.write(f"episode {record['index']}: {record['error']}", file=sys.stderr)
 
         from .episodes.runner import run_tasks
+        from .episodes.stalls import StallProbe
 
-        run_tasks([(c.index, run_case, (c, a.episode_steps, a.clock, a.theta)) for c in todo], a.workers,
-                  on_done=lambda index, record: keep(record), pin_cores=True)
-    summary = summarise(sorted(records, key=lambda r: r["index"]), time.perf_counter() - started)
+        with StallProbe(out / "stalls.jsonl"):         # what the machine did meanwhile (appended on resume)
+            run_tasks([(c.index, run_case, (c, a.episode_steps, a.clock, a.theta)) for c in todo], a.workers,
+                      on_done=lambda index, record: keep(record), pin_cores=True)
+    records.sort(key=lambda r: r["index"])
+    summary = summarise(records, time.perf_counter() - started)
+    from .episodes.stalls import read_stalls
+    summary["stalls"] = late_steps(records, read_stalls(out / "stalls.jsonl"))
     summary.update(seed=a.seed, suite=a.suite, theta=a.theta, workers=a.workers, episode_steps=a.episode_steps,
                    clock=a.clock)
     from .problem.files import write_json
@@ -210,8 +229,16 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({k: v for k, v in summary.items() if k != "errors"}, indent=2))
     for e in summary["errors"]:
         print("error:", e, file=sys.stderr)
-    # a deadline binds only under the wall clock; under the other budgets a solve may take longer by design
-    missed = summary["solver_health"]["deadline_misses"] if a.clock == "wall" else 0
+    # A deadline binds only under the wall clock (under the other budgets a solve may take longer
+    # by design), and only where the machine ran the controller: a late step inside a stall of
+    # the machine is reported, not failed.
+    late = summary["stalls"]
+    if late["late_steps"]:
+        from .episodes.stalls import STALL_MS
+        print(f"late steps: {late['late_steps']}, {late['late_steps_in_machine_stalls']} of them inside stalls of "
+              f"the machine ({late['machine']['count']} stalls of over {STALL_MS:g} ms, the longest "
+              f"{late['machine']['max_ms']:.0f} ms); the others are in soak.json", file=sys.stderr)
+    missed = len(late["late_steps_unexplained"]) if a.clock == "wall" else 0
     bad = summary["exceptions"] or summary["episodes_with_nan"] or missed
     return 1 if bad else 0
 

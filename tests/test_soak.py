@@ -16,6 +16,10 @@ def test_a_small_soak_runs_on_two_workers_and_resumes(tmp_path, capsys):
     assert all(r["ok"] and not r["nan"] and r["steps"] == 4 for r in records)
     summary = json.loads((tmp_path / "soak.json").read_text())
     assert summary["exceptions"] == 0 and summary["solver_health"]["solves"] == 16
+    stalls = summary["stalls"]                               # the machine measured beside it
+    assert stalls["late_steps"] == sum(len(r["misses"]) for r in records)
+    assert stalls["late_steps_in_machine_stalls"] + len(stalls["late_steps_unexplained"]) == stalls["late_steps"]
+    assert (tmp_path / "stalls.jsonl").is_file() and stalls["machine"]["count"] >= 0
     assert sorted({r["scenario"] for r in records}) == ["path_planning", "tracking"]
     first = (tmp_path / "episodes.jsonl").read_text()
     assert soak.main(args) == 0                               # all recorded: nothing runs again

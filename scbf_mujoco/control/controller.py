@@ -26,8 +26,10 @@ class SolveStats:
     ``attempt_iterations``; ``timeouts`` counts the ones cut off at their time limit, and
     ``net_cuts`` those of them cut by the CPU-time net of the "iterations" budget (the one
     thing that can still make two runs of a seed differ). ``solve_ms`` is the whole call,
-    parameters to plan; ``deadline_missed`` says whether it took longer than ``deadline_ms``
-    (both timing fields: they differ from run to run)."""
+    parameters to plan; ``deadline_missed`` says whether it took longer than ``deadline_ms``;
+    ``started`` is when the call began on ``time.perf_counter`` (CLOCK_MONOTONIC on Linux, one
+    clock for every process, so a soak can set a late step beside what the machine did then).
+    All three are timing fields: they differ from run to run."""
 
     solve_ms: float
     iterations: int
@@ -42,6 +44,7 @@ class SolveStats:
     net_cuts: int = 0
     deadline_ms: float = float("inf")
     deadline_missed: bool = False
+    started: float = float("nan")
 
 
 HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "net_cuts", "previous_plan",

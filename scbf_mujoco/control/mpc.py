@@ -382,7 +382,7 @@ class StochasticCbfMpc:
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver=result.solver,
                            fallback=result.solver != self._order[0], success=True,
                            max_slack=float(slacks.max()) if slacks.size else 0.0,
-                           deadline_missed=solve_ms > self.deadline_ms, **summary)
+                           deadline_missed=solve_ms > self.deadline_ms, started=start, **summary)
         return Solution(poses=poses, inputs=inputs, covariances=vech_to_matrix(sigmas), slacks=slacks,
                         stats=stats, w=w, lam_g=result.lam_g, p=p, g=result.g)
 
@@ -439,7 +439,7 @@ class StochasticCbfMpc:
         solve_ms = 1000 * (time.perf_counter() - start)
         stats = SolveStats(solve_ms=solve_ms, iterations=iterations, status=status, solver="previous_plan",
                            fallback=True, success=False, max_slack=float("nan"),
-                           deadline_missed=solve_ms > self.deadline_ms, **summary)
+                           deadline_missed=solve_ms > self.deadline_ms, started=start, **summary)
         return Solution(poses=poses, inputs=inputs, covariances=covariances, slacks=slacks, stats=stats,
                         w=w, lam_g=np.zeros(self.ocp.g.numel()), p=p, g=np.full(self.ocp.g.numel(), np.nan))
 

@@ -23,6 +23,8 @@ TIMING_FIELDS = frozenset({
     "learning_wall_s",     # a learning seed's wall time (the multi-seed protocol)
     "deadline_misses",     # steps past their deadline on the wall clock
     "solve_ms",            # a soak record's per-step solve times
+    "misses",              # a soak record's late steps: [step, started, solve_ms]
+    "stalls",              # a soak's machine stalls and the late steps they explain (episodes/stalls.py)
     # not timings, but of the invocation rather than of the numbers (benchmark.json):
     "command",             # the command line as typed (its --out differs between two runs compared)
     "computed_cells",      # how many cells this invocation ran (fewer when it resumed)

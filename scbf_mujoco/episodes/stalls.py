@@ -1,0 +1,108 @@
+"""Machine stalls: times when this machine ran none of a core's work, measured beside a soak.
+
+A controller under the wall clock can only be as punctual as the machine lets it be. On this
+project's 2-core VM, a soak on both cores saw a few steps per 10,000 take ~100 ms instead of
+4-70 ms, and in those steps neither the controller's process nor its solver ran for 50-100 ms
+(its CPU clock hardly advanced, it switched context once or twice). A probe that does nothing
+but sleep 1 ms at a time, one per core at the controller's priority, saw the same ~100 ms gaps
+at the same rate (10 in 120 s), while the kernel counted 60x more steal time than at rest; with
+one soak worker (about one core busy), neither the probe nor the soak saw any gap over 10 ms.
+The host takes the VM's cores away when both are busy. No controller can answer through that,
+so the soak runs this probe and reports each late step beside the stalls that overlap it:
+a late step that a stall explains is the machine's, one that none explains is the controller's.
+
+Times are ``time.perf_counter()``, CLOCK_MONOTONIC on Linux: one clock for every process.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+from pathlib import Path
+
+SLEEP_S = 0.001
+STALL_MS = 10.0       # a sleep of 1 ms that ends this much later is a stall
+
+
+def _probe(cpu: int, path: str, parent: int) -> None:
+    """Sleep SLEEP_S at a time on ``cpu``; append every oversleep past STALL_MS to ``path``
+    as ``{"cpu", "start", "end"}``; end when the parent is gone."""
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except (AttributeError, OSError):
+        pass
+    with open(path, "a", buffering=1) as sink:
+        while os.getppid() == parent:
+            before = time.perf_counter()
+            time.sleep(SLEEP_S)
+            after = time.perf_counter()
+            if 1000 * (after - before - SLEEP_S) > STALL_MS:
+                sink.write(json.dumps({"cpu": cpu, "start": before, "end": after}) + "\n")
+
+
+class StallProbe:
+    """One probe process per core this process may use, appending stalls to ``path``, while
+    the ``with`` block runs."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._processes: list = []
+
+    def __enter__(self) -> StallProbe:
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+        context = mp.get_context("spawn")
+        for cpu in cpus:
+            process = context.Process(target=_probe, args=(cpu, str(self.path), os.getpid()),
+                                      name=f"scbf-stall-probe-{cpu}", daemon=True)
+            process.start()
+            self._processes.append(process)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for process in self._processes:
+            process.kill()
+        for process in self._processes:
+            process.join(timeout=5.0)
+        self._processes = []
+
+
+def read_stalls(path: str | Path) -> list[tuple[float, float]]:
+    """The stalls recorded in ``path``, as (start, end) pairs (a line cut short is skipped)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    stalls = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+            stalls.append((float(row["start"]), float(row["end"])))
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            continue
+    return stalls
+
+
+def merged(stalls: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """The union of the stalls of every core, as disjoint intervals in time order."""
+    union: list[list[float]] = []
+    for a, b in sorted(stalls):
+        if union and a <= union[-1][1]:
+            union[-1][1] = max(union[-1][1], b)
+        else:
+            union.append([a, b])
+    return [(a, b) for a, b in union]
+
+
+def explained(started: float, solve_ms: float, deadline_ms: float, stalls: list[tuple[float, float]]) -> bool:
+    """Whether a step that began at ``started`` and took ``solve_ms`` past its ``deadline_ms``
+    overlapped stalls (of any core: which core the step ran on is not recorded) at least as
+    long as its overrun, so that without them it would have been on time."""
+    end = started + solve_ms / 1000
+    overlap_ms = 1000 * sum(max(0.0, min(end, b) - max(started, a)) for a, b in merged(stalls))
+    return overlap_ms >= solve_ms - deadline_ms
+
+
+def stall_summary(stalls: list[tuple[float, float]]) -> dict:
+    lengths = [1000 * (b - a) for a, b in stalls]
+    return {"count": len(lengths), "total_ms": float(sum(lengths)), "max_ms": float(max(lengths, default=0.0))}
