@@ -102,7 +102,8 @@ def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wal
         if ep.layout_seed is not None:
             record["obstacles"] = len(ep.obstacles)
         solve_ms = [s.solve_ms for s in ep.stats]
-        misses = [[k, s.started, s.solve_ms, s.deadline_ms] for k, s in enumerate(ep.stats) if s.deadline_missed]
+        misses = [[k, s.started, s.solve_ms, s.deadline_ms, list(s.attempts), list(s.attempt_ms),
+                   list(s.attempt_forked)] for k, s in enumerate(ep.stats) if s.deadline_missed]
         finite = bool(np.all(np.isfinite(ep.poses)) and np.all(np.isfinite(ep.inputs)))
         record.update(ok=True, steps=len(ep.stats), nan=not finite, failed=ep.metrics["failed"],
                       health=ep.metrics["solver_health"], solve_ms=solve_ms, misses=misses)
@@ -116,9 +117,10 @@ def late_steps(records: list[dict], stalls: list[tuple[float, float]]) -> dict:
     """The late steps of ``records`` against the machine's stalls: how many a stall explains,
     and each one that none does (module doc of :mod:`scbf_mujoco.episodes.stalls`)."""
     from .episodes.stalls import explained, stall_summary
-    late = [(r["index"], r["scenario"], *m) for r in records if r.get("ok") for m in r.get("misses", [])]
-    unexplained = [{"episode": i, "scenario": name, "step": k, "solve_ms": ms}
-                   for i, name, k, started, ms, deadline in late if not explained(started, ms, deadline, stalls)]
+    late = [(r["index"], r["scenario"], m) for r in records if r.get("ok") for m in r.get("misses", [])]
+    fields = ("step", "started", "solve_ms", "deadline_ms", "attempts", "attempt_ms", "attempt_forked")
+    unexplained = [{"episode": i, "scenario": name, **dict(zip(fields, m))}
+                   for i, name, m in late if not explained(m[1], m[2], m[3], stalls)]
     return {"machine": stall_summary(stalls), "late_steps": len(late),
             "late_steps_in_machine_stalls": len(late) - len(unexplained), "late_steps_unexplained": unexplained}
 

@@ -16,7 +16,6 @@ from scbf_mujoco.episodes.stalls import StallProbe, explained, merged, read_stal
 def test_the_probe_records_the_time_its_process_was_stopped(tmp_path):
     path = tmp_path / "stalls.jsonl"
     with StallProbe(path) as probe:
-        time.sleep(1.0)                                   # the probes have started
         victim = probe._processes[0]
         stopped = time.perf_counter()
         os.kill(victim.pid, signal.SIGSTOP)
@@ -27,7 +26,8 @@ def test_the_probe_records_the_time_its_process_was_stopped(tmp_path):
     stalls = read_stalls(path)
     covering = [(a, b) for a, b in stalls if a <= stopped + 0.002 and b >= resumed - 0.002]
     assert covering, (stalls, stopped, resumed)
-    assert all(b - a < 0.15 + 0.1 for a, b in covering)     # not much more than it was stopped for
+    # at least as long as it was stopped, and not absurdly longer (a loaded VM adds its own ~100 ms stalls)
+    assert all(0.15 - 0.005 <= b - a < 1.0 for a, b in covering)
     assert not any(p.is_alive() for p in probe._processes)
 
 

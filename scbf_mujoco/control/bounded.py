@@ -56,6 +56,7 @@ class Attempt:
     lam_g: np.ndarray | None = None
     g: np.ndarray | None = None
     cpu_ms: float = float("nan")     # CPU time the solver used (its process's clock)
+    forked: bool = False             # a new solver process was started within this attempt
 
     @property
     def success(self) -> bool:
@@ -324,9 +325,10 @@ class BoundedSolver:
         start = time.perf_counter()
         if not self.bounded:
             return self._solve_here(x0, p, start)
+        forked = self._process is None or not self._process.is_alive()
         if self._process is None:
             self._start(warm=True)
-        elif not self._process.is_alive():          # died between requests
+        elif forked:                                # died between requests
             self.restarts += 1
             self._kill(wait=False)
             self._start(warm=True)
@@ -334,7 +336,8 @@ class BoundedSolver:
         if not ready and self._process.is_alive() and time.perf_counter() - self._started < WARM_UP_LIMIT_S:
             # still in its warm-up solve: out of time for this attempt, but kept, warm for the next
             return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the new solver "
-                           "process is still in its warm-up solve", 0, 1000 * (time.perf_counter() - start))
+                           "process is still in its warm-up solve", 0, 1000 * (time.perf_counter() - start),
+                           forked=forked)
         cpu0 = cpu1 = float("nan")
         if ready:
             a = self._buffers.arrays
@@ -360,13 +363,13 @@ class BoundedSolver:
             self._kill(wait=False)     # replaced at the next request: forking now would slow this step
             status = ("the solver process died" if outcome == "crashed" else
                       f"no answer within {1000 * time_limit_s:.1f} ms ({clock} time); solver process killed")
-            return Attempt(self.name, outcome, status, 0, ms, cpu_ms=cpu_ms)
+            return Attempt(self.name, outcome, status, 0, ms, cpu_ms=cpu_ms, forked=forked)
         success, status, iterations, self.last_solver_ms = reply
         if clock == "cpu" and cpu_ms > 1000 * time_limit_s:
             # Answered past its limit because the check came late (a busy machine): the outcome
             # must not depend on when the check ran, so it is a timeout like any other.
             return Attempt(self.name, "timeout", f"answered after {cpu_ms:.1f} ms of CPU time, past its "
-                           f"{1000 * time_limit_s:.1f} ms limit", iterations, ms, cpu_ms=cpu_ms)
+                           f"{1000 * time_limit_s:.1f} ms limit", iterations, ms, cpu_ms=cpu_ms, forked=forked)
         a = self._buffers.arrays
         x = a["x"].copy()
         finite = bool(np.all(np.isfinite(x)))
@@ -377,7 +380,7 @@ class BoundedSolver:
             self.restarts += 1
             self._kill(wait=False)
         return Attempt(self.name, "success" if success and finite else "failed", status, iterations, ms,
-                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=cpu_ms)
+                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=cpu_ms, forked=forked)
 
     def _solve_here(self, x0: np.ndarray, p: np.ndarray, start: float) -> Attempt:
         if self._direct is None:

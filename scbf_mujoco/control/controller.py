@@ -45,6 +45,8 @@ class SolveStats:
     deadline_ms: float = float("inf")
     deadline_missed: bool = False
     started: float = float("nan")
+    attempt_ms: tuple[float, ...] = ()       # each attempt's wall time (a timing field)
+    attempt_forked: tuple[bool, ...] = ()    # whether it started a new solver process
 
 
 HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "net_cuts", "previous_plan",

@@ -372,6 +372,7 @@ class StochasticCbfMpc:
         timeouts = sum(a.outcome == "timeout" for a in attempts)
         summary = dict(attempts=tuple(f"{a.solver}:{a.outcome}" for a in attempts),
                        attempt_iterations=tuple(a.iterations for a in attempts), timeouts=timeouts,
+                       attempt_ms=tuple(a.ms for a in attempts), attempt_forked=tuple(a.forked for a in attempts),
                        net_cuts=timeouts if self.budget == "iterations" else 0, deadline_ms=self.deadline_ms)
         status = attempts[-1].status
         if result is None:

@@ -24,16 +24,18 @@ from pathlib import Path
 
 SLEEP_S = 0.001
 STALL_MS = 10.0       # a sleep of 1 ms that ends this much later is a stall
+START_S = 30.0        # at most this long to wait for the probes to start (a spawned process imports)
 
 
-def _probe(cpu: int, path: str, parent: int) -> None:
+def _probe(cpu: int, path: str, parent: int, started) -> None:
     """Sleep SLEEP_S at a time on ``cpu``; append every oversleep past STALL_MS to ``path``
-    as ``{"cpu", "start", "end"}``; end when the parent is gone."""
+    as ``{"cpu", "start", "end"}``; set ``started`` once measuring; end when the parent is gone."""
     try:
         os.sched_setaffinity(0, {cpu})
     except (AttributeError, OSError):
         pass
     with open(path, "a", buffering=1) as sink:
+        started.set()
         while os.getppid() == parent:
             before = time.perf_counter()
             time.sleep(SLEEP_S)
@@ -44,7 +46,7 @@ def _probe(cpu: int, path: str, parent: int) -> None:
 
 class StallProbe:
     """One probe process per core this process may use, appending stalls to ``path``, while
-    the ``with`` block runs."""
+    the ``with`` block runs (entered once every probe measures, or after ``START_S``)."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -53,11 +55,17 @@ class StallProbe:
     def __enter__(self) -> StallProbe:
         cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
         context = mp.get_context("spawn")
+        events = []
         for cpu in cpus:
-            process = context.Process(target=_probe, args=(cpu, str(self.path), os.getpid()),
+            started = context.Event()
+            process = context.Process(target=_probe, args=(cpu, str(self.path), os.getpid(), started),
                                       name=f"scbf-stall-probe-{cpu}", daemon=True)
             process.start()
             self._processes.append(process)
+            events.append(started)
+        deadline = time.monotonic() + START_S
+        for started in events:
+            started.wait(max(deadline - time.monotonic(), 0.0))
         return self
 
     def __exit__(self, *exc) -> None:
