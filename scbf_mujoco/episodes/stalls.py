@@ -28,20 +28,25 @@ START_S = 30.0        # at most this long to wait for the probes to start (a spa
 
 
 def _probe(cpu: int, path: str, parent: int, started) -> None:
-    """Sleep SLEEP_S at a time on ``cpu``; append every oversleep past STALL_MS to ``path``
-    as ``{"cpu", "start", "end"}``; set ``started`` once measuring; end when the parent is gone."""
+    """Sleep SLEEP_S at a time on ``cpu``; append every wake-up more than STALL_MS later than
+    the sleep alone explains to ``path`` as ``{"cpu", "start", "end"}``; set ``started`` once
+    measuring; end when the parent is gone."""
     try:
         os.sched_setaffinity(0, {cpu})
     except (AttributeError, OSError):
         pass
     with open(path, "a", buffering=1) as sink:
         started.set()
+        last = time.perf_counter()
         while os.getppid() == parent:
-            before = time.perf_counter()
             time.sleep(SLEEP_S)
-            after = time.perf_counter()
-            if 1000 * (after - before - SLEEP_S) > STALL_MS:
-                sink.write(json.dumps({"cpu": cpu, "start": before, "end": after}) + "\n")
+            # from one wake-up to the next, not around the sleep alone: a stall that begins
+            # while the probe is awake is measured too
+            now = time.perf_counter()
+            if 1000 * (now - last - SLEEP_S) > STALL_MS:
+                sink.write(json.dumps({"cpu": cpu, "start": last, "end": now}) + "\n")
+                now = time.perf_counter()        # the write is the probe's own time, not a stall
+            last = now
 
 
 class StallProbe:
