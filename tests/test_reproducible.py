@@ -89,5 +89,6 @@ def test_run_results_reads_every_kind_of_result_file_without_timing(tmp_path):
     (tmp_path / "checkpoint.json").write_text("{}")
     (tmp_path / "h.csv").write_text("rl_step,J,solve_ms_mean\n1,2.5,3.1\n")
     (tmp_path / "e.jsonl").write_text('{"index": 1, "solve_ms": [1.0]}\n{"index": 0, "ok": true}\n')
+    (tmp_path / "stalls.jsonl").write_text('{"cpu": 0, "start": 1.0, "end": 1.2}\n')     # the machine's, not the run's
     assert run_results(tmp_path) == {"a/m.json": {"x": 1}, "e.jsonl": [{"index": 0, "ok": True}, {"index": 1}],
                                      "h.csv": [{"rl_step": "1", "J": "2.5"}]}

@@ -31,6 +31,10 @@ TIMING_FIELDS = frozenset({
 })
 
 
+# files that are measurements of the clock as a whole (the soak's machine stalls)
+TIMING_FILES = frozenset({"stalls.jsonl"})
+
+
 def is_timing(key: str) -> bool:
     """Whether a key is a timing field, or its spread over seeds (``<field>_std``)."""
     return key in TIMING_FIELDS or (key.endswith("_std") and key[:-4] in TIMING_FIELDS)
@@ -54,11 +58,14 @@ def run_results(folder: str | Path) -> dict[str, Any]:
     """Every file of results a command wrote under ``folder``, timing fields dropped, by path:
     JSON files (not the checkpoint, which records progress), CSV tables, and JSON-lines logs
     (records in the order of their ``index``, which is the order of a run's cases, not of their
-    completion). Two runs of a command gave the same numbers when these are equal."""
+    completion); not the files of TIMING_FILES. Two runs of a command gave the same numbers when
+    these are equal."""
     folder = Path(folder)
     files: dict[str, Any] = {}
     for path in sorted(folder.rglob("*")):
         name = str(path.relative_to(folder))
+        if path.name in TIMING_FILES:
+            continue
         if path.suffix == ".json" and path.name != "checkpoint.json":
             files[name] = without_timing(json.loads(path.read_text()))
         elif path.suffix == ".csv":
