@@ -36,8 +36,8 @@ def _probe(cpu: int, path: str, parent: int, started) -> None:
     except (AttributeError, OSError):
         pass
     with open(path, "a", buffering=1) as sink:
-        started.set()
         last = time.perf_counter()
+        started.set()                            # after ``last``: from here on, any stall is measured
         while os.getppid() == parent:
             time.sleep(SLEEP_S)
             # from one wake-up to the next, not around the sleep alone: a stall that begins
