@@ -16,7 +16,8 @@ from scbf_mujoco.episodes.stalls import StallProbe, explained, merged, read_stal
 def test_the_probe_records_the_time_its_process_was_stopped(tmp_path):
     path = tmp_path / "stalls.jsonl"
     with StallProbe(path) as probe:
-        victim = probe._processes[0]
+        processes = list(probe._processes)
+        victim = processes[0]
         stopped = time.perf_counter()
         os.kill(victim.pid, signal.SIGSTOP)
         time.sleep(0.15)
@@ -28,7 +29,7 @@ def test_the_probe_records_the_time_its_process_was_stopped(tmp_path):
     assert covering, (stalls, stopped, resumed)
     # at least as long as it was stopped, and not absurdly longer (a loaded VM adds its own ~100 ms stalls)
     assert all(0.15 - 0.005 <= b - a < 1.0 for a, b in covering)
-    assert not any(p.is_alive() for p in probe._processes)
+    assert processes and not any(p.is_alive() for p in processes)      # the probes end with the block
 
 
 def test_a_late_step_is_the_machines_only_where_stalls_cover_its_overrun():

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 SLEEP_S = 0.001
-STALL_MS = 10.0       # a sleep of 1 ms that ends this much later is a stall
+STALL_MS = 10.0       # a wake-up this much later than its 1 ms sleep explains is a stall
 START_S = 30.0        # at most this long to wait for the probes to start (a spawned process imports)
 
 
