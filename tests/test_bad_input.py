@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import ThetaError, load_json, theta_layout
-from scbf_mujoco.problem.scenario import ScenarioError, load, parse, to_dict
+from scbf_mujoco.problem.layouts import episode_obstacles
+from scbf_mujoco.problem.scenario import LIMITS, ScenarioError, load, parse, to_dict
 from scbf_mujoco.sim.env import ScbfEnv
 
 CASES = 500
@@ -61,13 +62,59 @@ def mutated_scenarios(draw):
 @settings(max_examples=CASES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(mutated_scenarios())
 def test_any_scenario_is_accepted_or_rejected_with_a_scenario_error(data):
+    """Accepted, a scenario's sizes are bounded (no hang building or running it) and its layout is
+    placed or refused with a ScenarioError; rejected, one line naming the file."""
     try:
         scenario = parse(data, source="generated.toml")
+        if scenario.layout is not None:
+            for seed in (0, 1):
+                obstacles = episode_obstacles(scenario, seed)
+                assert len(obstacles) <= len(scenario.obstacles) + 2 * LIMITS["layout_obstacles"]
     except ScenarioError as err:
         message = str(err)
         assert message.startswith("generated.toml") and "\n" not in message
         return
     assert math.isfinite(scenario.Ts) and scenario.Ts > 0 and 0 < scenario.epsilon < 1
+    c = scenario.controller
+    assert c.horizon <= LIMITS["horizon"] and 1 <= len(c.kappa) <= LIMITS["kappa"]
+    assert c.max_obstacles <= LIMITS["max_obstacles"] and c.net_ms <= LIMITS["net_ms"]
+    assert round(scenario.Ts / scenario.physics.timestep) <= LIMITS["substeps"]
+    assert scenario.episode_steps <= LIMITS["episode_steps"]
+    assert scenario.learning.episodes_per_step <= LIMITS["episodes_per_step"]
+
+
+@pytest.mark.parametrize("table, key, value, named", [
+    ("layout", "count", [0, 10**9], "layout.count"),
+    ("layout", "moving", [5, 10**6], "layout.moving"),
+    ("layout", "max_tries", 10**12, "layout.max_tries"),
+    ("controller", "horizon", 10**7, "controller.horizon"),
+    ("controller", "max_obstacles", 500, "controller.max_obstacles"),
+    ("controller", "kappa", [0.5] * 40, "controller.kappa"),
+    ("controller", "net_ms", 1e15, "controller.net_ms"),
+    ("physics", "timestep", 1e-5, "physics.timestep"),
+    (None, "episode_steps", 10**10, "episode_steps"),
+    ("learning", "episodes_per_step", 10**8, "learning.episodes_per_step"),
+])
+def test_a_huge_size_is_refused_by_name_not_run(table, key, value, named):
+    data = json.loads(json.dumps(BASES["forest_sparse"]))
+    (data if table is None else data.setdefault(table, {}))[key] = value
+    with pytest.raises(ScenarioError, match=named.replace(".", r"\.")):
+        parse(data, source="huge.toml")
+
+
+def test_a_layout_that_cannot_be_placed_is_a_scenario_error_naming_the_layout():
+    data = json.loads(json.dumps(BASES["forest_sparse"]))
+    data["layout"].update(count=[40, 40], region=[[1.0, -0.5], [2.0, 0.5]], max_tries=500)
+    scenario = parse(data, source="crowded.toml")
+    with pytest.raises(ScenarioError, match="crowded.toml: layout: cannot place static obstacle"):
+        episode_obstacles(scenario, 0)
+
+
+def test_a_tiny_eps_does_not_derive_an_endless_batch():
+    data = json.loads(json.dumps(BASES["path_planning"]))
+    data.pop("learning", None)
+    data["epsilon"] = 1e-9
+    assert parse(data).learning.episodes_per_step <= 60
 
 
 @pytest.fixture(scope="module")

@@ -39,6 +39,23 @@ RADII = ("believed", "true")
 TASK_KINDS = ("tracking", "goal")
 THETA_SHARING = ("per_obstacle", "shared")   # theta per obstacle of a fixed layout, or one set for all
 PHYSICS_MARGIN_MS = 10.0   # of each control period, kept for the physics step and the rest of the loop
+# Sizes that set how much work a solve, a step, an episode or a learning run is. A file past one
+# is refused naming the key (a typo such as count = [0, 1000000] is an error, not a hang or an
+# out-of-memory); every shipped scenario is far inside (horizon 20, 6 slots, 50 sub-steps, ...).
+LIMITS = {
+    "horizon": 200,              # stages of the NLP (21)
+    "max_obstacles": 16,         # obstacle slots of the NLP: each adds a CBF row to every stage
+    "kappa": 8,                  # coefficients of the class-K polynomial (8)
+    "layout_obstacles": 100,     # static and moving obstacles a generated layout may draw, each
+    "max_tries": 100_000,        # rejection-sampling draws of one layout attempt
+    "substeps": 1_000,           # physics steps per control step (Ts / physics.timestep)
+    "episode_steps": 100_000,
+    "rl_steps": 10_000,
+    "episodes_per_step": 1_000,
+    "max_iter": 10_000,          # a solver's iteration budget
+    "net_ms": 60_000.0,          # the CPU-time net of a solve: past it a looping solver is cut
+}
+DERIVED_BATCH_MAX = 60           # the batch derived from a small eps stops growing at eps = 0.01
 
 
 class ScenarioError(ValueError):
@@ -280,12 +297,14 @@ class _Reader:
             raise self.fail(key, f"must be <= {le:g}, got {value:g}")
         return value
 
-    def integer(self, key: str, default: Any = ..., *, ge: int | None = None) -> int:
+    def integer(self, key: str, default: Any = ..., *, ge: int | None = None, le: int | None = None) -> int:
         value = self.raw(key, default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.fail(key, f"must be an integer, got {value!r}")
         if ge is not None and value < ge:
             raise self.fail(key, f"must be >= {ge}, got {value}")
+        if le is not None and value > le:
+            raise self.fail(key, f"must be <= {le}, got {value}")
         return value
 
     def boolean(self, key: str, default: Any = ...) -> bool:
@@ -337,13 +356,13 @@ def _parse_obstacle(r: _Reader) -> Obstacle:
                     velocity=(velocity[0], velocity[1]))
 
 
-def _count_range(r: _Reader, key: str, default: tuple[int, int], ge: int) -> tuple[int, int]:
+def _count_range(r: _Reader, key: str, default: tuple[int, int], ge: int, le: int) -> tuple[int, int]:
     value = r.raw(key, list(default))
     if (not isinstance(value, list) or len(value) != 2
             or any(isinstance(v, bool) or not isinstance(v, int) for v in value)):
         raise r.fail(key, f"must be [low, high], two integers, got {value!r}")
-    if not ge <= value[0] <= value[1]:
-        raise r.fail(key, f"must be [low, high] with {ge} <= low <= high, got {value!r}")
+    if not ge <= value[0] <= value[1] <= le:
+        raise r.fail(key, f"must be [low, high] with {ge} <= low <= high <= {le}, got {value!r}")
     return (value[0], value[1])
 
 
@@ -365,20 +384,20 @@ def _parse_layout(r: _Reader) -> LayoutConfig:
     if not (x0 < x1 and y0 < y1):
         raise r.fail("region", f"must have x_min < x_max and y_min < y_max, got {region!r}")
     cfg = LayoutConfig(
-        count=_count_range(r, "count", d.count, ge=0),
+        count=_count_range(r, "count", d.count, ge=0, le=LIMITS["layout_obstacles"]),
         radius=_closed_interval(r, "radius", d.radius, gt=0.0),
         region=((float(x0), float(y0)), (float(x1), float(y1))),
         min_gap=r.number("min_gap", d.min_gap, ge=0.0),
         keep_out=r.number("keep_out", d.keep_out, ge=0.0),
         reference_offset=_closed_interval(r, "reference_offset", d.reference_offset, ge=0.0),
-        moving=_count_range(r, "moving", d.moving, ge=0),
+        moving=_count_range(r, "moving", d.moving, ge=0, le=LIMITS["layout_obstacles"]),
         speed=_closed_interval(r, "speed", d.speed, gt=0.0),
         crossing_fraction=_closed_interval(r, "crossing_fraction", d.crossing_fraction, ge=0.0, le=1.0),
         crossing_time=_closed_interval(r, "crossing_time", d.crossing_time, ge=0.0),
         moving_radius=_closed_interval(r, "moving_radius", d.moving_radius, gt=0.0),
         believed_radius_scale=r.number("believed_radius_scale", d.believed_radius_scale, gt=0.0),
         believed_radius_noise=r.number("believed_radius_noise", d.believed_radius_noise, ge=0.0),
-        max_tries=r.integer("max_tries", d.max_tries, ge=1),
+        max_tries=r.integer("max_tries", d.max_tries, ge=1, le=LIMITS["max_tries"]),
     )
     r.finish()
     if cfg.count[1] + cfg.moving[1] == 0:
@@ -421,7 +440,7 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
     slots = fixed + (layout.count[1] + layout.moving[1] if layout is not None else 0)
     sharing = "per_obstacle" if layout is None else "shared"
     c = ControllerConfig(
-        horizon=r.integer("horizon", d.horizon, ge=2),
+        horizon=r.integer("horizon", d.horizon, ge=2, le=LIMITS["horizon"]),
         gamma=r.number("gamma", d.gamma, gt=0.0, le=1.0),
         backoff=r.string("backoff", d.backoff, choices=BACKOFF_KINDS),
         variance=r.string("variance", d.variance, choices=VARIANCES),
@@ -436,17 +455,20 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
         lqr_speed=r.number("lqr_speed", d.lqr_speed, gt=0.0),
         sigma_hat=r.vector("sigma_hat", 3, d.sigma_hat, ge=0.0),
         noise_speed_floor=r.number("noise_speed_floor", d.noise_speed_floor, ge=0.0, le=1.0),
-        max_obstacles=r.integer("max_obstacles", slots, ge=0),
+        max_obstacles=r.integer("max_obstacles", min(slots, LIMITS["max_obstacles"]), ge=0,
+                                le=LIMITS["max_obstacles"]),
         theta_sharing=r.string("theta_sharing", sharing, choices=THETA_SHARING),
         deadline_ms=r.number("deadline_ms", default_deadline_ms(Ts), gt=0.0, le=1000.0 * Ts),
         budget=r.string("budget", d.budget, choices=BUDGETS),
-        fatrop_max_iter=r.integer("fatrop_max_iter", d.fatrop_max_iter, ge=1),
-        ipopt_max_iter=r.integer("ipopt_max_iter", d.ipopt_max_iter, ge=1),
-        net_ms=r.number("net_ms", d.net_ms, gt=0.0),
+        fatrop_max_iter=r.integer("fatrop_max_iter", d.fatrop_max_iter, ge=1, le=LIMITS["max_iter"]),
+        ipopt_max_iter=r.integer("ipopt_max_iter", d.ipopt_max_iter, ge=1, le=LIMITS["max_iter"]),
+        net_ms=r.number("net_ms", d.net_ms, gt=0.0, le=LIMITS["net_ms"]),
         radii=r.string("radii", d.radii, choices=RADII),
     )
     if not c.kappa:
         raise r.fail("kappa", "needs at least one coefficient (p >= 1 in eq. 8)")
+    if len(c.kappa) > LIMITS["kappa"]:
+        raise r.fail("kappa", f"has {len(c.kappa)} coefficients; at most {LIMITS['kappa']} (eq. 8)")
     if c.theta_sharing == "per_obstacle" and (layout is not None or c.max_obstacles != fixed):
         raise r.fail("theta_sharing", "per_obstacle needs a fixed layout ([[obstacles]], no [layout]) and "
                                       f"max_obstacles equal to its {fixed} obstacles; use \"shared\"")
@@ -471,12 +493,12 @@ def derived_learning(task: Task, obstacles: tuple[Obstacle, ...], layout: Layout
     proximity term with a margin of 15% of the obstacles' median radius (0.05 m on the shipped
     ones), a low tracking weight, 4 episodes a step. Both: 30 RL steps at a learning rate of 0.05.
     Where eps < RARE_EPS the batch grows as RARE_EPS / eps (rarer violations need more episodes
-    to be seen at all)."""
+    to be seen at all), up to DERIVED_BATCH_MAX episodes."""
     d = LearningConfig()
     radii = [o.radius for o in obstacles] or ([sum(layout.radius) / 2] if layout is not None else [0.3])
     radius = sorted(radii)[len(radii) // 2]
     batch = 6 if task.kind == "tracking" else 4
-    batch = int(math.ceil(batch * max(1.0, RARE_EPS / epsilon)))
+    batch = min(int(math.ceil(batch * max(1.0, RARE_EPS / epsilon))), DERIVED_BATCH_MAX)
     common = dict(rl_steps=30, episodes_per_step=batch, learning_rate=0.05, discount=0.97, exploration_decay=0.97,
                   input_weight=0.01, collision_penalty=50.0, violation_penalty=50.0)
     if task.kind == "tracking":
@@ -492,8 +514,8 @@ def _parse_learning(r: _Reader, d: LearningConfig | None = None) -> LearningConf
     if not isinstance(learn, list) or not learn or not all(isinstance(s, str) for s in learn):
         raise r.fail("learn", f"must be a non-empty list of parameter groups, got {learn!r}")
     cfg = LearningConfig(
-        rl_steps=r.integer("rl_steps", d.rl_steps, ge=0),
-        episodes_per_step=r.integer("episodes_per_step", d.episodes_per_step, ge=1),
+        rl_steps=r.integer("rl_steps", d.rl_steps, ge=0, le=LIMITS["rl_steps"]),
+        episodes_per_step=r.integer("episodes_per_step", d.episodes_per_step, ge=1, le=LIMITS["episodes_per_step"]),
         learning_rate=r.number("learning_rate", d.learning_rate, gt=0.0),
         discount=r.number("discount", d.discount, gt=0.0, le=1.0),
         exploration_std=r.vector("exploration_std", 2, d.exploration_std, ge=0.0),
@@ -522,7 +544,7 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     if not isinstance(tags, list) or not all(isinstance(t, str) and t.isidentifier() for t in tags):
         raise top.fail("tags", f"must be a list of words, e.g. [\"paper\"], got {tags!r}")
     Ts = top.number("Ts", gt=0.0, le=1.0)
-    episode_steps = top.integer("episode_steps", ge=1)
+    episode_steps = top.integer("episode_steps", ge=1, le=LIMITS["episode_steps"])
     x0 = top.vector("x0", 3)
     epsilon = top.number("epsilon", gt=0.0, lt=1.0)
     task = _parse_task(top.sub("task", required=True))
@@ -547,6 +569,10 @@ def parse(data: Mapping[str, Any], source: str = "<memory>") -> Scenario:
     pr.finish()
     if abs(Ts / physics.timestep - round(Ts / physics.timestep)) > 1e-9:
         raise top.fail("Ts", f"must be a whole multiple of physics.timestep ({physics.timestep:g}), got {Ts:g}")
+    if round(Ts / physics.timestep) > LIMITS["substeps"]:
+        raise pr.fail("timestep", f"gives {round(Ts / physics.timestep)} physics steps per control step (Ts "
+                                  f"{Ts:g} s); at most {LIMITS['substeps']}: use a timestep >= "
+                                  f"{Ts / LIMITS['substeps']:g} s")
     ir = top.sub("inputs")
     inputs = InputBounds(v=ir.interval("v", list(InputBounds.v)), omega=ir.interval("omega", list(InputBounds.omega)))
     ir.finish()
