@@ -103,10 +103,14 @@ def run_case(case: SoakCase, episode_steps: int | None = None, clock: str = "wal
             record["obstacles"] = len(ep.obstacles)
         solve_ms = [s.solve_ms for s in ep.stats]
         misses = [[k, s.started, s.solve_ms, s.deadline_ms, list(s.attempts), list(s.attempt_ms),
-                   list(s.attempt_forked)] for k, s in enumerate(ep.stats) if s.deadline_missed]
+                   list(s.attempt_forked), list(s.attempt_spare), s.spares_forked]
+                  for k, s in enumerate(ep.stats) if s.deadline_missed]
         finite = bool(np.all(np.isfinite(ep.poses)) and np.all(np.isfinite(ep.inputs)))
         record.update(ok=True, steps=len(ep.stats), nan=not finite, failed=ep.metrics["failed"],
-                      health=ep.metrics["solver_health"], solve_ms=solve_ms, misses=misses)
+                      health=ep.metrics["solver_health"], solve_ms=solve_ms, misses=misses,
+                      forked_steps=sum(any(s.attempt_forked) for s in ep.stats),
+                      spare_steps=sum(any(s.attempt_spare) for s in ep.stats),
+                      spares_forked=sum(s.spares_forked for s in ep.stats))
     except Exception as err:           # a soak records what breaks instead of stopping
         record.update(ok=False, error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc())
     record["wall_s"] = time.perf_counter() - started
@@ -118,7 +122,8 @@ def late_steps(records: list[dict], stalls: list[tuple[float, float]]) -> dict:
     and each one that none does (module doc of :mod:`scbf_mujoco.episodes.stalls`)."""
     from .episodes.stalls import explained, stall_summary
     late = [(r["index"], r["scenario"], m) for r in records if r.get("ok") for m in r.get("misses", [])]
-    fields = ("step", "started", "solve_ms", "deadline_ms", "attempts", "attempt_ms", "attempt_forked")
+    fields = ("step", "started", "solve_ms", "deadline_ms", "attempts", "attempt_ms", "attempt_forked",
+              "attempt_spare", "spares_forked")
     unexplained = [{"episode": i, "scenario": name, **dict(zip(fields, m))}
                    for i, name, m in late if not explained(m[1], m[2], m[3], stalls)]
     return {"machine": stall_summary(stalls), "late_steps": len(late),
@@ -138,6 +143,10 @@ def summarise(records: list[dict], wall_s: float) -> dict:
         "episodes_with_nan": int(sum(r["nan"] for r in ok)), "steps": int(sum(r["steps"] for r in ok)),
         "failed_episodes": int(sum(r["failed"] for r in ok)),
         "solver_health": health,
+        # steps that forked a solver process inside an attempt, that took over a spare instead, and
+        # the spares forked at the end of a step (records of an older soak have none of these)
+        "solver_processes": {k: int(sum(r.get(k, 0) for r in ok))
+                             for k in ("forked_steps", "spare_steps", "spares_forked")},
         "solve_ms_median": float(np.median(solve_ms)) if solve_ms.size else float("nan"),
         "solve_ms_p99": float(np.percentile(solve_ms, 99)) if solve_ms.size else float("nan"),
         "solve_ms_max": float(np.max(solve_ms)) if solve_ms.size else float("nan"),

@@ -381,9 +381,58 @@ def test_a_replacement_solver_process_is_warmed_and_kept_while_it_warms(realtime
     fatrop = realtime_planner.solvers["fatrop"]
     p = realtime_planner.parameters(np.zeros(3), 0.0, realtime_planner.theta0)
     guess = np.asarray(realtime_planner.ocp.initial_guess(p)).ravel()
-    fatrop._kill(wait=False)
+    fatrop.close()                  # the serving child and any spare: the next request must fork
     early = fatrop.solve(guess, p, 1e-4)
     assert early.outcome == "timeout" and "warm-up" in early.status, early
     warming = fatrop._process.pid
     later = within(30, fatrop.solve, guess, p, 5.0)
     assert later.success and fatrop._process.pid == warming
+
+
+def test_a_spare_solver_process_takes_over_without_a_fork_with_the_same_answer(realtime_planner):
+    """Under the wall clock a step with time left gives each solver a warmed spare; when the
+    serving child is killed (as after a timeout or a failed solve), the next request is answered
+    by the spare, with no fork inside it, and with the numbers a freshly forked child gives."""
+    fatrop = realtime_planner.solvers["fatrop"]
+    fatrop.close()
+    fatrop.warm_up()
+    restarts, fatrop.restarts = fatrop.restarts, 0
+    assert not fatrop.keep_spare(once_replaced=True)          # never replaced: the controller forks no spare
+    fatrop.restarts = restarts + 1
+    assert realtime_planner._keep_spares(time.perf_counter()) >= 1
+    assert fatrop._spare is not None and fatrop._spare.process.is_alive()
+    p = realtime_planner.parameters(np.array([0.5, 0.0, 0.0]), 0.0, realtime_planner.theta0)
+    guess = np.asarray(realtime_planner.ocp.initial_guess(p)).ravel()
+
+    fatrop.close()
+    fresh = within(30, fatrop.solve, guess, p, 5.0)
+    assert fresh.success and fresh.forked and not fresh.spare
+    assert fatrop.keep_spare() and not fatrop.keep_spare()         # one spare at a time
+    spare_pid = fatrop._spare.process.pid
+    fatrop._kill(wait=False)
+    used = fatrop.spares_used
+    taken = within(30, fatrop.solve, guess, p, 5.0)
+    assert taken.success and taken.spare and not taken.forked
+    assert fatrop._process.pid == spare_pid and fatrop.spares_used == used + 1
+    assert np.array_equal(taken.x, fresh.x) and np.array_equal(taken.lam_g, fresh.lam_g)
+
+
+def test_a_dead_spare_is_not_taken_and_close_ends_it(realtime_planner):
+    import signal
+
+    fatrop = realtime_planner.solvers["fatrop"]
+    p = realtime_planner.parameters(np.zeros(3), 0.0, realtime_planner.theta0)
+    guess = np.asarray(realtime_planner.ocp.initial_guess(p)).ravel()
+    within(30, fatrop.solve, guess, p, 5.0)
+    fatrop.keep_spare()
+    spare = fatrop._spare.process
+    os.kill(spare.pid, signal.SIGKILL)
+    spare.join(timeout=5)
+    fatrop._kill(wait=False)
+    replaced = within(30, fatrop.solve, guess, p, 5.0)
+    assert replaced.success and replaced.forked and not replaced.spare
+    fatrop.keep_spare()
+    spare = fatrop._spare.process
+    fatrop.close()
+    spare.join(timeout=5)
+    assert not spare.is_alive() and fatrop._spare is None

@@ -12,6 +12,21 @@ limit and, past it, kills the child (SIGKILL) and forks a fresh one from its own
 untouched copy of the solver. A crash of the solver (a segfault) is caught the
 same way.
 
+Under the wall clock a child that runs past its limit is not killed: it finishes the request
+late (its answer is dropped) and serves the next one, unless it is still busy LATE_LIMIT_S after
+the request (FATROP's endless loop) or its late answer is a failure. Killed at once, as before,
+its replacement's warm-up solve fell inside the next step's limit, which left too little for the
+solve: the next attempt timed out too, its child was killed, and so on; measured on
+``forest_dense`` (one controller, idle machine): after one timeout at step 34, every step to the
+end of the episode fell back to the previous plan, and the next episodes of that controller with it.
+
+A replacement forked inside a step costs that step the fork (6-14 ms for the controller's
+process) and the new child's warm-up solve (15-20 ms), measured in the soak. So a solver can keep
+a spare: a child forked and warmed ahead of need (:meth:`BoundedSolver.keep_spare`, which the
+controller calls at the end of a step that has time left), taken over at once when the serving
+child is killed. The spare is forked from the same untouched solver and warmed with the same
+request as any replacement, so which of the two serves gives the same numbers.
+
 Overhead per solve: two pipe messages, with both processes kept on one core during the
 solve (two same-core wake-ups), and copies of a few thousand doubles; the solver reads and
 writes the shared memory directly (CasADi's buffer interface). Where ``fork`` does not
@@ -40,6 +55,7 @@ CAN_FORK = "fork" in mp.get_all_start_methods()
 CLOCKS = ("cpu", "wall")        # what a limit limits: the solver's CPU time or real time
 WALL_BACKSTOP = (10.0, 1.0)   # a CPU-time limit also ends after max(10 x limit, 1 s) of wall time
 WARM_UP_LIMIT_S = 30.0
+LATE_LIMIT_S = 0.5          # wall clock: a child still on a timed-out request after this is hung, and killed
 CHILD_NICENESS = 5
 
 
@@ -57,6 +73,7 @@ class Attempt:
     g: np.ndarray | None = None
     cpu_ms: float = float("nan")     # CPU time the solver used (its process's clock)
     forked: bool = False             # a new solver process was started within this attempt
+    spare: bool = False              # a spare child took over within this attempt (no fork)
 
     @property
     def success(self) -> bool:
@@ -233,30 +250,41 @@ class BoundedSolver:
         self._warm_up = warm_up
         self._dead: list = []            # killed children, reaped when the next one starts
         self._started = 0.0              # when the current child was forked
+        self._spare: _Child | None = None     # forked and warmed ahead of need (keep_spare)
+        self._late_since: float | None = None  # when the request the child is still on was sent
+        self.late_x: np.ndarray | None = None   # the solution of a late answer that converged
+        self.spares_used = 0
 
     # ------------------------------------------------------------------ the child
-    def _start(self, warm: bool = False) -> None:
+    def _fork(self, warm: bool) -> _Child:
         """Fork a child; with ``warm`` it first solves the warm-up request. Replacements are
         warmed too: a fresh child's first solve pays for copying the parent's memory on write
         (measured: more than the first-choice limit with a 3 GB parent), and a cold replacement
         cut off in that first solve was killed and replaced by another as cold, so one late
         step became many. A warming child that runs out of an attempt's time is kept."""
-        if self._buffers is None:
-            self._buffers = _Buffers(self._n_w, self._n_p, self._n_g)
+        # Each child its own shared memory: a spare's warm-up solve writes its buffers while the
+        # serving child may be solving the parent's request in its own.
+        buffers = _Buffers(self._n_w, self._n_p, self._n_g)
         for process in self._dead:
             process.join(timeout=0.0)                     # reap the ones already gone; never wait
         self._dead = [p for p in self._dead if p.exitcode is None]
         parent, child = mp.get_context("fork").Pipe()
         process = mp.get_context("fork").Process(
-            target=_serve, args=(child, self.solver, self._buffers, self.lbg, self.ubg, self._warm_up if warm else None,
+            target=_serve, args=(child, self.solver, buffers, self.lbg, self.ubg, self._warm_up if warm else None,
                   threading.current_thread() is threading.main_thread()),
             name=f"scbf-{self.name}-solver", daemon=True)
         process.start()
         child.close()
-        self._process, self._conn, self._ready = process, parent, not (warm and self._warm_up is not None)
-        self._started = time.perf_counter()
-        self._cpu_clock = _cpu_clock_of(process.pid)
-        self._finalizer = weakref.finalize(self, _kill, process, parent)
+        return _Child(process, parent, buffers, not (warm and self._warm_up is not None), time.perf_counter(),
+                      _cpu_clock_of(process.pid), weakref.finalize(self, _kill, process, parent))
+
+    def _serve_with(self, child: _Child) -> None:
+        self._process, self._conn, self._ready = child.process, child.conn, child.ready
+        self._buffers = child.buffers
+        self._started, self._cpu_clock, self._finalizer = child.started, child.cpu_clock, child.finalizer
+
+    def _start(self, warm: bool = False) -> None:
+        self._serve_with(self._fork(warm))
 
     def _kill(self, wait: bool = True) -> None:
         if self._finalizer is not None:
@@ -266,6 +294,33 @@ class BoundedSolver:
                 self._dead.append(self._process)
         self._process = self._conn = self._finalizer = None
         self._ready = False
+        self._late_since = None
+
+    def _take_spare(self) -> bool:
+        """Serve with the spare, if there is one alive; whether it took over."""
+        spare, self._spare = self._spare, None
+        if spare is None:
+            return False
+        if not spare.process.is_alive():
+            spare.finalizer()
+            return False
+        self._serve_with(spare)
+        self.spares_used += 1
+        return True
+
+    def keep_spare(self, once_replaced: bool = False) -> bool:
+        """Fork a spare child now, warmed, if this solver serves from a child and has none alive
+        (with ``once_replaced``: only if a child of it has been replaced before); whether one was
+        forked. Costs the caller the fork (a few ms), so the controller calls it where a step has
+        time left, and a replacement then costs no fork inside a step."""
+        if not self.bounded or self._process is None or (once_replaced and not self.restarts):
+            return False
+        if self._spare is not None:
+            if self._spare.process.is_alive():
+                return False
+            self._spare.finalizer()
+        self._spare = self._fork(warm=True)
+        return True
 
     def _wait_ready(self, limit_s: float) -> bool:
         """Wait (at most ``limit_s``) for a new child to finish its warm-up solve."""
@@ -277,8 +332,52 @@ class BoundedSolver:
         return self._ready
 
     def close(self) -> None:
-        """End the child process (a later solve starts a new one)."""
+        """End the child processes, the spare too (a later solve starts a new one)."""
         self._kill()
+        spare, self._spare = self._spare, None
+        if spare is not None:
+            spare.finalizer()
+
+    def _finish_late(self, limit_s: float) -> bool:
+        """Wait (at most ``limit_s``) for the child to finish the request an earlier attempt
+        stopped waiting for; True when it is free (or was killed: hung past LATE_LIMIT_S, died, or
+        its late answer a failure, so the caller replaces it)."""
+        if self._late_since is None:
+            return True
+        hung_in = self._late_since + LATE_LIMIT_S - time.perf_counter()
+        try:
+            if self._conn.poll(max(min(limit_s, hung_in), 0.0)):
+                success = self._conn.recv()[0]
+                self._late_since = None
+                x = self._buffers.arrays["x"]
+                if success and np.all(np.isfinite(x)):
+                    self.late_x = x.copy()
+                else:
+                    self.restarts += 1
+                    self._kill(wait=False)      # a failed solve may spoil the next (see solve)
+                return True
+        except (EOFError, OSError):
+            self.restarts += 1
+            self._kill(wait=False)
+            return True
+        if time.perf_counter() - self._late_since > LATE_LIMIT_S:
+            self.restarts += 1
+            self._kill(wait=False)
+            return True
+        return False
+
+    @property
+    def late(self) -> bool:
+        """The child is still on a request an attempt stopped waiting for (wall clock)."""
+        return self._late_since is not None
+
+    def collect_late(self) -> np.ndarray | None:
+        """Without waiting: the solution of the late answer to a request an attempt stopped
+        waiting for, once it has come and where the solve converged (each one once)."""
+        if self._late_since is not None:
+            self._finish_late(0.0)
+        x, self.late_x = self.late_x, None
+        return x
 
     def warm_up(self, limit_s: float = WARM_UP_LIMIT_S) -> bool:
         """Start the child now and wait for its warm-up solve; returns whether it is ready."""
@@ -318,26 +417,32 @@ class BoundedSolver:
         """One solve from guess ``x0`` with parameters ``p``, cut off after ``time_limit_s`` on
         ``clock``: "wall" (real time) or "cpu" (the solver's CPU time, see :meth:`_wait_reply`).
 
-        A child cut off (or dead) is killed at once and replaced at the next request
-        (a fork costs ~3 ms, and both processes then pay for copying memory on write)."""
+        A child cut off on the CPU clock, dead, or failed is killed at once and replaced at the
+        next request (by the spare, or a fork: ~3 ms, and both processes then pay for copying
+        memory on write); one cut off on the wall clock finishes late (module doc)."""
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
         start = time.perf_counter()
         if not self.bounded:
             return self._solve_here(x0, p, start)
-        forked = self._process is None or not self._process.is_alive()
-        if self._process is None:
-            self._start(warm=True)
-        elif forked:                                # died between requests
+        forked = spare = False
+        if not self._finish_late(time_limit_s):
+            return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the solver "
+                           "process is still on an earlier request", 0, 1000 * (time.perf_counter() - start))
+        if self._process is not None and not self._process.is_alive():     # died between requests
             self.restarts += 1
             self._kill(wait=False)
-            self._start(warm=True)
+        if self._process is None:
+            spare = self._take_spare()
+            if not spare:
+                self._start(warm=True)
+                forked = True
         reply, ready = None, self._wait_ready(time_limit_s - (time.perf_counter() - start))
         if not ready and self._process.is_alive() and time.perf_counter() - self._started < WARM_UP_LIMIT_S:
             # still in its warm-up solve: out of time for this attempt, but kept, warm for the next
             return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the new solver "
                            "process is still in its warm-up solve", 0, 1000 * (time.perf_counter() - start),
-                           forked=forked)
+                           forked=forked, spare=spare)
         cpu0 = cpu1 = float("nan")
         if ready:
             a = self._buffers.arrays
@@ -359,17 +464,22 @@ class BoundedSolver:
         cpu_ms = 1000 * (cpu1 - cpu0)
         if reply is None:
             outcome = "crashed" if ready or not self._process.is_alive() else "timeout"
-            self.restarts += 1
-            self._kill(wait=False)     # replaced at the next request: forking now would slow this step
-            status = ("the solver process died" if outcome == "crashed" else
-                      f"no answer within {1000 * time_limit_s:.1f} ms ({clock} time); solver process killed")
-            return Attempt(self.name, outcome, status, 0, ms, cpu_ms=cpu_ms, forked=forked)
+            if outcome == "timeout" and clock == "wall":
+                self._late_since = start        # kept: it finishes late and serves again (module doc)
+                status = f"no answer within {1000 * time_limit_s:.1f} ms (wall time); the solver finishes it late"
+            else:
+                self.restarts += 1
+                self._kill(wait=False)     # replaced at the next request: forking now would slow this step
+                status = ("the solver process died" if outcome == "crashed" else
+                          f"no answer within {1000 * time_limit_s:.1f} ms ({clock} time); solver process killed")
+            return Attempt(self.name, outcome, status, 0, ms, cpu_ms=cpu_ms, forked=forked, spare=spare)
         success, status, iterations, self.last_solver_ms = reply
         if clock == "cpu" and cpu_ms > 1000 * time_limit_s:
             # Answered past its limit because the check came late (a busy machine): the outcome
             # must not depend on when the check ran, so it is a timeout like any other.
             return Attempt(self.name, "timeout", f"answered after {cpu_ms:.1f} ms of CPU time, past its "
-                           f"{1000 * time_limit_s:.1f} ms limit", iterations, ms, cpu_ms=cpu_ms, forked=forked)
+                           f"{1000 * time_limit_s:.1f} ms limit", iterations, ms, cpu_ms=cpu_ms, forked=forked,
+                           spare=spare)
         a = self._buffers.arrays
         x = a["x"].copy()
         finite = bool(np.all(np.isfinite(x)))
@@ -380,7 +490,7 @@ class BoundedSolver:
             self.restarts += 1
             self._kill(wait=False)
         return Attempt(self.name, "success" if success and finite else "failed", status, iterations, ms,
-                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=cpu_ms, forked=forked)
+                       x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=cpu_ms, forked=forked, spare=spare)
 
     def _solve_here(self, x0: np.ndarray, p: np.ndarray, start: float) -> Attempt:
         if self._direct is None:
@@ -395,6 +505,19 @@ class BoundedSolver:
         ms = 1000 * (time.perf_counter() - start)
         return Attempt(self.name, "success" if success else "failed", status, iterations, ms,
                        x=x, lam_g=a["lam_g"].copy(), g=a["g"].copy(), cpu_ms=ms)
+
+
+@dataclass
+class _Child:
+    """A solver process and its handles."""
+
+    process: object
+    conn: object
+    buffers: _Buffers
+    ready: bool               # its warm-up solve is done (or it had none)
+    started: float            # when it was forked (perf_counter)
+    cpu_clock: object
+    finalizer: weakref.finalize
 
 
 def _kill(process, conn, wait: bool = True) -> None:

@@ -47,6 +47,8 @@ class SolveStats:
     started: float = float("nan")
     attempt_ms: tuple[float, ...] = ()       # each attempt's wall time (a timing field)
     attempt_forked: tuple[bool, ...] = ()    # whether it started a new solver process
+    attempt_spare: tuple[bool, ...] = ()     # whether a spare solver process took over (no fork)
+    spares_forked: int = 0                   # spare solver processes forked at the end of the call
 
 
 HEALTH_KEYS = ("solves", "first_choice_ok", "first_choice_failed", "rescued", "timeouts", "net_cuts", "previous_plan",

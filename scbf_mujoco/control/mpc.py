@@ -65,6 +65,10 @@ def _solver_options(name: str, tol: float, equality: list[bool], wall_s: float, 
 
 
 FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second gets what is left
+# A second solver given less than this is not tried after a first-choice timeout under the wall
+# clock: in a soak of 2,938 episodes (90 ms deadline) IPOPT rescued none of 15,334 steps in its 21 ms.
+SECOND_CHOICE_MIN_MS = 100.0
+SPARE_FORK_MS = 30.0          # of a step's deadline left: enough to fork a spare solver process (6-14 ms)
 # Kept back for the fallback: after forking a new solver process the parent pays for copying memory on write.
 RESERVE_MS = 20.0
 NAMES = ("x", "y", "psi")
@@ -205,6 +209,9 @@ class StochasticCbfMpc:
             s.warm_up()
         self._order = order
         self.last_solution: Solution | None = None
+        self._converged: tuple[np.ndarray, int] | None = None   # the last converged plan, steps ago
+        self._steps = 0                                          # calls of act since reset
+        self._late_step: dict[str, int] = {}      # wall clock: the step of a request a solver answers late
         self.history: list[SolveStats] = []
         self._sensitivity: PolicySensitivity | None = None
         self.last_sensitivity: SensitivityStats | None = None
@@ -246,6 +253,9 @@ class StochasticCbfMpc:
     def reset(self) -> None:
         """Forget the previous plan (a new episode)."""
         self.last_solution = None
+        self._converged = None
+        self._steps = 0
+        self._late_step = {}
         self.history = []
 
     def close(self) -> None:
@@ -284,16 +294,44 @@ class StochasticCbfMpc:
         return tuple(self._outputs.dense(name) for name in ("poses", "inputs", "sigmas", "slacks"))
 
     def _warm_start(self, p: np.ndarray) -> np.ndarray:
-        """The previous solution shifted by one stage, or a rollout of the nominal model."""
+        """The previous solution shifted by one stage, or a rollout of the nominal model.
+
+        Under the wall clock, after steps that fell back to the previous plan, the last solution
+        that converged shifted by the steps since: a rollout of the nominal model is a cold start,
+        slower than the deadline allows where obstacles crowd the way (``forest_dense``: FATROP
+        past its limit from a rollout, every step after a fallback falling back in turn, to the
+        end of the episode). The other budgets keep the rollout: their numbers stay those of
+        every run before."""
         prev = self.last_solution
-        if prev is None or not prev.stats.success:
-            return np.asarray(self.ocp.initial_guess(p)).ravel()
-        w = prev.w.copy()
-        si, ci = self.ocp.state_index, self.ocp.control_index
+        if prev is not None and prev.stats.success:
+            return self._shifted(prev.w, 1, p)
+        if self.budget == "wall" and self._converged is not None and self._converged[1] < self.horizon:
+            w, steps_ago = self._converged
+            return self._shifted(w, steps_ago + 1, p)
+        return np.asarray(self.ocp.initial_guess(p)).ravel()
+
+    def _collect_late_plans(self) -> None:
+        """A plan that a solver finished after its step gave up on it, and that converged, is the
+        newest converged plan if it is newer than the last (the warm start of :meth:`_warm_start`):
+        where a state needs more iterations than the deadline allows (``forest_dense``: 104 from a
+        shifted plan, 230 ms), the late answer is what lets the next steps start near a solution
+        instead of from a plan older still."""
+        for name, solver in self.solvers.items():
+            x = solver.collect_late()
+            step = self._late_step.pop(name, None) if x is not None or not solver.late else None
+            if x is None or step is None:
+                continue
+            steps_ago = self._steps - step - 1          # the plan of step `step`, shifted to this one
+            if self._converged is None or steps_ago < self._converged[1]:
+                self._converged = (x, steps_ago)
+
+    def _shifted(self, w: np.ndarray, stages: int, p: np.ndarray) -> np.ndarray:
+        """The plan ``w`` moved ``stages`` stages ahead (its last stage repeated), from the pose in p."""
         shifted = w.copy()
-        shifted[si[:-1].ravel()] = w[si[1:].ravel()]
-        shifted[ci[:-1].ravel()] = w[ci[1:].ravel()]
-        shifted[si[0]] = np.concatenate([p[:NX], self._sigma_hat])             # x_0 and Sigma_hat
+        for index in (self.ocp.state_index, self.ocp.control_index):
+            source = np.minimum(np.arange(len(index)) + stages, len(index) - 1)
+            shifted[np.asarray(index).ravel()] = w[np.asarray(index)[source].ravel()]
+        shifted[self.ocp.state_index[0]] = np.concatenate([p[:NX], self._sigma_hat])   # x_0 and Sigma_hat
         return shifted
 
     def _checked_obstacles(self, obstacles: np.ndarray | None, t: float) -> np.ndarray:
@@ -365,6 +403,8 @@ class StochasticCbfMpc:
                warm_start: np.ndarray | None, obstacles: np.ndarray | None) -> Solution:
         x, t, theta = self._checked(x, t, theta)
         p = self.parameters(x, t, theta, self._checked_obstacles(obstacles, t))
+        if self.budget == "wall":
+            self._collect_late_plans()
         guess = self._warm_start(p) if warm_start is None else np.asarray(warm_start, dtype=float).ravel()
         attempts = self._attempts(start, guess, p)
         result = next((a for a in attempts if a.success), None)
@@ -373,7 +413,9 @@ class StochasticCbfMpc:
         summary = dict(attempts=tuple(f"{a.solver}:{a.outcome}" for a in attempts),
                        attempt_iterations=tuple(a.iterations for a in attempts), timeouts=timeouts,
                        attempt_ms=tuple(a.ms for a in attempts), attempt_forked=tuple(a.forked for a in attempts),
+                       attempt_spare=tuple(a.spare for a in attempts),
                        net_cuts=timeouts if self.budget == "iterations" else 0, deadline_ms=self.deadline_ms)
+        summary["spares_forked"] = self._keep_spares(start)
         status = attempts[-1].status
         if result is None:
             return self._fallback(p, start, iterations, status, summary)
@@ -386,6 +428,22 @@ class StochasticCbfMpc:
                            deadline_missed=solve_ms > self.deadline_ms, started=start, **summary)
         return Solution(poses=poses, inputs=inputs, covariances=vech_to_matrix(sigmas), slacks=slacks,
                         stats=stats, w=w, lam_g=result.lam_g, p=p, g=result.g)
+
+    def _keep_spares(self, start: float) -> int:
+        """Under the wall clock, fork a spare for every solver whose child has been replaced
+        before (one that failed or ran out of time once will again) and that has none, where this
+        step has SPARE_FORK_MS of its deadline left (the fork counts in this step's time): the next
+        replacement then costs a step no fork. A controller whose solves never fail forks none.
+        The other budgets do not limit a step's time, so they fork where a replacement is needed.
+        The number forked."""
+        if self.budget != "wall":
+            return 0
+        forked = 0
+        for solver in self.solvers.values():
+            if self.deadline_ms - 1000 * (time.perf_counter() - start) < SPARE_FORK_MS:
+                break
+            forked += solver.keep_spare(once_replaced=True)
+        return forked
 
     def _attempts(self, start: float, guess: np.ndarray, p: np.ndarray) -> list[Attempt]:
         """Each solver in turn until one succeeds, each within its share of the budget.
@@ -409,12 +467,19 @@ class StochasticCbfMpc:
                 left = budget_s - (time.perf_counter() - start)
             else:
                 left = budget_s - charged_s
-            limit = min(left, FIRST_CHOICE_SHARE * budget_s) if n < len(self._order) - 1 else left
+            # Under the wall clock a second solver whose share would be under SECOND_CHOICE_MIN_MS
+            # gets none, and the first choice may use all that is left.
+            share = FIRST_CHOICE_SHARE
+            if self.budget == "wall" and (1 - FIRST_CHOICE_SHARE) * budget_s < SECOND_CHOICE_MIN_MS / 1000:
+                share = 1.0
+            limit = min(left, share * budget_s) if n < len(self._order) - 1 else left
             if limit <= 0:
                 attempts.append(Attempt(name, "timeout", "no time left in this step's deadline", 0, 0.0))
                 continue
             attempt = self.solvers[name].solve(guess, p, limit, clock=self._clock)
             attempts.append(attempt)
+            if getattr(self.solvers[name], "late", False):        # a solver without child processes is never late
+                self._late_step[name] = self._steps
             # A cut-off attempt is charged its limit, not the CPU time measured when it was stopped:
             # that measurement varies by milliseconds from run to run, and with it the next
             # solver's limit and, at the margin, the outcome.
@@ -463,6 +528,11 @@ class StochasticCbfMpc:
         """
         solution = self.solve(x, t, theta, obstacles=obstacles)
         self.last_solution = solution
+        if solution.stats.success:
+            self._converged = (solution.w, 0)
+        elif self._converged is not None:
+            self._converged = (self._converged[0], self._converged[1] + 1)
+        self._steps += 1
         self.history.append(solution.stats)
         return solution.inputs[0].copy()
 
