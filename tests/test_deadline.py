@@ -436,3 +436,26 @@ def test_a_dead_spare_is_not_taken_and_close_ends_it(realtime_planner):
     fatrop.close()
     spare.join(timeout=5)
     assert not spare.is_alive() and fatrop._spare is None
+
+
+def test_a_child_past_its_wall_limit_finishes_late_and_serves_again(realtime_planner):
+    """Under the wall clock a solve past its limit is a timeout, but its child is kept: it
+    finishes the request, its converged answer is collected (the controller's next warm start),
+    equal to the same request solved in time, and the same child serves the next request."""
+    fatrop = realtime_planner.solvers["fatrop"]
+    p = realtime_planner.parameters(np.array([0.3, 0.1, 0.0]), 0.0, realtime_planner.theta0)
+    guess = np.asarray(realtime_planner.ocp.initial_guess(p)).ravel()
+    within(30, fatrop.solve, guess, p, 5.0)                   # a warm child
+    in_time = within(30, fatrop.solve, guess, p, 5.0)
+    pid = fatrop._process.pid
+    cut = fatrop.solve(guess, p, 1e-4)
+    assert cut.outcome == "timeout" and "late" in cut.status and fatrop.late
+    deadline = time.monotonic() + 5.0
+    late_x = None
+    while late_x is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+        late_x = fatrop.collect_late()
+    assert late_x is not None and not fatrop.late and fatrop._process.pid == pid
+    assert np.array_equal(late_x, in_time.x)
+    again = within(30, fatrop.solve, guess, p, 5.0)
+    assert again.success and fatrop._process.pid == pid and np.array_equal(again.x, in_time.x)

@@ -55,6 +55,7 @@ CAN_FORK = "fork" in mp.get_all_start_methods()
 CLOCKS = ("cpu", "wall")        # what a limit limits: the solver's CPU time or real time
 WALL_BACKSTOP = (10.0, 1.0)   # a CPU-time limit also ends after max(10 x limit, 1 s) of wall time
 WARM_UP_LIMIT_S = 30.0
+MIN_FORK_S = 0.02           # an attempt with less time left does not fork a solver process
 LATE_LIMIT_S = 0.5          # wall clock: a child still on a timed-out request after this is hung, and killed
 CHILD_NICENESS = 5
 
@@ -309,12 +310,18 @@ class BoundedSolver:
         return True
 
     def keep_spare(self, once_replaced: bool = False) -> bool:
-        """Fork a spare child now, warmed, if this solver serves from a child and has none alive
-        (with ``once_replaced``: only if a child of it has been replaced before); whether one was
-        forked. Costs the caller the fork (a few ms), so the controller calls it where a step has
-        time left, and a replacement then costs no fork inside a step."""
-        if not self.bounded or self._process is None or (once_replaced and not self.restarts):
+        """Fork a spare child now, warmed, if this solver serves from a child and has none alive,
+        or the replacement of a child killed at the end of an attempt (with ``once_replaced``:
+        only if a child of it has been replaced before); whether one was forked. Costs the
+        caller the fork (a few ms), so the controller calls it where a step has time left, and a
+        replacement then costs no fork inside a step."""
+        if not self.bounded or (once_replaced and not self.restarts):
             return False
+        if self._process is None:              # killed at the end of an attempt: its replacement now
+            if self._take_spare():
+                return False
+            self._start(warm=True)
+            return True
         if self._spare is not None:
             if self._spare.process.is_alive():
                 return False
@@ -426,9 +433,16 @@ class BoundedSolver:
         if not self.bounded:
             return self._solve_here(x0, p, start)
         forked = spare = False
+        was_late = self._late_since is not None
         if not self._finish_late(time_limit_s):
             return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the solver "
                            "process is still on an earlier request", 0, 1000 * (time.perf_counter() - start))
+        left_s = time_limit_s - (time.perf_counter() - start)
+        if was_late and self._process is None and self._spare is None and left_s < MIN_FORK_S:
+            # a hung child was killed at the end of this attempt's time: forking its replacement now
+            # would run past the limit (measured: 93-104 ms attempts of a 70 ms limit)
+            return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the solver "
+                           "process was hung and is replaced after this step", 0, 1000 * (time.perf_counter() - start))
         if self._process is not None and not self._process.is_alive():     # died between requests
             self.restarts += 1
             self._kill(wait=False)
