@@ -49,7 +49,7 @@ LIMITS = {
     "layout_obstacles": 100,     # static and moving obstacles a generated layout may draw, each
     "max_tries": 100_000,        # rejection-sampling draws of one layout attempt
     "substeps": 1_000,           # physics steps per control step (Ts / physics.timestep)
-    "episode_steps": 100_000,
+    "episode_steps": 10_000_000,
     "rl_steps": 10_000,
     "episodes_per_step": 1_000,
     "max_iter": 10_000,          # a solver's iteration budget
