@@ -318,7 +318,9 @@ class StochasticCbfMpc:
         instead of from a plan older still."""
         for name, solver in self.solvers.items():
             x = solver.collect_late()
-            step = self._late_step.pop(name, None) if x is not None or not solver.late else None
+            if solver.late:                               # still on it: its step stays recorded
+                continue
+            step = self._late_step.pop(name, None)
             if x is None or step is None:
                 continue
             steps_ago = self._steps - step - 1          # the plan of step `step`, shifted to this one
