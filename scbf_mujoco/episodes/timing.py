@@ -4,7 +4,8 @@ With the "iterations" budget (``[controller] budget``, the default) every solve 
 work on any machine, so two runs of a command with the same seeds give the same numbers in
 every file they write, except the fields named here, which measure time on the clock (and two
 that describe the invocation, not its numbers: the command line, and how many of a benchmark's
-cells it ran, fewer when it resumed). The
+cells it ran, fewer when it resumed; and the solver processes forked, which a resumed run's new
+workers fork anew). The
 CPU-time net that ends a looping solver is the one thing left that could make two runs
 differ; it is counted (``solver_health.net_cuts``), not hidden.
 """
@@ -28,6 +29,11 @@ TIMING_FIELDS = frozenset({
     # not timings, but of the invocation rather than of the numbers (benchmark.json):
     "command",             # the command line as typed (its --out differs between two runs compared)
     "computed_cells",      # how many cells this invocation ran (fewer when it resumed)
+    # nor of the numbers: the solver processes behind them (a resumed run's new workers fork anew)
+    "forked_steps",        # a soak record's steps that forked a solver process
+    "spare_steps",         # ... that were served by a spare process
+    "spares_forked",       # ... spare processes forked at a step's end
+    "solver_processes",    # soak.json: the sums of those three
 })
 
 
