@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from scbf_mujoco.control import bounded
 from scbf_mujoco.control.controller import solver_health
 from scbf_mujoco.control.mpc import StochasticCbfMpc, fixed_obstacles, obstacle_slots
 from scbf_mujoco.problem.scenario import ScenarioError, load
@@ -374,7 +375,7 @@ def test_a_bounded_solve_gives_back_the_cores_it_pinned_to(planner):
     assert os.sched_getaffinity(0) == before           # the solve pinned the parent and let it go
 
 
-def test_a_replacement_solver_process_is_warmed_and_kept_while_it_warms(realtime_planner):
+def test_a_replacement_solver_process_is_warmed_and_kept_while_it_warms(realtime_planner, monkeypatch):
     """A killed child's replacement first solves the warm-up request; an attempt that runs out
     of time meanwhile is a timeout that keeps it (killing it would fork another as cold), and the
     next attempt is answered by that same, now warm, process."""
@@ -382,11 +383,30 @@ def test_a_replacement_solver_process_is_warmed_and_kept_while_it_warms(realtime
     p = realtime_planner.parameters(np.zeros(3), 0.0, realtime_planner.theta0)
     guess = np.asarray(realtime_planner.ocp.initial_guess(p)).ravel()
     fatrop.close()                  # the serving child and any spare: the next request must fork
+    monkeypatch.setattr(bounded, "MIN_FORK_S", 0.0)     # fork even in a 0.1 ms attempt (next test)
     early = fatrop.solve(guess, p, 1e-4)
     assert early.outcome == "timeout" and "warm-up" in early.status, early
     warming = fatrop._process.pid
     later = within(30, fatrop.solve, guess, p, 5.0)
     assert later.success and fatrop._process.pid == warming
+
+
+def test_an_attempt_with_too_little_time_forks_no_solver_process(realtime_planner):
+    """Under the wall clock, a solver with no child and no spare, asked with less than MIN_FORK_S
+    of its limit left, answers a timeout at once instead of forking past the limit (late steps of
+    the full soak); the replacement is forked after the step and then serves without a fork."""
+    fatrop = realtime_planner.solvers["fatrop"]
+    p = realtime_planner.parameters(np.zeros(3), 0.0, realtime_planner.theta0)
+    guess = np.asarray(realtime_planner.ocp.initial_guess(p)).ravel()
+    fatrop.close()
+    short = fatrop.solve(guess, p, 0.5 * bounded.MIN_FORK_S)
+    assert short.outcome == "timeout" and "too little time" in short.status and not short.forked, short
+    assert fatrop._process is None and short.ms < 1000 * bounded.MIN_FORK_S
+    assert fatrop.keep_spare()                                   # after the step: the replacement
+    served = within(30, fatrop.solve, guess, p, 5.0)
+    assert served.success and not served.forked and not served.spare
+    cpu = fatrop.solve(guess, p, 0.5 * bounded.MIN_FORK_S, clock="cpu")   # only the wall clock waits
+    assert cpu.outcome != "timeout" or "too little time" not in cpu.status
 
 
 def test_a_spare_solver_process_takes_over_without_a_fork_with_the_same_answer(realtime_planner):

@@ -55,7 +55,7 @@ CAN_FORK = "fork" in mp.get_all_start_methods()
 CLOCKS = ("cpu", "wall")        # what a limit limits: the solver's CPU time or real time
 WALL_BACKSTOP = (10.0, 1.0)   # a CPU-time limit also ends after max(10 x limit, 1 s) of wall time
 WARM_UP_LIMIT_S = 30.0
-MIN_FORK_S = 0.02           # an attempt with less time left does not fork a solver process
+MIN_FORK_S = 0.03           # wall clock: an attempt with less time left forks no solver process (6-22 ms)
 LATE_LIMIT_S = 0.5          # wall clock: a child still on a timed-out request after this is hung, and killed
 CHILD_NICENESS = 5
 
@@ -309,6 +309,9 @@ class BoundedSolver:
         self.spares_used += 1
         return True
 
+    def _spare_alive(self) -> bool:
+        return self._spare is not None and self._spare.process.is_alive()
+
     def keep_spare(self, once_replaced: bool = False) -> bool:
         """Fork a spare child now, warmed, if this solver serves from a child and has none alive,
         or the replacement of a child killed at the end of an attempt (with ``once_replaced``:
@@ -433,16 +436,19 @@ class BoundedSolver:
         if not self.bounded:
             return self._solve_here(x0, p, start)
         forked = spare = False
-        was_late = self._late_since is not None
         if not self._finish_late(time_limit_s):
             return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the solver "
                            "process is still on an earlier request", 0, 1000 * (time.perf_counter() - start))
         left_s = time_limit_s - (time.perf_counter() - start)
-        if was_late and self._process is None and self._spare is None and left_s < MIN_FORK_S:
-            # a hung child was killed at the end of this attempt's time: forking its replacement now
-            # would run past the limit (measured: 93-104 ms attempts of a 70 ms limit)
-            return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: the solver "
-                           "process was hung and is replaced after this step", 0, 1000 * (time.perf_counter() - start))
+        if (clock == "wall" and self._process is None and not self._spare_alive()
+                and left_s < MIN_FORK_S):
+            # no child to serve (a hung one killed at the end of this attempt's time, or one killed
+            # after a failure) and too little time to fork one: forking now would run past the limit
+            # (measured: 93-104 ms attempts of a 70 ms limit; IPOPT replacements forked with 2-22 ms
+            # left, late steps of the full soak); it is forked after the step (keep_spare)
+            return Attempt(self.name, "timeout", f"no answer within {1000 * time_limit_s:.1f} ms: no solver "
+                           "process, and too little time to fork one; replaced after this step", 0,
+                           1000 * (time.perf_counter() - start))
         if self._process is not None and not self._process.is_alive():     # died between requests
             self.restarts += 1
             self._kill(wait=False)

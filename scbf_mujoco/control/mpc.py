@@ -68,7 +68,7 @@ FIRST_CHOICE_SHARE = 0.7     # of the deadline for the first solver; the second 
 # A second solver given less than this is not tried after a first-choice timeout under the wall
 # clock: in a soak of 2,938 episodes (90 ms deadline) IPOPT rescued none of 15,334 steps in its 21 ms.
 SECOND_CHOICE_MIN_MS = 100.0
-SPARE_FORK_MS = 30.0          # of a step's deadline left: enough to fork a spare solver process (6-14 ms)
+SPARE_FORK_MS = 50.0          # of a step's deadline left: enough to fork a spare solver process (6-14 ms, 30+ seen)
 # Kept back for the fallback: after forking a new solver process the parent pays for copying memory on write.
 RESERVE_MS = 20.0
 NAMES = ("x", "y", "psi")
