@@ -160,3 +160,45 @@ def test_the_task_pool_gives_the_same_results_here_and_in_processes():
     assert run_tasks(tasks, 2) == here == run_tasks(tasks, 1, in_process=False)
     with pytest.raises(ValueError, match="negative -1"):
         run_tasks([("bad", _square_plus, (-1, 0))], 2)
+
+
+def _sleep_then(seconds: float, value: int) -> int:
+    import time
+    time.sleep(seconds)
+    return value
+
+
+def test_the_task_pool_reports_while_its_processes_work():
+    """on_wait is called every wait_s while no task ends (the multi-seed protocol's progress),
+    and not at all when tasks end sooner; the results are the same."""
+    from scbf_mujoco.episodes.runner import run_tasks
+
+    waits: list = []
+    slow = run_tasks([("a", _sleep_then, (1.5, 7))], 2, on_wait=lambda: waits.append(1), wait_s=0.2)
+    assert slow == {"a": 7} and len(waits) >= 3
+    waits.clear()
+    assert run_tasks([("b", _square_plus, (2, 1))], 1, in_process=False, on_wait=lambda: waits.append(1),
+                     wait_s=60.0) == {"b": 5} and waits == []
+
+
+def test_the_learning_progress_is_read_from_the_seeds_checkpoints(tmp_path):
+    """The protocol's progress line: RL steps done by seed from each checkpoint (missing or
+    half-written ones count 0), and the time left at the pace since the protocol started, a
+    resumed protocol's earlier steps not counted as pace."""
+    import json
+
+    from scbf_mujoco.learning.multiseed import LearningProgress
+
+    now = [0.0]
+    (tmp_path / "seed-1").mkdir()
+    (tmp_path / "seed-1" / "checkpoint.json").write_text(json.dumps({"next_step": 4}))
+    progress = LearningProgress(tmp_path, [1, 2], 10, clock=lambda: now[0])
+    assert progress.first == 4 and "left" not in progress.line()
+    (tmp_path / "seed-2").mkdir()
+    (tmp_path / "seed-2" / "checkpoint.json").write_text("{\"next_st")          # being replaced
+    now[0] = 60.0
+    (tmp_path / "seed-1" / "checkpoint.json").write_text(json.dumps({"next_step": 6}))
+    assert progress.line() == "  learning: 6/20 RL steps (by seed 1: 6, 2: 0), about 7 min of learning left"
+    (tmp_path / "seed-2" / "checkpoint.json").write_text(json.dumps({"next_step": 10}))
+    (tmp_path / "seed-1" / "checkpoint.json").write_text(json.dumps({"next_step": 10}))
+    assert progress.line() == "  learning: 20/20 RL steps (by seed 1: 10, 2: 10)"

@@ -423,11 +423,13 @@ def _take_core(cores) -> None:
 
 def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: int,
               on_done: Callable[[Any, Any], None] | None = None, in_process: bool = True,
-              pin_cores: bool = False) -> dict:
+              pin_cores: bool = False, on_wait: Callable[[], None] | None = None,
+              wait_s: float = 60.0) -> dict:
     """``fn(*args)`` for every ``(key, fn, args)`` of ``tasks``; the results by key.
 
     ``workers`` spawned processes (``fn`` and ``args`` must pickle); with one worker and
-    ``in_process``, here, in order. ``on_done(key, result)`` as each task ends. ``pin_cores``:
+    ``in_process``, here, in order. ``on_done(key, result)`` as each task ends; ``on_wait()``
+    every ``wait_s`` seconds while processes work and none ends (a progress report). ``pin_cores``:
     a core each, as the episode runner's workers. A task's exception is raised here."""
     results: dict = {}
     if workers <= 1 and in_process:
@@ -447,9 +449,15 @@ def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: i
         initializer, initargs = _take_core, (cores,)
     with cf.ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer, initargs=initargs) as pool:
         futures = {pool.submit(fn, *args): key for key, fn, args in tasks}
-        for future in cf.as_completed(futures):
-            key = futures[future]
-            results[key] = future.result()
-            if on_done is not None:
-                on_done(key, results[key])
+        pending = set(futures)
+        while pending:
+            finished, pending = cf.wait(pending, timeout=wait_s if on_wait is not None else None,
+                                        return_when=cf.FIRST_COMPLETED)
+            if not finished:
+                on_wait()
+            for future in finished:
+                key = futures[future]
+                results[key] = future.result()
+                if on_done is not None:
+                    on_done(key, results[key])
     return results

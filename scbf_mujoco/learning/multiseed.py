@@ -13,7 +13,9 @@ Seeds run in parallel worker processes (``--workers``).
 
 from __future__ import annotations
 
+import json
 import re
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,6 +23,7 @@ import numpy as np
 
 from ..problem.scenario import Scenario
 from ..problem.versions import software_versions
+from .checkpoint import CHECKPOINT
 
 AGGREGATED = ("failure_rate", "unsafe_step_rate", "closed_loop_cost", "min_clearance", "solve_ms_median", "fallbacks")
 TASK_KEYS = ("tracking_rmse", "tracking_error_cvar10", "success_rate", "time_to_goal", "final_distance")
@@ -115,6 +118,37 @@ def aggregate(per_seed: list[dict], nominal: dict) -> dict:
     return out
 
 
+PROGRESS_EVERY_S = 60.0     # a line on the seeds' learning this often while no seed ends
+
+
+class LearningProgress:
+    """Where the seeds' learning stands, from their checkpoints (the seeds learn in other
+    processes): RL steps done of all, and the time left at the pace since the start."""
+
+    def __init__(self, out: Path, seeds: list[int], rl_steps: int, clock: Callable[[], float] = time.monotonic):
+        self.out, self.seeds, self.rl_steps, self.clock = out, seeds, rl_steps, clock
+        self.started = clock()
+        self.first = self.done()                       # a resumed protocol's steps are not its pace
+
+    def steps(self, seed: int) -> int:
+        try:
+            state = json.loads((self.out / f"seed-{seed}" / CHECKPOINT).read_text())
+            return min(int(state["next_step"]), self.rl_steps)
+        except (OSError, ValueError, KeyError, TypeError):      # not written yet, or being replaced
+            return 0
+
+    def done(self) -> int:
+        return sum(self.steps(s) for s in self.seeds)
+
+    def line(self) -> str:
+        done, total = self.done(), len(self.seeds) * self.rl_steps
+        by_seed = ", ".join(f"{s}: {self.steps(s)}" for s in self.seeds)
+        elapsed = self.clock() - self.started
+        pace = (done - self.first) / elapsed if elapsed > 0 else 0.0
+        left = f", about {(total - done) / pace / 60:.0f} min of learning left" if pace > 0 and done < total else ""
+        return f"  learning: {done}/{total} RL steps (by seed {by_seed}){left}"
+
+
 def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds: list[int], out: Path,
                  workers: int, log: Callable[[str], None], controller: str | None = None,
                  options: dict | None = None) -> dict:
@@ -139,8 +173,10 @@ def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds
         else:
             log(f"  nominal: failure rate {r['failure_rate']:.3f}")
 
+    progress = LearningProgress(out, seeds, rl_steps)
     # every seed in a process of its own, also with one worker: a seed's learning shares nothing
-    results = run_tasks(tasks, workers, on_done=report, in_process=False)
+    results = run_tasks(tasks, workers, on_done=report, in_process=False,
+                        on_wait=lambda: log(progress.line()), wait_s=PROGRESS_EVERY_S)
     per_seed = [results[("seed", s)] for s in seeds]
     nominal = results[("nominal", -1)]
     return {"scenario": scenario.name, "learning_seeds": seeds, "rl_steps": rl_steps,
