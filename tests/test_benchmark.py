@@ -230,7 +230,7 @@ def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(
 
 
 def test_the_report_says_whether_learning_beats_the_best_baseline_and_how_far_the_oracle_is():
-    from scbf_mujoco.reporting.leaderboard import comparison, replace_block
+    from scbf_mujoco.reporting.leaderboard import comparison, headline_table, replace_block
 
     def row(rate, n, rmse):
         failures = round(rate * n)
@@ -249,6 +249,10 @@ def test_the_report_says_whether_learning_beats_the_best_baseline_and_how_far_th
     assert "does not beat the best non-learned controller, `cbf` (its tracking RMSE is 1.25x)" in \
         comparison("sidewalk", slower, goal=False)
     assert comparison("sidewalk", {"cbf": cells["cbf"]}, goal=False) is None        # no learned row
+    tied = {**cells, "cbf": row(0.50, 100, 0.48)}          # a tie on failures: the better tracking wins
+    assert "the best non-learned controller, `distance`" in comparison("sidewalk", tied, goal=False)
+    report = {"cells": {"sidewalk": {"scbf-cantelli": row(0.5, 100, 0.9), **tied}}, "goal_tasks": {"sidewalk": False}}
+    assert "| `distance` 50% (" in headline_table(report)                # the table names the same one
     with pytest.raises(ValueError, match="found 0"):
         replace_block("no markers", "headline", "x")
 

@@ -102,6 +102,19 @@ def _failure_interval(row: dict) -> tuple[float, float, float]:
     return (row["failure_rate"], *row["failure_rate_ci95"])
 
 
+def best_non_learned(cells: dict, key: str) -> str | None:
+    """The row neither learned nor the oracle with the fewest failures, a tie going to the better
+    (lower) task metric ``key``; None where there is none. The sentence and the README's table
+    name the same one."""
+    others = {c: r for c, r in cells.items() if not is_learned(c) and c != ORACLE}
+
+    def rank(name: str) -> tuple[float, float]:
+        task = others[name].get(key, float("nan"))
+        return (others[name]["failure_rate"], task if np.isfinite(task) else math.inf)
+
+    return min(others, key=rank) if others else None
+
+
 def comparison(name: str, cells: dict, goal: bool) -> str | None:
     """Whether the learned controller beats the best non-learned one on failures without losing
     more than 10% on the task metric, and how far it is from the oracle: one sentence, or None
@@ -113,16 +126,10 @@ def comparison(name: str, cells: dict, goal: bool) -> str | None:
     what = "time to goal" if goal else "tracking RMSE"
     row_name = learned[0]
     row = cells[row_name]
-    others = {c: r for c, r in cells.items() if not is_learned(c) and c != ORACLE}
-    if not others:
+    best_name = best_non_learned(cells, key)
+    if best_name is None:
         return None
-
-    def rank(item):
-        r = item[1]
-        task = r.get(key, float("nan"))
-        return (r["failure_rate"], task if np.isfinite(task) else math.inf)
-
-    best_name, best = min(others.items(), key=rank)
+    best = cells[best_name]
     rate, lo, hi = _failure_interval(row)
     b_rate, b_lo, b_hi = _failure_interval(best)
     task, b_task = row.get(key, float("nan")), best.get(key, float("nan"))
@@ -169,8 +176,7 @@ def headline_table(report: dict) -> str:
         learned_name = next((c for c in cells if is_learned(c)), None)
         learned = cells.get(learned_name) if learned_name else None
         oracle = cells.get(ORACLE)
-        others = {c: r for c, r in cells.items() if not is_learned(c) and c != ORACLE}
-        best_name = min(others, key=lambda c: others[c]["failure_rate"]) if others else None
+        best_name = best_non_learned(cells, key)
 
         def rate(row):
             return "-" if row is None else _fmt_rate({k: v for k, v in row.items() if not k.endswith("_std")},
@@ -183,7 +189,7 @@ def headline_table(report: dict) -> str:
             f"{100 * learned['failure_rate_pooled_ci95'][1]:.0f}%)")
         task = (f"{_fmt(nominal or {}, key, 2)} -> {_fmt(learned or {}, key, 2)} "
                 f"({_fmt(oracle or {}, key, 2)})")
-        best = "-" if best_name is None else f"`{best_name}` {rate(others[best_name])}"
+        best = "-" if best_name is None else f"`{best_name}` {rate(cells[best_name])}"
         lines.append(f"| {name} | {rate(nominal)} | {per_seed} | {pooled} | {rate(oracle)} | {best} | {task} |")
     return "\n".join(lines) + "\n"
 
