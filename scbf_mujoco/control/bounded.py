@@ -325,9 +325,9 @@ class BoundedSolver:
                 return False
             self._start(warm=True)
             return True
-        if self._spare is not None:
-            if self._spare.process.is_alive():
-                return False
+        if self._spare_alive():
+            return False
+        if self._spare is not None:                 # dead: reaped before its replacement
             self._spare.finalizer()
         self._spare = self._fork(warm=True)
         return True

@@ -141,8 +141,9 @@ class LearningProgress:
         return sum(self.steps(s) for s in self.seeds)
 
     def line(self) -> str:
-        done, total = self.done(), len(self.seeds) * self.rl_steps
-        by_seed = ", ".join(f"{s}: {self.steps(s)}" for s in self.seeds)
+        steps = {s: self.steps(s) for s in self.seeds}           # each checkpoint read once
+        done, total = sum(steps.values()), len(self.seeds) * self.rl_steps
+        by_seed = ", ".join(f"{s}: {n}" for s, n in steps.items())
         elapsed = self.clock() - self.started
         pace = (done - self.first) / elapsed if elapsed > 0 else 0.0
         left = f", about {(total - done) / pace / 60:.0f} min of learning left" if pace > 0 and done < total else ""
