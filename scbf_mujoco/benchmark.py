@@ -190,8 +190,11 @@ def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: l
 # tables (leaderboard with learned and oracle rows, calibration) on the paper's two scenarios at
 # small size (2 learning seeds of 2 RL steps, 4 episodes a cell, two eps, 3 fit rounds), a first
 # look in minutes, not results. "heldout": the learner on the suite no default was tuned on
-# (scenarios/heldout/), nominal, learned from 3 seeds and oracle, 30 episodes a cell. Options
-# given on the command line override a preset's.
+# (scenarios/heldout/), nominal, learned from 3 seeds and oracle, 30 episodes a cell.
+# "calibration": the README's study of eps (the calibration alone): the four scbf variants at four
+# eps on path planning and two generated scenarios, 100 held-out episodes of evaluation seed 6 a
+# cell, and scbf-conformal learned from 5 seeds on path planning. Options given on the command
+# line override a preset's.
 SCBF_VARIANTS = "scbf-cantelli,scbf-gaussian,scbf-onestep,scbf-conformal"
 PRESETS: dict[str, dict] = {
     "full": dict(scenarios="all", controllers="all", episodes=50, learning_seeds="1-5", calibration=True,
@@ -201,9 +204,14 @@ PRESETS: dict[str, dict] = {
     "quick": dict(scenarios="paper", controllers="all", episodes=4, learning_seeds="1-2", rl_steps=2,
                   calibration=True, calibration_controllers="scbf-cantelli,scbf-conformal", epsilons="0.1,0.3",
                   calibration_episodes=4, fit_episodes=4, fit_rounds=3),
+    "calibration": dict(scenarios="path_planning,forest_sparse,crossing", calibration_only=True, seed=6,
+                        calibration_controllers=SCBF_VARIANTS + ",scbf-conformal@learned",
+                        calibration_learned_on="path_planning", epsilons="0.05,0.1,0.2,0.3",
+                        calibration_episodes=100, learning_seeds="1-5"),
 }
-DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, learning_seeds="1-5", rl_steps=None,
-                episode_steps=None, calibration=False, calibration_controllers=None,
+DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, seed=0, learning_seeds="1-5", rl_steps=None,
+                episode_steps=None, calibration=False, calibration_only=False, calibration_controllers=None,
+                calibration_learned_on=None,
                 epsilons=",".join(f"{e:g}" for e in EPSILONS), calibration_episodes=100, fit_episodes=FIT_EPISODES,
                 fit_rounds=None, fit_method=METHODS[0], fit_bound=BOUNDS[0])
 
@@ -219,14 +227,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m scbf_mujoco.benchmark", description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", choices=tuple(PRESETS),
                         help="full (the docs' leaderboard), quick (the same tables, small), heldout (the learner "
-                        "from scratch on the held-out suite scenarios/heldout/)")
+                        "from scratch on the held-out suite scenarios/heldout/), calibration (the README's study of "
+                        "eps)")
     parser.add_argument("--scenarios", help="comma list of scenario names, tags (paper, layouts), .toml files, "
                         "suite folders (heldout, or a folder of yours), or all (default: paper)")
     parser.add_argument("--controllers", help=f"comma list of {', '.join(controller_names())}, NAME@learned, "
                         "module:function, or all (default: all)")
     parser.add_argument("--episodes", type=int, help="held-out episodes per cell (default 50)")
     parser.add_argument("--episode-steps", type=int, help="shorten every episode (default: the scenarios')")
-    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (default 0)")
+    parser.add_argument("--seed", type=int, help="evaluation seed (default 0)")
     parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
     parser.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
     parser.add_argument("--backend", choices=BACKENDS, help="where the grid's episodes run (default: process with "
@@ -237,9 +246,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--rl-steps", type=int, help="RL steps of the learned rows (default: the scenarios')")
     parser.add_argument("--calibration", action="store_true", default=None,
                         help="also calibrate epsilon (calibration.py)")
-    parser.add_argument("--calibration-only", action="store_true", help="the calibration study alone (no grid)")
+    parser.add_argument("--calibration-only", action="store_true", default=None,
+                        help="the calibration study alone (no grid)")
     parser.add_argument("--calibration-controllers",
                         help="the chance-constrained controllers to calibrate (default: those of --controllers)")
+    parser.add_argument("--calibration-learned-on", metavar="SCENARIOS",
+                        help="the scenarios on which the study has its learned rows (NAME@learned; default: all)")
     parser.add_argument("--epsilons", help="eps of the calibration study (comma list)")
     parser.add_argument("--calibration-episodes", type=int, help="episodes per calibration cell (default 100)")
     parser.add_argument("--fit-episodes", type=int,
@@ -252,9 +264,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=f"a conformal fit's bound: pairs independent or clustered by episode "
                              f"(default {BOUNDS[0]})")
     parser.add_argument("--docs", metavar="DIR", help="also write the leaderboard to DIR/leaderboard.md, "
-                        "its figures to DIR/leaderboard/")
-    parser.add_argument("--readme", metavar="FILE", help="also replace FILE's generated headline block "
-                        "('<!-- begin generated: headline -->' ... '<!-- end generated: headline -->')")
+                        "its figures to DIR/leaderboard/ (the calibration study alone: DIR/calibration.md and "
+                        "DIR/calibration/)")
+    parser.add_argument("--readme", metavar="FILE", help="also replace FILE's generated blocks, 'headline' (the "
+                        "leaderboard) and 'calibration' (the study): '<!-- begin generated: NAME -->' ... "
+                        "'<!-- end generated: NAME -->'")
     parser.add_argument("-q", "--quiet", action="store_true")
     a = parser.parse_args(argv)
     given = {k: v for k, v in vars(a).items() if k in DEFAULTS and v is not None}
@@ -267,6 +281,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         calibrated = (parse_names(opt["calibration_controllers"], controller_names(), "controller")
                       if opt["calibration_controllers"] else controllers)
         learning_seeds = parse_seeds(opt["learning_seeds"])
+        learned_on = None
+        if opt["calibration_learned_on"]:
+            learned_on = tuple(n.strip() for n in opt["calibration_learned_on"].split(",") if n.strip())
         epsilons = [float(e) for e in opt["epsilons"].split(",") if e.strip()]
         if not epsilons or not all(0 < e < 1 for e in epsilons):
             raise ValueError(f"--epsilons must be numbers in (0, 1), got {opt['epsilons']!r}")
@@ -287,11 +304,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error(f"--{key.replace('_', '-')} must be >= 1")
     calibration = Calibration(tuple(epsilons), opt["calibration_episodes"], opt["fit_episodes"], opt["fit_rounds"],
                               opt["fit_method"], opt["fit_bound"]) \
-        if opt["calibration"] or a.calibration_only else None
-    plan = Plan(scenarios=tuple(scenario_names), controllers=() if a.calibration_only else tuple(controllers),
-                out=Path(a.out), episodes=opt["episodes"], seed=a.seed, workers=a.workers, backend=a.backend,
+        if opt["calibration"] or opt["calibration_only"] else None
+    plan = Plan(scenarios=tuple(scenario_names), controllers=() if opt["calibration_only"] else tuple(controllers),
+                out=Path(a.out), episodes=opt["episodes"], seed=opt["seed"], workers=a.workers, backend=a.backend,
                 learning_seeds=tuple(learning_seeds), learned_dirs=tuple(sorted(learned_dirs.items())),
-                calibration=calibration, calibration_controllers=tuple(calibrated), rl_steps=opt["rl_steps"],
+                calibration=calibration, calibration_controllers=tuple(calibrated),
+                calibration_learned_on=learned_on, rl_steps=opt["rl_steps"],
                 episode_steps=opt["episode_steps"],
                 command=" ".join(["python -m scbf_mujoco.benchmark", *map(shlex.quote, argv)]),
                 docs=Path(a.docs) if a.docs else None, readme=Path(a.readme) if a.readme else None)
@@ -336,6 +354,7 @@ class Plan:
     learned_dirs: tuple[tuple[str, Path], ...] = ()
     calibration: Calibration | None = None
     calibration_controllers: tuple[str, ...] = ()
+    calibration_learned_on: tuple[str, ...] | None = None
     rl_steps: int | None = None
     episode_steps: int | None = None
     command: str = "python -m scbf_mujoco.benchmark"
@@ -389,18 +408,22 @@ def _pending(plan: Plan, scenarios: dict) -> int:
     return n
 
 
-def _calibrated(plan: Plan) -> list[str]:
+def _calibrated(plan: Plan, scenario: str | None = None) -> list[str]:
+    """The rows of the calibration study (on ``scenario``: its learned rows only where
+    ``plan.calibration_learned_on`` admits it)."""
     from .controllers import entry
 
     return [c for c in (plan.calibration_controllers or plan.controllers)
-            if entry(row_controller(c)[0]).chance_constrained]
+            if entry(row_controller(c)[0]).chance_constrained
+            and not (scenario is not None and row_controller(c)[1] and plan.calibration_learned_on is not None
+                     and scenario not in plan.calibration_learned_on)]
 
 
 def _calibration_cells(plan: Plan, scenarios: dict) -> list[tuple[str, str, float]]:
     """Every (scenario, row, eps) of the calibration study: a learned row at its scenario's eps only."""
     from .learning.calibration import cell_epsilons
 
-    return [(s, c, eps) for s, sc in scenarios.items() for c in _calibrated(plan)
+    return [(s, c, eps) for s, sc in scenarios.items() for c in _calibrated(plan, s)
             for eps in cell_epsilons(sc, row_controller(c)[1], plan.calibration.epsilons)]
 
 
@@ -431,6 +454,10 @@ def run(plan: Plan, quiet: bool = False) -> int:
     if len(set(scenario_names)) < len(scenario_names):
         raise SystemExit(f"python -m scbf_mujoco.benchmark: two scenarios share a name ({', '.join(scenario_names)})")
     scenarios = dict(zip(scenario_names, loaded))
+    unknown = sorted(set(plan.calibration_learned_on or ()) - set(scenario_names))
+    if unknown:
+        raise SystemExit(f"python -m scbf_mujoco.benchmark: --calibration-learned-on {', '.join(unknown)}: not among "
+                         f"the scenarios ({', '.join(scenario_names)})")
     if plan.episode_steps is not None:
         scenarios = {name: sc.replace(episode_steps=plan.episode_steps) for name, sc in scenarios.items()}
     version = code_version()
@@ -516,11 +543,13 @@ def run(plan: Plan, quiet: bool = False) -> int:
                 return base, learned_thetas(sc, base, learned_dirs.get(sc.name), learning_seeds, out, workers, log,
                                             controller_options(base, sc), plan.rl_steps)
 
-            report["calibration"] = study(out, [scenarios[n] for n in scenario_names], chance, calibration.epsilons,
-                                          calibration.episodes, seed, workers, calibration.fit_episodes, log,
-                                          on_cell=lambda: bar.update(1), code_version=version,
-                                          fit_rounds=calibration.fit_rounds, fit_method=calibration.fit_method,
-                                          fit_bound=calibration.fit_bound, learned=learned_source)
+            report["calibration"] = [
+                row for n in scenario_names
+                for row in study(out, [scenarios[n]], _calibrated(plan, n), calibration.epsilons,
+                                 calibration.episodes, seed, workers, calibration.fit_episodes, log,
+                                 on_cell=lambda: bar.update(1), code_version=version,
+                                 fit_rounds=calibration.fit_rounds, fit_method=calibration.fit_method,
+                                 fit_bound=calibration.fit_bound, learned=learned_source)]
     finally:
         bar.close()
     report.update(plan=_plan_record(plan), command=plan.command, code_version=version,
@@ -542,8 +571,10 @@ def _plan_record(plan: Plan) -> dict:
     """The plan as benchmark.json records it (what a rerun is compared with)."""
     cal = plan.calibration
     return {"scenarios": list(plan.scenarios), "controllers": list(plan.controllers), **plan.cell_identity(),
-            "calibration": None if cal is None else {"epsilons": list(cal.epsilons),
-                                                      "controllers": list(plan.calibration_controllers)}}
+            "calibration": None if cal is None else {
+                "epsilons": list(cal.epsilons), "controllers": list(plan.calibration_controllers),
+                **({} if plan.calibration_learned_on is None else
+                   {"learned_on": list(plan.calibration_learned_on)})}}
 
 
 def _cell_versions(report: dict) -> dict[str, int]:
@@ -589,18 +620,28 @@ def _fits_used(out: Path, rows: list[dict]) -> list[dict]:
 
 
 def _publish(plan: Plan, report: dict, scenarios: dict) -> None:
-    """The leaderboard into ``plan.docs`` and the headline table into ``plan.readme``, from the report."""
+    """The report into ``plan.docs`` (a grid: ``leaderboard.md`` and ``leaderboard/``; the
+    calibration study alone: ``calibration.md`` and ``calibration/``) and into ``plan.readme``
+    (its block ``headline`` for a grid, ``calibration`` for the study alone: the promise table)."""
     from .problem.files import write_atomic
+    from .reporting.calibration import promise_table
     from .reporting.leaderboard import headline_table, replace_block
 
+    grid = any(report["cells"].values())
     if plan.docs is not None:
-        _figures(plan.docs / "leaderboard", report, scenarios)
-        write_atomic(plan.docs / "leaderboard.md", _document(report, scenarios, "leaderboard/",
-                                                             _fits_used(plan.out, report.get("calibration", []))))
+        name = "leaderboard" if grid else "calibration"
+        _figures(plan.docs / name, report, scenarios)
+        write_atomic(plan.docs / f"{name}.md", _document(report, scenarios, f"{name}/",
+                                                         _fits_used(plan.out, report.get("calibration", []))))
     if plan.readme is not None:
         text = plan.readme.read_text(encoding="utf-8")
+        # a grid's calibration goes to its leaderboard document only: the README's calibration
+        # block is the study's own command (--preset calibration)
+        blocks = [("headline", headline_table(report))] if grid else (
+            [("calibration", promise_table(report["calibration"]))] if report.get("calibration") else [])
         try:
-            text = replace_block(text, "headline", headline_table(report))
+            for block, content in blocks:
+                text = replace_block(text, block, content)
         except ValueError as err:
             raise SystemExit(f"python -m scbf_mujoco.benchmark: --readme {plan.readme}: {err}") from None
         write_atomic(plan.readme, text)

@@ -298,3 +298,60 @@ def test_a_learned_row_is_calibrated_at_its_scenario_eps_per_seed_and_pooled(tmp
     assert {k: per_seed[0][k] for k in ("pairs", "active_pairs", "violations_active", "failure_rate")} == \
         {k: nominal[k] for k in ("pairs", "active_pairs", "violations_active", "failure_rate")}
     assert (out / "calibration" / "path_planning" / f"scbf-cantelli@learned-eps-{sc.epsilon:g}-seed-2.json").is_file()
+
+
+def test_the_promise_table_gives_each_cell_its_verdict():
+    """The README's calibration table: a cell above eps (its interval's lower end over eps) and one
+    far below (its upper end under eps / 2) are marked; one whose interval holds eps is not; a
+    learned row stands at its eps only."""
+    from scbf_mujoco.reporting.calibration import promise_table, promise_verdict
+
+    def row(controller, eps, violated, active, **extra):
+        return {"controller": controller, "scenario": "path_planning", "eps": eps, "active_pairs": active,
+                "violation_active": violated / active, "violation_active_ci95": list(wilson_interval(violated, active)),
+                "failure_rate": 0.02, "success_rate": 0.8, **extra}
+
+    assert promise_verdict(0.1, 0.11, 0.3) == "above"
+    assert promise_verdict(0.1, 0.0, 0.049) == "far below"
+    assert promise_verdict(0.1, 0.0, 0.051) == promise_verdict(0.1, 0.05, 0.2) == "on the diagonal"
+    rows = [row("scbf-cantelli", 0.1, 60, 100), row("scbf-cantelli", 0.3, 30, 100),
+            row("scbf-conformal", 0.1, 1, 300), row("scbf-conformal", 0.3, 28, 100),
+            row("scbf-conformal@learned", 0.3, 130, 500, learning_seeds=[1, 2, 3, 4, 5])]
+    lines = promise_table(rows).splitlines()
+    assert lines[0] == ("| scenario | controller | eps = 0.1 | eps = 0.3 | failures at 0.1 / 0.3 | success |")
+    cantelli, conformal, learned = lines[2:5]
+    assert cantelli.startswith("| path_planning | paper, Cantelli back-off (13) | **60.0% (50.2-69.1) of 100: above** "
+                               "| 30.0% (21.9-39.6) of 100 |")
+    assert conformal.startswith("|  | `scbf-conformal` |")
+    assert "| **0.3% (0.1-1.9) of 300: far below** | 28.0%" in conformal
+    assert learned.startswith("|  | `scbf-conformal`, learned from 5 seeds (pooled) | - | 26.0% (22.3-30.0) of 500 "
+                              "| - / 2% |")
+    assert "paper, Cantelli back-off (13): 1 above, 1 on the diagonal" in lines[-1]
+
+
+def test_the_calibration_study_alone_writes_its_own_docs_and_readme_block(tmp_path):
+    """--calibration-only with --docs and --readme: DIR/calibration.md and its figure (not the
+    leaderboard's files), the README's calibration block replaced and its headline block left as
+    it was; --calibration-learned-on keeps a learned row off the other scenarios."""
+    docs, readme, out = tmp_path / "docs", tmp_path / "README.md", tmp_path / "bench"
+    readme.write_text("<!-- begin generated: headline -->\nkept\n<!-- end generated: headline -->\n"
+                      "<!-- begin generated: calibration -->\nold\n<!-- end generated: calibration -->\n")
+    args = ["--calibration-only", "--scenarios", "tracking,path_planning",
+            "--controllers", "scbf-cantelli,scbf-cantelli@learned", "--calibration-learned-on", "path_planning",
+            "--learning-seeds", "1", "--rl-steps", "1", "--epsilons", "0.1", "--episode-steps", "6",
+            "--calibration-episodes", "1", "--out", str(out), "--workers", "1", "--docs", str(docs),
+            "--readme", str(readme), "-q"]
+    assert benchmark.main(args) == 0
+    rows = json.loads((out / "benchmark.json").read_text())["calibration"]
+    assert sorted((r["scenario"], r["controller"]) for r in rows) == [
+        ("path_planning", "scbf-cantelli"), ("path_planning", "scbf-cantelli@learned"), ("tracking", "scbf-cantelli")]
+    assert not (out / "learned" / "tracking").exists() and (out / "learned" / "path_planning").is_dir()
+    assert (docs / "calibration.md").read_text().startswith("# The calibration of epsilon")
+    assert (docs / "calibration" / "calibration.png").stat().st_size > 10_000
+    assert not (docs / "leaderboard.md").exists()
+    text = readme.read_text()
+    assert "kept" in text and "old" not in text and "| tracking | paper, Cantelli back-off (13) |" in text
+    assert "| path_planning | paper, Cantelli back-off (13) |" in text
+    assert "`scbf-cantelli`, learned from 1 seed (pooled)" in text
+    with pytest.raises(SystemExit, match="--calibration-learned-on sidewalk: not among the scenarios"):
+        benchmark.main([*args[:5], "--calibration-learned-on", "sidewalk", *args[7:]])

@@ -159,3 +159,76 @@ def calibration_figure(path: Path, rows: list[dict]) -> Path:
     return path
 
 
+
+
+# How a row of the study is named in the promise table: the paper's controller by its back-off.
+PROMISE_LABELS = {"scbf-gaussian": "paper, Gaussian back-off (19)", "scbf-cantelli": "paper, Cantelli back-off (13)"}
+PROMISE_ORDER = ("scbf-gaussian", "scbf-cantelli", "scbf-onestep", "scbf-conformal")
+
+
+def promise_verdict(eps: float, lower: float, upper: float) -> str:
+    """Whether a cell keeps the promise of (12), from the Wilson interval of its violation frequency
+    on active pairs: "above" (the interval lies above eps: the promise is broken), "far below"
+    (kept, but its upper end is under eps / 2: more margin than asked for), else "on the diagonal"."""
+    if lower > eps:
+        return "above"
+    if upper < eps / 2:
+        return "far below"
+    return "on the diagonal"
+
+
+def promise_table(rows: list[dict]) -> str:
+    """The study in one table (the README's): a line per scenario and controller, the violation
+    frequency on active pairs at every eps with its Wilson interval and verdict
+    (:func:`promise_verdict`, in bold where it is not on the diagonal), then the episode failures
+    at every eps and the task metric's range; a learned row (pooled over its seeds) at its eps only."""
+    epsilons = sorted({float(r["eps"]) for r in rows})
+    goals = {"success_rate" in r for r in rows}
+    task_head = {frozenset({True}): "success", frozenset({False}): "tracking RMSE (m)"}.get(
+        frozenset(goals), "success or tracking RMSE (m)")
+    lines = ["| scenario | controller | " + " | ".join(f"eps = {e:g}" for e in epsilons) + " | failures at "
+             + " / ".join(f"{e:g}" for e in epsilons) + f" | {task_head} |",
+             "|" + " --- |" * (len(epsilons) + 4)]
+    counts: dict[str, dict[str, int]] = {}
+    for scenario in dict.fromkeys(r["scenario"] for r in rows):
+        mine = [r for r in rows if r["scenario"] == scenario]
+        names = list(dict.fromkeys(r["controller"] for r in mine))
+        names.sort(key=lambda n: ("learning_seeds" in _first(mine, n),
+                                  PROMISE_ORDER.index(n) if n in PROMISE_ORDER else len(PROMISE_ORDER)))
+        for i, name in enumerate(names):
+            by_eps = {float(r["eps"]): r for r in mine if r["controller"] == name}
+            first = next(iter(by_eps.values()))
+            goal = "success_rate" in first
+            label = PROMISE_LABELS.get(name, f"`{name}`")
+            if "learning_seeds" in first:
+                n = len(first["learning_seeds"])
+                label = f"`{name.removesuffix('@learned')}`, learned from {n} seed{'s' * (n != 1)} (pooled)"
+            cells, failures, tasks = [], [], []
+            for e in epsilons:
+                r = by_eps.get(e)
+                if r is None:
+                    cells.append("-")
+                    failures.append("-")
+                    continue
+                failures.append(f"{100 * r['failure_rate']:.0f}%")
+                tasks.append(r["success_rate"] if goal else r["tracking_rmse"])
+                if not r["active_pairs"]:
+                    cells.append("no active pair")
+                    continue
+                lo, hi = r["violation_active_ci95"]
+                verdict = promise_verdict(e, lo, hi)
+                counts.setdefault(label, {}).setdefault(verdict, 0)
+                counts[label][verdict] += 1
+                text = f"{100 * r['violation_active']:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) of {r['active_pairs']}"
+                cells.append(text if verdict == "on the diagonal" else f"**{text}: {verdict}**")
+            task = (f"{100 * min(tasks):.0f}-{100 * max(tasks):.0f}%" if goal
+                    else f"{min(tasks):.3f}-{max(tasks):.3f}")
+            lines.append(f"| {scenario if i == 0 else ''} | {label} | " + " | ".join(cells) + " | "
+                         + " / ".join(failures) + f" | {task} |")
+    summary = "; ".join(f"{label}: " + ", ".join(f"{n} {verdict}" for verdict, n in sorted(c.items()))
+                        for label, c in counts.items())
+    return "\n".join(lines) + f"\n\nCells by verdict: {summary}.\n"
+
+
+def _first(rows: list[dict], controller: str) -> dict:
+    return next(r for r in rows if r["controller"] == controller)

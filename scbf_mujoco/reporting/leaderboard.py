@@ -209,7 +209,9 @@ def document(report: dict, scenarios: dict, calibration_text: str = "") -> str:
     if len(cell_versions) > 1:
         made += " The cells come from several code versions: " + ", ".join(
             f"`{v}` ({n} cells)" for v, n in cell_versions.items()) + "."
-    header = ["# Leaderboard", "", "<!-- generated from benchmark.json by the benchmark command; do not edit -->", "",
+    grid = any(report["cells"].values())
+    header = ["# Leaderboard" if grid else "# The calibration of epsilon", "",
+              "<!-- generated from benchmark.json by the benchmark command; do not edit -->", "",
               made, ""]
     if any(report["cells"].values()):          # a calibration-only report has no grid to describe
         header += [f"Every cell: {report['episodes']} held-out episodes (evaluation seeds "
@@ -221,7 +223,6 @@ def document(report: dict, scenarios: dict, calibration_text: str = "") -> str:
     body = ["## Learning against the best non-learned controller and the oracle", "", "\n\n".join(sentences), ""] \
         if sentences else []
     figures = ["![failure rate against the task metric](figures/pareto.png)", "", ""]
-    grid = any(report["cells"].values())
     text = "\n".join(header + body + (figures if grid else []))
     if grid:
         text += leaderboard(report["cells"], scenarios)
