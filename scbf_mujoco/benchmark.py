@@ -216,6 +216,12 @@ DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, seed=0, learn
                 fit_rounds=None, fit_method=METHODS[0], fit_bound=BOUNDS[0])
 
 
+def default_out(preset: str | None) -> Path:
+    """Where a run writes without ``--out``: ``runs/benchmark``, or ``runs/benchmark-PRESET`` for a
+    preset (a folder holds the cells of one plan, and the presets' plans differ)."""
+    return Path("runs") / ("benchmark" if preset is None else f"benchmark-{preset}")
+
+
 @reports_os_errors("python -m scbf_mujoco.benchmark",
                    resume="the same command resumes from them")
 def main(argv: Sequence[str] | None = None) -> int:
@@ -236,7 +242,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, help="held-out episodes per cell (default 50)")
     parser.add_argument("--episode-steps", type=int, help="shorten every episode (default: the scenarios')")
     parser.add_argument("--seed", type=int, help="evaluation seed (default 0)")
-    parser.add_argument("--out", default="runs/benchmark", help="output folder (default runs/benchmark)")
+    parser.add_argument("--out", help="output folder (default runs/benchmark, with a preset "
+                        "runs/benchmark-PRESET: presets differ in what a cell is, and one folder holds one plan)")
     parser.add_argument("--workers", type=int, default=usable_cores(), help="episodes in parallel (default: cores)")
     parser.add_argument("--backend", choices=BACKENDS, help="where the grid's episodes run (default: process with "
                         "more than one worker)")
@@ -306,7 +313,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                               opt["fit_method"], opt["fit_bound"]) \
         if opt["calibration"] or opt["calibration_only"] else None
     plan = Plan(scenarios=tuple(scenario_names), controllers=() if opt["calibration_only"] else tuple(controllers),
-                out=Path(a.out), episodes=opt["episodes"], seed=opt["seed"], workers=a.workers, backend=a.backend,
+                out=Path(a.out) if a.out else default_out(a.preset), episodes=opt["episodes"], seed=opt["seed"],
+                workers=a.workers, backend=a.backend,
                 learning_seeds=tuple(learning_seeds), learned_dirs=tuple(sorted(learned_dirs.items())),
                 calibration=calibration, calibration_controllers=tuple(calibrated),
                 calibration_learned_on=learned_on, rl_steps=opt["rl_steps"],

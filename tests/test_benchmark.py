@@ -3,6 +3,7 @@ filter against the physics, the calibration's bookkeeping, and a CI-sized benchm
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -355,3 +356,11 @@ def test_the_calibration_study_alone_writes_its_own_docs_and_readme_block(tmp_pa
     assert "`scbf-cantelli`, learned from 1 seed (pooled)" in text
     with pytest.raises(SystemExit, match="--calibration-learned-on sidewalk: not among the scenarios"):
         benchmark.main([*args[:5], "--calibration-learned-on", "sidewalk", *args[7:]])
+
+
+def test_each_preset_has_a_folder_of_its_own_by_default():
+    """Two presets' plans differ in what a cell is, so one folder would refuse the second run."""
+    assert benchmark.default_out(None) == Path("runs/benchmark")
+    outs = {benchmark.default_out(name) for name in benchmark.PRESETS}
+    assert len(outs) == len(benchmark.PRESETS) and Path("runs/benchmark") not in outs
+    assert benchmark.default_out("calibration") == Path("runs/benchmark-calibration")
