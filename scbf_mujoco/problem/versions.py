@@ -6,6 +6,7 @@ from __future__ import annotations
 import platform
 import re
 from importlib import metadata
+from pathlib import Path
 
 # what decides a closed loop's arithmetic (the rest only draws, writes or schedules)
 NUMERIC = ("mujoco", "casadi", "numpy", "scipy")
@@ -19,19 +20,31 @@ def software_versions() -> dict[str, str]:
     return versions
 
 
-def code_version() -> str:
-    """``git describe --always --dirty`` of the checkout this package runs from, else its version."""
-    import subprocess
-    from pathlib import Path
+# what a result depends on in a checkout: the package, the robot's model, the scenario files
+CODE_PATHS = ("scbf_mujoco", "models", "scenarios")
 
-    here = Path(__file__).resolve().parent
-    try:
-        done = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"], cwd=here,
-                              capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        done = None
-    if done is not None and done.returncode == 0 and done.stdout.strip():
-        return done.stdout.strip()
+
+def code_version(root: Path | None = None) -> str:
+    """The last commit that changed :data:`CODE_PATHS` in the checkout ``root`` (default: the one this
+    package runs from), 12 hex digits, ``-dirty`` when they hold uncommitted changes: a commit of docs
+    or tests alone leaves it, so two results of one code version come from the same code. Outside a
+    git checkout, the package's version."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2] if root is None else Path(root)
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", *args, "--", *CODE_PATHS], cwd=root, capture_output=True, text=True,
+                                  timeout=10)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    if (root / ".git").exists() and (root / CODE_PATHS[0]).is_dir():
+        commit, changes = git("log", "-1", "--format=%H"), git("status", "--porcelain")
+        if commit:
+            return commit[:12] + ("-dirty" if changes else "")
     return metadata.version("scbf-mujoco")
 
 
