@@ -200,7 +200,7 @@ PRESETS: dict[str, dict] = {
     "full": dict(scenarios="all", controllers="all", episodes=50, learning_seeds="1-5", calibration=True,
                  calibration_controllers=SCBF_VARIANTS, calibration_episodes=100),
     "heldout": dict(scenarios="heldout", controllers="scbf-cantelli,scbf-learned,oracle", episodes=30,
-                    learning_seeds="1-3"),
+                    learning_seeds="1-3", document="heldout"),
     "quick": dict(scenarios="paper", controllers="all", episodes=4, learning_seeds="1-2", rl_steps=2,
                   calibration=True, calibration_controllers="scbf-cantelli,scbf-conformal", epsilons="0.1,0.3",
                   calibration_episodes=4, fit_episodes=4, fit_rounds=3),
@@ -213,7 +213,11 @@ DEFAULTS = dict(scenarios="paper", controllers="all", episodes=50, seed=0, learn
                 episode_steps=None, calibration=False, calibration_only=False, calibration_controllers=None,
                 calibration_learned_on=None,
                 epsilons=",".join(f"{e:g}" for e in EPSILONS), calibration_episodes=100, fit_episodes=FIT_EPISODES,
-                fit_rounds=None, fit_method=METHODS[0], fit_bound=BOUNDS[0])
+                fit_rounds=None, fit_method=METHODS[0], fit_bound=BOUNDS[0], document=None)
+
+
+# the first heading of a preset's own document (Plan.document)
+DOCUMENT_TITLES = {"heldout": "The learner on the held-out suite (scenarios/heldout/)"}
 
 
 def default_out(preset: str | None) -> Path:
@@ -272,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              f"(default {BOUNDS[0]})")
     parser.add_argument("--docs", metavar="DIR", help="also write the leaderboard to DIR/leaderboard.md, "
                         "its figures to DIR/leaderboard/ (the calibration study alone: DIR/calibration.md and "
-                        "DIR/calibration/)")
+                        "DIR/calibration/; --preset heldout: DIR/heldout.md and DIR/heldout/)")
     parser.add_argument("--readme", metavar="FILE", help="also replace FILE's generated blocks, 'headline' (the "
                         "leaderboard) and 'calibration' (the study): '<!-- begin generated: NAME -->' ... "
                         "'<!-- end generated: NAME -->'")
@@ -306,6 +310,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         opt["fit_rounds"] = CURVE_ROUNDS_PER_EPS * len(epsilons) if opt["fit_method"] == "curve" else ROUNDS
     if min(opt["episodes"], a.workers, opt["calibration_episodes"], opt["fit_episodes"], opt["fit_rounds"]) < 1:
         parser.error("--episodes, --workers, --calibration-episodes, --fit-episodes and --fit-rounds must be >= 1")
+    if a.readme and opt["document"] is not None:
+        parser.error(f"--readme: the README's generated blocks are the leaderboard and the calibration study; "
+                     f"--preset {a.preset} writes its own document (--docs DIR: DIR/{opt['document']}.md)")
     for key in ("rl_steps", "episode_steps"):
         if opt[key] is not None and opt[key] < 1:
             parser.error(f"--{key.replace('_', '-')} must be >= 1")
@@ -320,7 +327,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 calibration_learned_on=learned_on, rl_steps=opt["rl_steps"],
                 episode_steps=opt["episode_steps"],
                 command=" ".join(["python -m scbf_mujoco.benchmark", *map(shlex.quote, argv)]),
-                docs=Path(a.docs) if a.docs else None, readme=Path(a.readme) if a.readme else None)
+                docs=Path(a.docs) if a.docs else None, readme=Path(a.readme) if a.readme else None,
+                document=opt["document"])
     from .learning.calibration import FitMismatchError
 
     try:
@@ -349,7 +357,9 @@ class Plan:
     writes, how it runs the episodes, where learned rows take theta from (``learned_dirs``:
     scenario -> a ``run --seeds`` folder; otherwise the protocol learns from ``learning_seeds``,
     ``rl_steps`` each, default the scenario's), the calibration study, the command line that
-    made it (for the report) and where else the report goes (``docs``, ``readme``)."""
+    made it (for the report) and where else the report goes (``docs``, ``readme``; ``document``
+    names the report in ``docs``, default ``leaderboard`` for a grid, ``calibration`` for the study
+    alone: a preset whose tables are not the leaderboard has a name of its own)."""
 
     scenarios: tuple[str, ...]
     controllers: tuple[str, ...]
@@ -368,6 +378,7 @@ class Plan:
     command: str = "python -m scbf_mujoco.benchmark"
     docs: Path | None = None
     readme: Path | None = None
+    document: str | None = None
 
     def cell_identity(self) -> dict:
         """What every cell of ``out`` depends on besides its scenario and controller: a rerun into
@@ -566,7 +577,8 @@ def run(plan: Plan, quiet: bool = False) -> int:
     (out / "figures").mkdir(exist_ok=True)
     _figures(out / "figures", report, scenarios)
     write_json(out / "benchmark.json", report)
-    markdown = _document(report, scenarios, "figures/", _fits_used(out, report.get("calibration", [])))
+    markdown = _document(report, scenarios, "figures/", _fits_used(out, report.get("calibration", [])),
+                         plan.document)
     write_atomic(out / "benchmark.md", markdown)
     _publish(plan, report, scenarios)
     if not quiet:
@@ -606,14 +618,15 @@ def _figures(folder: Path, report: dict, scenarios: dict) -> None:
         calibration_figure(folder / "calibration.png", report["calibration"])
 
 
-def _document(report: dict, scenarios: dict, figures: str, fits: list[dict] | None = None) -> str:
+def _document(report: dict, scenarios: dict, figures: str, fits: list[dict] | None = None,
+              document_name: str | None = None) -> str:
     from .reporting.calibration import calibration_table, fits_table
     from .reporting.leaderboard import document
 
     calibration = calibration_table(report["calibration"]) if report.get("calibration") else ""
     if calibration and fits:
         calibration += "\n" + fits_table(fits)
-    text = document(report, scenarios, calibration)
+    text = document(report, scenarios, calibration, DOCUMENT_TITLES.get(document_name or ""))
     return text.replace("](figures/", f"]({figures}")
 
 
@@ -629,7 +642,8 @@ def _fits_used(out: Path, rows: list[dict]) -> list[dict]:
 
 def _publish(plan: Plan, report: dict, scenarios: dict) -> None:
     """The report into ``plan.docs`` (a grid: ``leaderboard.md`` and ``leaderboard/``; the
-    calibration study alone: ``calibration.md`` and ``calibration/``) and into ``plan.readme``
+    calibration study alone: ``calibration.md`` and ``calibration/``; a plan with a ``document`` of
+    its own, e.g. ``heldout``: ``heldout.md`` and ``heldout/``) and into ``plan.readme``
     (its block ``headline`` for a grid, ``calibration`` for the study alone: the promise table)."""
     from .problem.files import write_atomic
     from .reporting.calibration import promise_table
@@ -637,10 +651,11 @@ def _publish(plan: Plan, report: dict, scenarios: dict) -> None:
 
     grid = any(report["cells"].values())
     if plan.docs is not None:
-        name = "leaderboard" if grid else "calibration"
+        name = plan.document or ("leaderboard" if grid else "calibration")
         _figures(plan.docs / name, report, scenarios)
         write_atomic(plan.docs / f"{name}.md", _document(report, scenarios, f"{name}/",
-                                                         _fits_used(plan.out, report.get("calibration", []))))
+                                                         _fits_used(plan.out, report.get("calibration", [])),
+                                                         plan.document))
     if plan.readme is not None:
         text = plan.readme.read_text(encoding="utf-8")
         # a grid's calibration goes to its leaderboard document only: the README's calibration

@@ -364,3 +364,26 @@ def test_each_preset_has_a_folder_of_its_own_by_default():
     outs = {benchmark.default_out(name) for name in benchmark.PRESETS}
     assert len(outs) == len(benchmark.PRESETS) and Path("runs/benchmark") not in outs
     assert benchmark.default_out("calibration") == Path("runs/benchmark-calibration")
+
+
+def test_the_heldout_preset_writes_its_own_document_and_leaves_the_leaderboard(tmp_path, capsys):
+    """--preset heldout --docs DIR writes DIR/heldout.md (not DIR/leaderboard.md, which is the
+    full benchmark's); --readme with it is refused, the README's blocks being the leaderboard's
+    and the calibration study's."""
+    out, docs = tmp_path / "bench", tmp_path / "docs"
+    docs.mkdir()
+    (docs / "leaderboard.md").write_text("the full leaderboard\n")
+    single_over = Path(benchmark.__file__).parents[1] / "scenarios" / "heldout" / "single_over.toml"
+    args = ["--preset", "heldout", "--scenarios", str(single_over),
+            "--controllers", "scbf-cantelli,oracle", "--episodes", "1", "--episode-steps", "5",
+            "--out", str(out), "--workers", "1", "--docs", str(docs), "-q"]
+    assert benchmark.main(args) == 0
+    assert (docs / "leaderboard.md").read_text() == "the full leaderboard\n"
+    text = (docs / "heldout.md").read_text()
+    assert text.startswith("# The learner on the held-out suite (scenarios/heldout/)\n")
+    assert "Made by `python -m scbf_mujoco.benchmark --preset heldout " in text
+    assert "## single_over" in text and "| oracle |" in text
+    assert (docs / "heldout" / "pareto.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit):
+        benchmark.main([*args, "--readme", str(tmp_path / "README.md")])
+    assert "--preset heldout writes its own document (--docs DIR: DIR/heldout.md)" in capsys.readouterr().err

@@ -194,9 +194,10 @@ def headline_table(report: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def document(report: dict, scenarios: dict, calibration_text: str = "") -> str:
+def document(report: dict, scenarios: dict, calibration_text: str = "", title: str | None = None) -> str:
     """The whole leaderboard: what made it (command, code version, wall time), the sentence per
-    scenario, the tables, the calibration study."""
+    scenario, the tables, the calibration study (``title``: another first heading than the
+    leaderboard's or the calibration study's)."""
     versions = ", ".join(f"{k} {v}" for k, v in report.get("versions", {}).items())
     made = (f"Made by `{report.get('command', 'python -m scbf_mujoco.benchmark')}` at code version "
             f"`{report.get('code_version', 'unknown')}`: {_duration(report['wall_s'])} on "
@@ -210,7 +211,7 @@ def document(report: dict, scenarios: dict, calibration_text: str = "") -> str:
         made += " The cells come from several code versions: " + ", ".join(
             f"`{v}` ({n} cells)" for v, n in cell_versions.items()) + "."
     grid = any(report["cells"].values())
-    header = ["# Leaderboard" if grid else "# The calibration of epsilon", "",
+    header = [f"# {title}" if title else "# Leaderboard" if grid else "# The calibration of epsilon", "",
               "<!-- generated from benchmark.json by the benchmark command; do not edit -->", "",
               made, ""]
     if any(report["cells"].values()):          # a calibration-only report has no grid to describe
