@@ -325,8 +325,9 @@ def test_the_promise_table_gives_each_cell_its_verdict():
                                "| 30.0% (21.9-39.6) of 100 |")
     assert conformal.startswith("|  | `scbf-conformal` |")
     assert "| **0.3% (0.1-1.9) of 300: far below** | 28.0%" in conformal
-    assert learned.startswith("|  | `scbf-conformal`, learned from 5 seeds (pooled) | - | 26.0% (22.3-30.0) of 500 "
-                              "| - / 2% |")
+    assert learned == ("|  | `scbf-conformal`, learned from 5 seeds (pooled) | - | 26.0% (22.3-30.0) of 500 "
+                       "| - / 2% | 80% |")  # a range whose ends agree is written once
+    assert cantelli.endswith("| 2% / 2% | 80% |")
     assert "paper, Cantelli back-off (13): 1 above, 1 on the diagonal" in lines[-1]
 
 

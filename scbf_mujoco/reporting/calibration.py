@@ -221,8 +221,9 @@ def promise_table(rows: list[dict]) -> str:
                 counts[label][verdict] += 1
                 text = f"{100 * r['violation_active']:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) of {r['active_pairs']}"
                 cells.append(text if verdict == "on the diagonal" else f"**{text}: {verdict}**")
-            task = (f"{100 * min(tasks):.0f}-{100 * max(tasks):.0f}%" if goal
-                    else f"{min(tasks):.3f}-{max(tasks):.3f}")
+            low, high = ((f"{100 * min(tasks):.0f}", f"{100 * max(tasks):.0f}") if goal
+                         else (f"{min(tasks):.3f}", f"{max(tasks):.3f}"))
+            task = (low if low == high else f"{low}-{high}") + ("%" if goal else "")
             lines.append(f"| {scenario if i == 0 else ''} | {label} | " + " | ".join(cells) + " | "
                          + " / ".join(failures) + f" | {task} |")
     summary = "; ".join(f"{label}: " + ", ".join(f"{n} {verdict}" for verdict, n in sorted(c.items()))
