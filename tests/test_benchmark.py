@@ -388,3 +388,29 @@ def test_the_heldout_preset_writes_its_own_document_and_leaves_the_leaderboard(t
     with pytest.raises(SystemExit):
         benchmark.main([*args, "--readme", str(tmp_path / "README.md")])
     assert "--preset heldout writes its own document (--docs DIR: DIR/heldout.md)" in capsys.readouterr().err
+
+
+def test_a_learned_row_is_shown_seed_by_seed_beside_the_oracle():
+    """Below a scenario's table, every learning seed of a learned row: its failure rate with the
+    Wilson interval of its own episodes and its task metric against the oracle's."""
+    from types import SimpleNamespace
+
+    from scbf_mujoco.reporting.leaderboard import leaderboard
+
+    def seed(n, failed, rmse):
+        return {"learning_seed": n, "episodes": 30, "failure_rate": failed / 30,
+                "failure_rate_ci95": list(wilson_interval(failed, 30)), "tracking_rmse": rmse}
+
+    cells = {"scbf-cantelli": {"episodes": 30, "failure_rate": 0.0, "failure_rate_ci95": [0.0, 0.1135],
+                               "tracking_rmse": 0.064},
+             "scbf-learned": {"episodes": 90, "failure_rate": 4 / 90, "failure_rate_std": 0.063,
+                              "tracking_rmse": 0.034, "per_seed": [seed(1, 4, 0.033), seed(2, 0, 0.0345)]},
+             "oracle": {"episodes": 30, "failure_rate": 0.0, "failure_rate_ci95": [0.0, 0.1135],
+                        "tracking_rmse": 0.036}}
+    scenario = SimpleNamespace(task=SimpleNamespace(kind="tracking"), description="one obstacle")
+    lines = leaderboard({"single_over": cells}, {"single_over": scenario}).splitlines()
+    at = lines.index("`scbf-learned`, every learning seed:")
+    assert lines[at + 2] == "| learning seed | failure | tracking RMSE (m) | / oracle |"
+    assert lines[at + 4] == "| 1 | 13% (5-30%) | 0.033 | 0.92x |"
+    assert lines[at + 5] == "| 2 | 0% (0-11%) | 0.035 | 0.96x |"
+    assert sum(line.startswith("| 1 |") for line in lines) == 1      # no seed table for a row without seeds

@@ -92,7 +92,27 @@ def leaderboard(results: dict, scenarios: dict) -> str:
                           str(row["episodes"])]
             lines.append("| " + " | ".join(cells_text) + " |")
         lines.append("")
+        for controller, row in cells.items():
+            if row.get("per_seed"):
+                lines += _per_seed_table(controller, row["per_seed"], cells.get("oracle"), goal)
     return "\n".join(lines)
+
+
+def _per_seed_table(controller: str, seeds: list[dict], oracle: dict | None, goal: bool) -> list[str]:
+    """A learned row seed by seed (a learned result holds only across its seeds): the failure rate
+    with its Wilson interval, the task metric and its ratio to the oracle's."""
+    key = task_key(goal)
+    head = ["learning seed", "failure", "time to goal (s)" if goal else "tracking RMSE (m)"]
+    if oracle is not None:
+        head.append("/ oracle")
+    lines = [f"`{controller}`, every learning seed:", "", "| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for row in seeds:
+        text = [str(row.get("learning_seed", "?")), _fmt_rate(row, "failure_rate"), _fmt(row, key, 2 if goal else 3)]
+        if oracle is not None:
+            value, reference = row.get(key), oracle.get(key)
+            text.append(f"{value / reference:.2f}x" if value is not None and reference else "-")
+        lines.append("| " + " | ".join(text) + " |")
+    return lines + [""]
 
 
 def _failure_interval(row: dict) -> tuple[float, float, float]:
