@@ -94,7 +94,7 @@ def leaderboard(results: dict, scenarios: dict) -> str:
         lines.append("")
         for controller, row in cells.items():
             if row.get("per_seed"):
-                lines += _per_seed_table(controller, row["per_seed"], cells.get("oracle"), goal)
+                lines += _per_seed_table(controller, row["per_seed"], cells.get(ORACLE), goal)
     return "\n".join(lines)
 
 
@@ -109,10 +109,16 @@ def _per_seed_table(controller: str, seeds: list[dict], oracle: dict | None, goa
     for row in seeds:
         text = [str(row.get("learning_seed", "?")), _fmt_rate(row, "failure_rate"), _fmt(row, key, 2 if goal else 3)]
         if oracle is not None:
-            value, reference = row.get(key), oracle.get(key)
-            text.append(f"{value / reference:.2f}x" if value is not None and reference else "-")
+            ratio = _ratio(row.get(key, float("nan")), oracle.get(key, float("nan")))
+            text.append(f"{ratio:.2f}x" if np.isfinite(ratio) else "-")
         lines.append("| " + " | ".join(text) + " |")
     return lines + [""]
+
+
+def _ratio(value: float, reference: float) -> float:
+    """value / reference, NaN where either is missing or the reference is not positive."""
+    ok = value is not None and reference is not None and np.isfinite(value) and np.isfinite(reference)
+    return value / reference if ok and reference > 0 else float("nan")
 
 
 def _failure_interval(row: dict) -> tuple[float, float, float]:
@@ -153,7 +159,7 @@ def comparison(name: str, cells: dict, goal: bool) -> str | None:
     rate, lo, hi = _failure_interval(row)
     b_rate, b_lo, b_hi = _failure_interval(best)
     task, b_task = row.get(key, float("nan")), best.get(key, float("nan"))
-    ratio = task / b_task if np.isfinite(task) and np.isfinite(b_task) and b_task > 0 else float("nan")
+    ratio = _ratio(task, b_task)
     safer = rate < b_rate
     kept = np.isfinite(ratio) and ratio <= TASK_SLACK
     verdict = "beats" if safer and kept else "does not beat"
@@ -172,7 +178,7 @@ def comparison(name: str, cells: dict, goal: bool) -> str | None:
     if oracle is not None:
         o_rate, o_lo, o_hi = _failure_interval(oracle)
         o_task = oracle.get(key, float("nan"))
-        o_ratio = task / o_task if np.isfinite(task) and np.isfinite(o_task) and o_task > 0 else float("nan")
+        o_ratio = _ratio(task, o_task)
         text += (f" The oracle: failures {_pct(o_rate)} ({100 * o_lo:.0f}-{100 * o_hi:.0f}%), {what} "
                  f"{_fmt(oracle, key, 2)}; learned/oracle {what} {o_ratio:.2f}x")
         if np.isfinite(o_ratio) and o_ratio > FAR_FROM_ORACLE:
