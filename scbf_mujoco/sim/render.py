@@ -37,9 +37,10 @@ class Overlay:
     trail: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
 
-def _top_camera(scenario: Scenario, aspect: float, obstacles=None) -> mujoco.MjvCamera:
+def _top_camera(scenario: Scenario, aspect: float, obstacles=None) -> tuple[mujoco.MjvCamera, float]:
     """A top-down view of the start, the path and the obstacles (a moving one over the whole
-    episode, clipped to 2 m around the rest, where it comes from far)."""
+    episode, clipped to 2 m around the rest, where it comes from far), and the half height in
+    metres of what it sees."""
     points = [scenario.x0[:2], *path_points(scenario, 50)]
     if scenario.task.kind == "tracking":
         points.append(scenario.task.waypoints[-1])
@@ -61,7 +62,7 @@ def _top_camera(scenario: Scenario, aspect: float, obstacles=None) -> mujoco.Mjv
     cam.azimuth = 90.0
     half_height = max((hi[1] - lo[1]) / 2, (hi[0] - lo[0]) / 2 / aspect)
     cam.distance = half_height / np.tan(np.deg2rad(45.0 / 2))   # default fovy 45 degrees
-    return cam
+    return cam, half_height
 
 
 class SceneRenderer:
@@ -76,7 +77,8 @@ class SceneRenderer:
                 "EGL (Debian: libegl1) or OSMesa (Debian: libosmesa6) and set MUJOCO_GL=egl or MUJOCO_GL=osmesa."
             ) from None
         self.scenario = scenario
-        self.camera = _top_camera(scenario, width / height, world.obstacles)
+        self.camera, half_height = _top_camera(scenario, width / height, world.obstacles)
+        self.pixels_per_metre = height / (2 * half_height)
         self.reference = path_points(scenario)
 
     def _add(self, geom_type: int, size, pos, mat=None, rgba=(1, 1, 1, 1)) -> mujoco.MjvGeom | None:
@@ -91,11 +93,15 @@ class SceneRenderer:
         return g
 
     def _polyline(self, points: np.ndarray, rgba, width: float = 0.012, z: float = 0.005) -> None:
+        """Segments of GL lines ``2 width`` metres wide (at least 2 pixels). Lines, not capsules: with
+        a software renderer (Mesa's llvmpipe behind EGL or OSMesa) the 200 capsules of a reference
+        path cost 78 ms a frame, the lines under 1 ms."""
+        pixels = max(2.0, 2 * width * self.pixels_per_metre)
         for a, b in zip(points[:-1], points[1:]):
-            g = self._add(mujoco.mjtGeom.mjGEOM_CAPSULE, [width, 0, 0], [0, 0, 0], rgba=rgba)
+            g = self._add(mujoco.mjtGeom.mjGEOM_LINE, [pixels, 0, 0], [0, 0, 0], rgba=rgba)
             if g is None:
                 return
-            mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width, np.array([a[0], a[1], z]),
+            mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_LINE, pixels, np.array([a[0], a[1], z]),
                                  np.array([b[0], b[1], z]))
 
     def frame(self, data: mujoco.MjData, overlay: Overlay = Overlay()) -> np.ndarray:
