@@ -275,7 +275,7 @@ def run(opts: Options) -> Path:
                                   "workers": opts.workers, "backend": opts.backend or ""})
     log(f"scbf_mujoco: {scenario.name} ({scenario.description}); output in {out}")
     started = time.perf_counter()
-    controller = StochasticCbfMpc(scenario)
+    controller = StochasticCbfMpc(scenario, differentiable=setup.rl_steps > 0)
     env = ScbfEnv(scenario)
     runner = make_runner(controller, env, backend=opts.backend, workers=opts.workers, ray_address=opts.ray_address)
     if runner.workers > 1:

@@ -422,6 +422,34 @@ def test_parameter_vector_packs_and_unpacks(planner):
     np.testing.assert_array_equal(theta_s.ravel(), theta)
 
 
+def test_a_controller_about_to_learn_compiles_its_derivative_beside_its_nlp(tmp_path, monkeypatch):
+    """``differentiable=True``: both libraries are started before either is waited for (two gcc
+    processes at once), and the derivative is the one compiled after the NLP's, to the last bit."""
+    from scbf_mujoco.control import codegen
+    monkeypatch.setenv("SCBF_MUJOCO_CACHE", str(tmp_path / "after"))
+    x = np.array([0.5, 0.1, 0.0])
+    after = StochasticCbfMpc("path_planning", horizon=5, compiled=True)
+    solution = after.solve(x, 0.0)
+    expected = after.policy_jacobian_of(solution)[0]
+    after.close()
+
+    events = []
+    start, wait = codegen.start_build, codegen.LibraryBuild.wait
+    monkeypatch.setattr(codegen, "start_build",
+                        lambda prefix, *a: events.append(("start", prefix)) or start(prefix, *a))
+    monkeypatch.setattr(codegen.LibraryBuild, "wait",
+                        lambda self: events.append(("wait", self.library.name.rsplit("_", 1)[0])) or wait(self))
+    monkeypatch.setenv("SCBF_MUJOCO_CACHE", str(tmp_path / "beside"))
+    beside = StochasticCbfMpc("path_planning", horizon=5, compiled=True, differentiable=True)
+    assert events[:3] == [("start", "nlp"), ("start", "policy_jacobian"), ("wait", "nlp")], events
+    again = beside.solve(x, 0.0)
+    np.testing.assert_array_equal(again.w, solution.w)
+    np.testing.assert_array_equal(beside.policy_jacobian_of(again)[0], expected)
+    beside.close()
+    assert [p.name for p in sorted((tmp_path / "beside").glob("*.so"))] == \
+        [p.name for p in sorted((tmp_path / "after").glob("*.so"))]
+
+
 def test_processes_that_need_one_library_at_once_compile_it_once(tmp_path):
     """Four processes ask for the same uncached library together (as the workers of one run do):
     one compiles it, the others wait for it, and all load it."""

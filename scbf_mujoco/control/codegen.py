@@ -79,22 +79,79 @@ def cache_dir() -> Path:
     return Path(os.environ.get("SCBF_MUJOCO_CACHE", Path.home() / ".cache" / "scbf_mujoco"))
 
 
-def _cached_build(prefix: str, material: bytes, write_source, quiet: bool) -> Path:
-    """The cached library of the functions that ``material`` identifies; the first time, C code is
-    generated into a temporary folder (``write_source(name)`` writes ``name`` in the cwd) and
-    compiled. A cached library is found without generating anything: writing the C code of an
-    NLP's callbacks with merged subexpressions takes seconds (5.5 s of a 6.8 s controller
-    construction on ``forest_sparse``), serializing what determines it milliseconds."""
+class LibraryBuild:
+    """A library of the cache: there already, or being compiled into it by a gcc process in the
+    background until :meth:`wait`. Two started one after the other compile at once, on two cores:
+    the NLP's callbacks and the policy Jacobian (34) of a controller about to learn are 20 s of
+    gcc each the first time."""
+
+    def __init__(self, library: Path, compiling: tuple | None = None):
+        self.library = library
+        self._compiling = compiling          # (exit stack, gcc process, its command, flags)
+
+    @property
+    def pending(self) -> bool:
+        return self._compiling is not None
+
+    def wait(self) -> Path:
+        """The library's path, once it is compiled; the lock is released and the C code removed."""
+        if self._compiling is None:
+            return self.library
+        stack, process, command, flags = self._compiling
+        self._compiling = None
+        try:
+            _, err = process.communicate()
+            if process.returncode != 0:
+                if " ".join(flags) != DEFAULT_CFLAGS:   # flags the user asked for: their error is theirs to see
+                    raise subprocess.CalledProcessError(process.returncode, command, stderr=err)
+                # A compiler without -march=native (some clang and cross compilers): the portable
+                # flags, the same numbers, slower callbacks.
+                subprocess.run(command[:1] + PORTABLE_CFLAGS.split() + command[1 + len(flags):], check=True,
+                               capture_output=True)
+        except BaseException:
+            stack.__exit__(*sys.exc_info())      # the partial library removed, the lock released
+            raise
+        stack.close()                            # renamed into place, C code removed, lock released
+        return self.library
+
+
+def start_build(prefix: str, material: bytes, write_source, quiet: bool) -> LibraryBuild:
+    """The library of the functions that ``material`` identifies, found in the cache, or started:
+    C code is generated into a temporary folder (``write_source(name)`` writes ``name`` in the cwd)
+    and gcc compiles it in the background. A cached library is found without generating anything:
+    writing the C code of an NLP's callbacks with merged subexpressions takes seconds (5.5 s of a
+    6.8 s controller construction on ``forest_sparse``), serializing what determines it milliseconds."""
     directory = cache_dir()
     directory.mkdir(parents=True, exist_ok=True)
     flags = compiler_flags()
     library = directory / f"{prefix}_{cache_key(material, flags)}.so"
     if library.exists():
-        return library
-    with _one_compiler(library):
-        if not library.exists():             # the process that held the lock compiled it
-            _generate_and_compile(prefix, write_source, library, directory, flags, quiet)
-    return library
+        return LibraryBuild(library)
+    stack = contextlib.ExitStack()
+    try:
+        stack.enter_context(_one_compiler(library))
+        if library.exists():                 # the process that held the lock compiled it
+            stack.close()
+            return LibraryBuild(library)
+        tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(dir=directory)))
+        cwd = os.getcwd()
+        os.chdir(tmp)                        # CasADi writes generated files into the cwd
+        try:
+            write_source(f"{prefix}.c")
+        finally:
+            os.chdir(cwd)
+        source = tmp / f"{prefix}.c"
+        if not quiet:
+            print(f"scbf_mujoco: compiling {prefix} once ({source.stat().st_size // 1024} KiB of C); "
+                  f"cached in {directory}", file=sys.stderr, flush=True)
+        # One temporary name per process: two may compile the same library at once (no POSIX locks).
+        partial = stack.enter_context(atomic_path(library, suffix=f".{os.getpid()}.tmp"))   # never half-written
+        command = [os.environ.get("CC", "gcc"), *flags, "-shared", "-fPIC", str(source), "-o", str(partial)]
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    except BaseException:
+        stack.__exit__(*sys.exc_info())
+        raise
+    return LibraryBuild(library, (stack, process, command, flags))
 
 
 @contextlib.contextmanager
@@ -111,39 +168,14 @@ def _one_compiler(library: Path):
         yield
 
 
-def _generate_and_compile(prefix: str, write_source, library: Path, directory: Path, flags: list[str],
-                          quiet: bool) -> None:
-    with tempfile.TemporaryDirectory(dir=directory) as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)                      # CasADi writes generated files into the cwd
-        try:
-            write_source(f"{prefix}.c")
-        finally:
-            os.chdir(cwd)
-        source = Path(tmp) / f"{prefix}.c"
-        if not library.exists():           # another process may have compiled it meanwhile
-            if not quiet:
-                print(f"scbf_mujoco: compiling {prefix} once ({source.stat().st_size // 1024} KiB of C); "
-                      f"cached in {directory}", file=sys.stderr, flush=True)
-            # One temporary name per process: two may compile the same library at once.
-            with atomic_path(library, suffix=f".{os.getpid()}.tmp") as partial:   # never half-written
-                _compile(source, partial, flags)
-
-
-def _compile(source: Path, library: Path, flags: list[str]) -> None:
-    command = [os.environ.get("CC", "gcc"), "-shared", "-fPIC", str(source), "-o", str(library)]
-    try:
-        subprocess.run(command[:1] + flags + command[1:], check=True, capture_output=True)
-    except subprocess.CalledProcessError:
-        if " ".join(flags) != DEFAULT_CFLAGS:
-            raise                            # flags the user asked for: their error is theirs to see
-        # A compiler without -march=native (some clang and cross compilers): the portable flags,
-        # the same numbers, slower callbacks.
-        subprocess.run(command[:1] + PORTABLE_CFLAGS.split() + command[1:], check=True, capture_output=True)
-
-
 def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:
-    """The shared library of ``solver``'s NLP callbacks (for ``nlpsol(name, plugin, library)``).
+    """The shared library of ``solver``'s NLP callbacks (for ``nlpsol(name, plugin, library)``)
+    (:func:`start_compiled_library`, waited for)."""
+    return start_compiled_library(solver, quiet).wait()
+
+
+def start_compiled_library(solver: ca.Function, quiet: bool = False) -> LibraryBuild:
+    """The shared library of ``solver``'s NLP callbacks, found or started (:class:`LibraryBuild`).
 
     Each callback is written with its common subexpressions merged (CasADi's ``cse``): the
     same values to the last bit in 16% fewer instructions (the Hessian of the Lagrangian:
@@ -162,7 +194,7 @@ def compiled_library(solver: ca.Function, quiet: bool = False) -> Path:
     # sizes and output sparsity are added as a check on that.
     material = nlp_identity(solver) + repr(
         [(f.name(), f.n_instructions(), f.nnz_out(), f.size_out(0)) for f in functions[1:]]).encode()
-    return _cached_build("nlp", material, write, quiet)
+    return start_build("nlp", material, write, quiet)
 
 
 def _merged(function: ca.Function) -> ca.Function:
@@ -172,11 +204,18 @@ def _merged(function: ca.Function) -> ca.Function:
                        {"cse": True})
 
 
-def compiled_function_of(name: str, material: bytes, build, quiet: bool = False) -> ca.Function:
+def compiled_function_of(name: str, material: bytes, build, quiet: bool = False,
+                         started: LibraryBuild | None = None) -> ca.Function:
     """The compiled function ``name`` that ``material`` identifies, loaded from the cache; ``build()``
-    makes the function only when it has to be generated and compiled (the first time)."""
-    library = _cached_build(name, material, lambda source: build().generate(source), quiet)
+    makes the function only when it has to be generated and compiled (the first time).
+    ``started``: its build begun earlier (:func:`start_compiled_function`)."""
+    library = (started or start_compiled_function(name, material, build, quiet)).wait()
     return ca.external(name, str(library))
+
+
+def start_compiled_function(name: str, material: bytes, build, quiet: bool = False) -> LibraryBuild:
+    """The library of :func:`compiled_function_of`, found or started (:class:`LibraryBuild`)."""
+    return start_build(name, material, lambda source: build().generate(source), quiet)
 
 
 def stored_function_of(name: str, material: bytes, build) -> ca.Function:

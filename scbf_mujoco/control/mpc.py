@@ -31,7 +31,7 @@ from .controller import ControllerSpec, SolveStats
 from .dynamics import NU, NX
 from .inplace import InPlace
 from .ocp import NO, build_ocp, vech_to_matrix
-from .sensitivity import PolicySensitivity, SensitivityStats
+from .sensitivity import PolicySensitivity, SensitivityStats, start_compiled_jacobian
 from .theta import ThetaLayout
 
 SOLVERS = ("fatrop", "ipopt")
@@ -139,12 +139,16 @@ class StochasticCbfMpc:
             (default: where ``fork`` exists; otherwise the deadline cannot be enforced).
         safety: "scbf" (the paper's), or the deterministic baselines "cbf" and "distance"
             with everything else the same (:func:`scbf_mujoco.control.ocp.build_ocp`).
+        differentiable: the controller is about to be learned: the first time on a machine, the
+            library of its derivative (34) is compiled beside the NLP's, on another core, instead
+            of after it (:meth:`prepare_sensitivity`); nothing else changes.
     """
 
     def __init__(self, scenario: str | Scenario, backoff: str | None = None, horizon: int | None = None,
                  solver: str = "fatrop", tol: float = 1e-6, compiled: bool | None = None,
                  deadline_ms: float | None = None, isolate: bool | None = None, budget: str | None = None,
-                 safety: str = "scbf", variance: str | None = None, beta: float | None = None):
+                 safety: str = "scbf", variance: str | None = None, beta: float | None = None,
+                 differentiable: bool = False):
         self.scenario = load(scenario)
         if solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -184,12 +188,18 @@ class StochasticCbfMpc:
 
         nlpsols = {name: ca.nlpsol(f"scbf_{name}", name, nlp, options(name)) for name in order}
         self._nlp_identity: bytes | None = None
+        self._jacobian_build: codegen.LibraryBuild | None = None
         if self.compiled:
             # The first-choice solver gets compiled callbacks (IPOPT asks for other signatures,
             # so as the fallback it keeps the interpreted ones).
             first = order[0]
             self._nlp_identity = codegen.nlp_identity(nlpsols[first])      # keys the sensitivity's library too
-            library = str(codegen.compiled_library(nlpsols[first]))
+            nlp_build = codegen.start_compiled_library(nlpsols[first])
+            try:
+                if differentiable:        # its KKT system built while gcc compiles the NLP's callbacks
+                    self._jacobian_build = start_compiled_jacobian(self.ocp, self._nlp_identity)
+            finally:
+                library = str(nlp_build.wait())
             opts = options(first)
             opts.pop("expand")
             nlpsols[first] = ca.nlpsol(f"scbf_{first}", first, library, opts)
@@ -259,9 +269,12 @@ class StochasticCbfMpc:
         self.history = []
 
     def close(self) -> None:
-        """End the solvers' child processes (the next solve starts them again)."""
+        """End the solvers' child processes (the next solve starts them again), after a compile of
+        the derivative's library still under way (it is kept in the cache for the next run)."""
         for s in self.solvers.values():
             s.close()
+        if self._jacobian_build is not None:
+            self._jacobian_build.wait()
 
     # ------------------------------------------------------------------ solving
     def _default_obstacles(self, t: float) -> np.ndarray:
@@ -544,7 +557,9 @@ class StochasticCbfMpc:
         learning calls it before it starts worker processes, which then load it from the cache
         instead of each compiling it at once."""
         if self._sensitivity is None:
-            self._sensitivity = PolicySensitivity(self.ocp, compiled=self.compiled, identity=self._nlp_identity)
+            self._sensitivity = PolicySensitivity(self.ocp, compiled=self.compiled, identity=self._nlp_identity,
+                                                  started=self._jacobian_build)
+            self._jacobian_build = None
 
     def policy_jacobian_of(self, solution: Solution) -> tuple[np.ndarray, bool]:
         """d pi / d theta (2, n_theta) at a solution, and whether it is defined there (eq. 34)."""

@@ -50,6 +50,21 @@ class SensitivityStats:
     ms: float
 
 
+def _material(ocp: Ocp, identity: bytes | None) -> bytes:
+    """What determines the KKT function of ``ocp`` (``identity``: the NLP's serialized oracle)."""
+    if identity is None:
+        identity = ca.Function("nlp", [ocp.w, ocp.p], [ocp.f, ocp.g]).serialize().encode()
+    return (SENSITIVITY_RECIPE + identity + ocp.outputs.serialize().encode()
+            + repr((ocp.theta_offset, ocp.theta_layout.size, NU)).encode())
+
+
+def start_compiled_jacobian(ocp: Ocp, identity: bytes | None = None) -> codegen.LibraryBuild:
+    """The compiled library of :class:`PolicySensitivity`, found in the cache or its compile started
+    in the background (:class:`~scbf_mujoco.control.codegen.LibraryBuild`)."""
+    return codegen.start_compiled_function("policy_jacobian", _material(ocp, identity),
+                                           lambda: _jacobian_function(ocp))
+
+
 class PolicySensitivity:
     """The KKT system (34) of an :class:`~scbf_mujoco.control.ocp.Ocp` as one CasADi function.
 
@@ -63,19 +78,18 @@ class PolicySensitivity:
     """
 
     def __init__(self, ocp: Ocp, degenerate_tol: float = 1e-5, compiled: bool = False,
-                 identity: bytes | None = None):
+                 identity: bytes | None = None, started: codegen.LibraryBuild | None = None):
         """``identity``: what determines the NLP (its serialized oracle; default: serialized here
         from the OCP). It finds the function in the cache without building the symbolic KKT system
         (seconds of common-subexpression merging): with ``compiled`` a library, without it the
-        function serialized."""
+        function serialized. ``started``: the compiled library's build begun earlier
+        (:func:`start_compiled_jacobian`)."""
         self.ocp = ocp
         self.degenerate_tol = degenerate_tol
-        if identity is None:
-            identity = ca.Function("nlp", [ocp.w, ocp.p], [ocp.f, ocp.g]).serialize().encode()
-        material = (SENSITIVITY_RECIPE + identity + ocp.outputs.serialize().encode()
-                    + repr((ocp.theta_offset, ocp.theta_layout.size, NU)).encode())
+        material = _material(ocp, identity)
         if compiled:
-            self._jacobian = codegen.compiled_function_of("policy_jacobian", material, lambda: _jacobian_function(ocp))
+            self._jacobian = codegen.compiled_function_of("policy_jacobian", material, lambda: _jacobian_function(ocp),
+                                                          started=started)
         else:
             self._jacobian = codegen.stored_function_of("policy_jacobian", material, lambda: _jacobian_function(ocp))
         self._call = InPlace(self._jacobian)
