@@ -179,8 +179,8 @@ def test_the_protocol_learns_the_named_controller(tmp_path):
     saved = json.loads((tmp_path / "seed-1" / "theta.json").read_text())
     assert set(saved["theta"]) == set(theta_layout(sc).names)
     with pytest.raises(ValueError, match="cannot be learned"):
-        from scbf_mujoco.learning.multiseed import learn_and_evaluate
-        learn_and_evaluate(sc, 1, 1, evaluation_seeds(0, 1), str(tmp_path / "x"), controller_name="cbf-qp")
+        from scbf_mujoco.learning.multiseed import learn_seed
+        learn_seed(sc, 1, 1, str(tmp_path / "x"), controller_name="cbf-qp")
 
 
 def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(tmp_path, capsys):

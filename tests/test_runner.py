@@ -162,6 +162,23 @@ def test_the_task_pool_gives_the_same_results_here_and_in_processes():
         run_tasks([("bad", _square_plus, (-1, 0))], 2)
 
 
+def test_the_task_pool_runs_the_tasks_a_result_makes_possible():
+    """follow(key, result): tasks queued once a result is in (the protocol's evaluation of a learned
+    seed), here and in processes, with their results returned beside the others."""
+    from scbf_mujoco.episodes.runner import run_tasks
+
+    def follow(key, value):
+        return [((key, "then"), _square_plus, (value, 0))] if not isinstance(key[0], tuple) else []
+
+    tasks = [((i, "k"), _square_plus, (i, 1)) for i in range(3)]
+    seen: list = []
+    here = run_tasks(tasks, 1, on_done=lambda k, v: seen.append(k), follow=follow)
+    expected = {**{(i, "k"): i * i + 1 for i in range(3)}, **{((i, "k"), "then"): (i * i + 1) ** 2 for i in range(3)}}
+    assert here == expected and len(seen) == 6
+    assert seen.index(((0, "k"), "then")) > seen.index((0, "k"))
+    assert run_tasks(tasks, 2, follow=follow) == expected
+
+
 def _sleep_then(seconds: float, value: int) -> int:
     import time
     time.sleep(seconds)

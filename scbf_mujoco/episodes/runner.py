@@ -424,20 +424,59 @@ def _take_core(cores) -> None:
 def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: int,
               on_done: Callable[[Any, Any], None] | None = None, in_process: bool = True,
               pin_cores: bool = False, on_wait: Callable[[], None] | None = None,
-              wait_s: float = 60.0) -> dict:
+              wait_s: float = 60.0,
+              follow: Callable[[Any, Any], Sequence[tuple[Any, Callable[..., Any], tuple]]] | None = None) -> dict:
     """``fn(*args)`` for every ``(key, fn, args)`` of ``tasks``; the results by key.
 
-    ``workers`` spawned processes (``fn`` and ``args`` must pickle); with one worker and
-    ``in_process``, here, in order. ``on_done(key, result)`` as each task ends; ``on_wait()``
-    every ``wait_s`` seconds while processes work and none ends (a progress report). ``pin_cores``:
-    a core each, as the episode runner's workers. A task's exception is raised here."""
+    ``workers`` spawned processes (``fn`` and ``args`` must pickle), each taking the next task in
+    order as it is free; with one worker and ``in_process``, here, in order. ``on_done(key,
+    result)`` as each task ends; ``follow(key, result)``: the tasks that a task's result makes
+    possible, queued behind those waiting (their results are returned too); ``on_wait()`` every
+    ``wait_s`` seconds while processes work and none ends (a progress report). ``pin_cores``: a core
+    each, as the episode runner's workers. A task's exception is raised here."""
     results: dict = {}
+    queue = list(tasks)
     if workers <= 1 and in_process:
-        for key, fn, args in tasks:
+        while queue:
+            key, fn, args = queue.pop(0)
             results[key] = fn(*args)
             if on_done is not None:
                 on_done(key, results[key])
+            if follow is not None:
+                queue.extend(follow(key, results[key]))
         return results
+    import concurrent.futures as cf
+
+    ctx = mp.get_context("spawn")
+    initializer, initargs = None, ()
+    if pin_cores:
+        cores = ctx.Queue()
+        for core in worker_cores(max(1, workers)):
+            cores.put(core)
+        initializer, initargs = _take_core, (cores,)
+    with cf.ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer, initargs=initargs) as pool:
+        futures: dict = {}
+
+        def submit(more) -> None:
+            for key, fn, args in more:
+                futures[pool.submit(fn, *args)] = key
+        submit(queue)
+        pending = set(futures)
+        while pending:
+            finished, pending = cf.wait(pending, timeout=wait_s if on_wait is not None else None,
+                                        return_when=cf.FIRST_COMPLETED)
+            if not finished:
+                on_wait()
+            for future in finished:
+                key = futures[future]
+                results[key] = future.result()
+                if on_done is not None:
+                    on_done(key, results[key])
+                if follow is not None:
+                    before = set(futures)
+                    submit(follow(key, results[key]))
+                    pending |= set(futures) - before
+    return results
     import concurrent.futures as cf
 
     ctx = mp.get_context("spawn")

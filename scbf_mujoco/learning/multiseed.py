@@ -8,7 +8,9 @@ figures (never only the best), their mean, standard deviation, minimum and maxim
 and the collision rate of all seeds' episodes pooled with its Wilson 95% interval.
 Each seed learns in its own folder ``seed-<s>/`` with its own checkpoint, so an
 interrupted protocol resumes where it stopped (same command, same ``--out``).
-Seeds run in parallel worker processes (``--workers``).
+Seeds learn in parallel worker processes (``--workers``); each seed's evaluation is queued
+as its learning ends, cut into one part per worker, so that the last seed's evaluation does
+not run on one core while the others wait (the numbers do not depend on how it is cut).
 """
 
 from __future__ import annotations
@@ -49,54 +51,57 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def _controller(scenario: Scenario, name: str | None, options: dict):
-    """The controller learned: the scenario's own stochastic CBF-MPC, or a learnable registered one."""
+def _controller(scenario: Scenario, name: str | None, options: dict, learned: bool = False):
+    """The controller learned: the scenario's own stochastic CBF-MPC (``learned``: its derivative's
+    library compiled beside the NLP's), or a learnable registered one."""
     if name is None:
         from ..control.mpc import StochasticCbfMpc
-        return StochasticCbfMpc(scenario, **options)
+        return StochasticCbfMpc(scenario, differentiable=learned, **options)
     from ..controllers import entry, make
     if not entry(name).learnable:
         raise ValueError(f"controller {name!r} cannot be learned (not a DifferentiableController)")
     return make(name, scenario, **options)
 
 
-def learn_and_evaluate(scenario: Scenario, seed: int, rl_steps: int, eval_seeds: list[int], out_dir: str,
-                       controller_name: str | None = None, options: dict | None = None) -> dict:
-    """One seed of the protocol (runs in a worker): learn (resuming a checkpoint), then evaluate."""
+def learn_seed(scenario: Scenario, seed: int, rl_steps: int, out_dir: str, controller_name: str | None = None,
+               options: dict | None = None) -> dict:
+    """One seed's learning (runs in a worker), resuming its checkpoint; ``theta.json`` and
+    ``history.csv`` written into ``out_dir``. Its evaluation is a task of its own
+    (:func:`evaluate_episodes`)."""
     from ..control.theta import save_json
-    from ..episodes.evaluation import evaluate
-    from ..episodes.runner import SerialRunner
-    from ..problem.files import write_atomic, write_json
-    from ..sim.env import ScbfEnv
+    from ..problem.files import write_atomic
     from . import CHECKPOINT, LearningRun, learn
     from .checkpoint import history_csv
 
     out = Path(out_dir)
-    controller = _controller(scenario, controller_name, options or {})
-    run = LearningRun(rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file())
-    result = learn(scenario, run, controller, progress=False)
-    save_json(out / "theta.json", controller.theta_layout, result.theta, extra={"scenario": scenario.name, "seed": seed,
-                                                                           "rl_steps": rl_steps})
-    write_atomic(out / "history.csv", history_csv(result))
-    summary, _ = evaluate(SerialRunner(ScbfEnv(scenario), controller), result.theta, eval_seeds)
-    record = {"seed": seed, "learned": summary, "J": result.J, "accepted_steps": int(sum(d.get("accepted", True)
-                                                                                       for d in result.diagnostics)),
-              "learning_wall_s": result.wall_s}
-    write_json(out / "metrics.json", record)
-    controller.close()
-    return record
+    controller = _controller(scenario, controller_name, options or {}, learned=True)
+    try:
+        run = LearningRun(rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file())
+        result = learn(scenario, run, controller, progress=False)
+        save_json(out / "theta.json", controller.theta_layout, result.theta,
+                  extra={"scenario": scenario.name, "seed": seed, "rl_steps": rl_steps})
+        write_atomic(out / "history.csv", history_csv(result))
+    finally:
+        controller.close()
+    return {"seed": seed, "theta": result.theta.tolist(), "J": result.J,
+            "accepted_steps": int(sum(d.get("accepted", True) for d in result.diagnostics)),
+            "learning_wall_s": result.wall_s}
 
 
-def evaluate_nominal(scenario: Scenario, eval_seeds: list[int], controller_name: str | None = None,
-                     options: dict | None = None) -> dict:
-    """The nominal controller (theta0) on the held-out episodes (runs in a worker)."""
+def evaluate_episodes(scenario: Scenario, theta: list[float] | None, eval_seeds: list[int],
+                      controller_name: str | None = None, options: dict | None = None) -> list:
+    """The held-out episodes of ``theta`` (None: the nominal theta0) on ``eval_seeds`` (runs in a
+    worker; a seed's evaluation is cut into parts so that the last ones fill every worker)."""
     from ..episodes.evaluation import evaluate
     from ..episodes.runner import SerialRunner
     from ..sim.env import ScbfEnv
     controller = _controller(scenario, controller_name, options or {})
-    summary, _ = evaluate(SerialRunner(ScbfEnv(scenario), controller), controller.theta0, eval_seeds)
-    controller.close()
-    return summary
+    try:
+        _, episodes = evaluate(SerialRunner(ScbfEnv(scenario), controller),
+                               controller.theta0 if theta is None else np.array(theta, dtype=float), eval_seeds)
+    finally:
+        controller.close()
+    return episodes
 
 
 def aggregate(per_seed: list[dict], nominal: dict) -> dict:
@@ -157,29 +162,59 @@ def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds
 
     ``controller``: a learnable registered controller (default the scenario's own stochastic
     CBF-MPC), built with ``options``."""
+    from ..episodes.metrics import summarise
     from ..episodes.runner import run_tasks
+    from ..problem.files import write_json
 
     options = dict(options or {})
-    tasks = [(("nominal", -1), evaluate_nominal, (scenario, eval_seeds, controller, options))]
-    for s in seeds:
-        tasks.append((("seed", s), learn_and_evaluate, (scenario, s, rl_steps, eval_seeds, str(out / f"seed-{s}"),
-                                                        controller, options)))
+    # Learning first, a seed in a process of its own (also with one worker: a seed's learning
+    # shares nothing); each seed's evaluation queued as its learning ends, in as many parts as
+    # there are workers, so that the last seed's fills them all instead of one.
+    n_parts = max(1, min(workers, len(eval_seeds)))
+    size = -(-len(eval_seeds) // n_parts)
+    parts = [eval_seeds[i:i + size] for i in range(0, len(eval_seeds), size)]
+    tasks = [(("learn", s), learn_seed, (scenario, s, rl_steps, str(out / f"seed-{s}"), controller, options))
+             for s in seeds]
+    tasks += [(("evaluate", -1, i), evaluate_episodes, (scenario, None, part, controller, options))
+              for i, part in enumerate(parts)]
+    learned: dict[int, dict] = {}
+    episodes: dict[int, dict[int, list]] = {}
+    done: dict[int, dict] = {}
 
-    def report(key, r: dict) -> None:
-        if key[0] == "seed":
-            first_last = f"J {r['J'][0]:.2f} -> {r['J'][-1]:.2f}, " if r["J"] else ""
-            log(f"  seed {key[1]}: {first_last}failure rate {r['learned']['failure_rate']:.3f}, "
-                + ", ".join(f"{k.replace('_', ' ')} {r['learned'][k]:.3f}" for k in TASK_KEYS[:1] + TASK_KEYS[-1:]
-                            if k in r["learned"]))
-        else:
-            log(f"  nominal: failure rate {r['failure_rate']:.3f}")
+    def follow(key, r):
+        if key[0] != "learn":
+            return []
+        learned[key[1]] = r
+        return [(("evaluate", key[1], i), evaluate_episodes, (scenario, r["theta"], part, controller, options))
+                for i, part in enumerate(parts)]
+
+    def report(key, r) -> None:
+        if key[0] != "evaluate":
+            return
+        seed = key[1]
+        episodes.setdefault(seed, {})[key[2]] = r
+        if len(episodes[seed]) < len(parts):
+            return
+        in_parts = episodes.pop(seed)
+        summary = summarise([ep for i in range(len(parts)) for ep in in_parts[i]])
+        if seed == -1:
+            done[seed] = summary
+            log(f"  nominal: failure rate {summary['failure_rate']:.3f}")
+            return
+        record = {"seed": seed, "learned": summary,
+                  **{k: learned[seed][k] for k in ("J", "accepted_steps", "learning_wall_s")}}
+        write_json(out / f"seed-{seed}" / "metrics.json", record)
+        done[seed] = record
+        first_last = f"J {record['J'][0]:.2f} -> {record['J'][-1]:.2f}, " if record["J"] else ""
+        log(f"  seed {seed}: {first_last}failure rate {summary['failure_rate']:.3f}, "
+            + ", ".join(f"{k.replace('_', ' ')} {summary[k]:.3f}" for k in TASK_KEYS[:1] + TASK_KEYS[-1:]
+                        if k in summary))
 
     progress = LearningProgress(out, seeds, rl_steps)
-    # every seed in a process of its own, also with one worker: a seed's learning shares nothing
-    results = run_tasks(tasks, workers, on_done=report, in_process=False,
-                        on_wait=lambda: log(progress.line()), wait_s=PROGRESS_EVERY_S)
-    per_seed = [results[("seed", s)] for s in seeds]
-    nominal = results[("nominal", -1)]
+    run_tasks(tasks, workers, on_done=report, follow=follow, in_process=False,
+              on_wait=lambda: log(progress.line()), wait_s=PROGRESS_EVERY_S)
+    per_seed = [done[s] for s in seeds]
+    nominal = done[-1]
     return {"scenario": scenario.name, "learning_seeds": seeds, "rl_steps": rl_steps,
             "evaluation_seeds": [eval_seeds[0], eval_seeds[-1]], "episodes_per_seed": len(eval_seeds),
             "nominal": nominal, "per_seed": per_seed, "aggregate": aggregate(per_seed, nominal),
