@@ -477,26 +477,3 @@ def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: i
                     submit(follow(key, results[key]))
                     pending |= set(futures) - before
     return results
-    import concurrent.futures as cf
-
-    ctx = mp.get_context("spawn")
-    initializer, initargs = None, ()
-    if pin_cores:
-        cores = ctx.Queue()
-        for core in worker_cores(max(1, workers)):
-            cores.put(core)
-        initializer, initargs = _take_core, (cores,)
-    with cf.ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer, initargs=initargs) as pool:
-        futures = {pool.submit(fn, *args): key for key, fn, args in tasks}
-        pending = set(futures)
-        while pending:
-            finished, pending = cf.wait(pending, timeout=wait_s if on_wait is not None else None,
-                                        return_when=cf.FIRST_COMPLETED)
-            if not finished:
-                on_wait()
-            for future in finished:
-                key = futures[future]
-                results[key] = future.result()
-                if on_done is not None:
-                    on_done(key, results[key])
-    return results
