@@ -145,14 +145,15 @@ def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
 
 def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
     d = hang_inputs
-    # 1.5 s on the wall clock: at 600 ms the interpreted IPOPT ran out of it on a machine whose
-    # two cores four other processes shared (2026-12-16)
-    ctrl = StochasticCbfMpc(captured(), compiled=False, deadline_ms=1500.0, budget="wall")
+    # 3 s on the wall clock, IPOPT's share 0.9 s: at 600 ms the interpreted IPOPT ran out of it on a
+    # machine whose two cores four other processes shared (2026-12-16), at 1.5 s beside a 5-seed
+    # protocol and its solver processes (2026-12-23); what is tested is the rescue, not the speed
+    ctrl = StochasticCbfMpc(captured(), compiled=False, deadline_ms=3000.0, budget="wall")
     try:
         solution = within(10, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
         st = solution.stats
         assert st.attempts == ("fatrop:timeout", "ipopt:success") and st.success and st.solver == "ipopt"
-        assert st.solve_ms <= 1500.0
+        assert st.solve_ms <= 3000.0
     finally:
         ctrl.close()
 
