@@ -89,10 +89,6 @@ class LibraryBuild:
         self.library = library
         self._compiling = compiling          # (exit stack, gcc process, its command, flags)
 
-    @property
-    def pending(self) -> bool:
-        return self._compiling is not None
-
     def wait(self) -> Path:
         """The library's path, once it is compiled; the lock is released and the C code removed."""
         if self._compiling is None:

@@ -457,11 +457,11 @@ def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: i
     with cf.ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer, initargs=initargs) as pool:
         futures: dict = {}
 
-        def submit(more) -> None:
-            for key, fn, args in more:
-                futures[pool.submit(fn, *args)] = key
-        submit(queue)
-        pending = set(futures)
+        def submit(more) -> set:
+            new = {pool.submit(fn, *args): key for key, fn, args in more}
+            futures.update(new)
+            return set(new)
+        pending = submit(queue)
         while pending:
             finished, pending = cf.wait(pending, timeout=wait_s if on_wait is not None else None,
                                         return_when=cf.FIRST_COMPLETED)
@@ -473,7 +473,5 @@ def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: i
                 if on_done is not None:
                     on_done(key, results[key])
                 if follow is not None:
-                    before = set(futures)
-                    submit(follow(key, results[key]))
-                    pending |= set(futures) - before
+                    pending |= submit(follow(key, results[key]))
     return results
