@@ -210,3 +210,30 @@ def test_the_solver_bench_answers_to_its_former_name_too():
     from scbf_mujoco import bench, solverbench
     from scbf_mujoco.run import SUBCOMMANDS
     assert bench.main is solverbench.main and {"bench", "solverbench"} <= set(SUBCOMMANDS)
+
+
+def test_episode_workers_give_the_last_round_the_idle_workers():
+    from scbf_mujoco.learning.multiseed import episode_workers
+    assert episode_workers(5, 2) == [1, 1, 1, 1, 2]
+    assert episode_workers(4, 2) == [1, 1, 1, 1]
+    assert episode_workers(1, 2) == [2]
+    assert episode_workers(3, 1) == [1, 1, 1]
+    assert episode_workers(1, 4) == [4]
+    assert episode_workers(2, 4) == [2, 2]
+    assert episode_workers(7, 4) == [1, 1, 1, 1, 1, 1, 1]   # 3 left for 4 workers: one each
+
+
+def test_a_seed_learned_on_episode_workers_of_its_own_learns_the_same(tmp_path):
+    """The last seed learns on the idle workers (episode_workers); its theta, history and held-out
+    figures are those of the same seed learned in one process."""
+    from scbf_mujoco.episodes.timing import csv_without_timing, without_timing
+    args = ["path_planning", "--seeds", "1", "--rl-steps", "2", "--episode-steps", "10", "--eval-episodes", "2", "-q"]
+    for workers in (1, 2):
+        assert run.main(args + ["--workers", str(workers), "--out", str(tmp_path / f"w{workers}")]) == 0
+    one, two = tmp_path / "w1", tmp_path / "w2"
+    assert (one / "seed-1" / "theta.json").read_text() == (two / "seed-1" / "theta.json").read_text()
+    assert (csv_without_timing((one / "seed-1" / "history.csv").read_text())
+            == csv_without_timing((two / "seed-1" / "history.csv").read_text()))
+    a, b = (without_timing(json.loads((d / "metrics.json").read_text())) for d in (one, two))
+    a.pop("versions"), b.pop("versions")
+    assert a == b

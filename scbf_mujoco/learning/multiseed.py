@@ -8,9 +8,11 @@ figures (never only the best), their mean, standard deviation, minimum and maxim
 and the collision rate of all seeds' episodes pooled with its Wilson 95% interval.
 Each seed learns in its own folder ``seed-<s>/`` with its own checkpoint, so an
 interrupted protocol resumes where it stopped (same command, same ``--out``).
-Seeds learn in parallel worker processes (``--workers``); each seed's evaluation is queued
-as its learning ends, cut into one part per worker, so that the last seed's evaluation does
-not run on one core while the others wait (the numbers do not depend on how it is cut).
+Seeds learn in parallel worker processes (``--workers``); the seeds of the last round (the
+fifth of five on two workers, the only one of one) play their episodes on the workers the
+others leave idle (:func:`episode_workers`). Each seed's evaluation is queued as its learning
+ends, cut into one part per worker, so that the last seed's evaluation does not run on one core
+while the others wait. The numbers depend on neither.
 """
 
 from __future__ import annotations
@@ -63,25 +65,42 @@ def _controller(scenario: Scenario, name: str | None, options: dict, learned: bo
     return make(name, scenario, **options)
 
 
+def episode_workers(n_seeds: int, workers: int) -> list[int]:
+    """The episode workers of each seed's learning: one (its own process) for the seeds that learn
+    while every worker is taken, and for the seeds of the last, short round (``n_seeds % workers``
+    of them, or all when fewer than the workers) a share of the workers the others leave idle."""
+    last = n_seeds % workers if n_seeds >= workers else n_seeds
+    share = workers // last if last else 1
+    return [1] * (n_seeds - last) + [share] * last
+
+
 def learn_seed(scenario: Scenario, seed: int, rl_steps: int, out_dir: str, controller_name: str | None = None,
-               options: dict | None = None) -> dict:
+               options: dict | None = None, workers: int = 1) -> dict:
     """One seed's learning (runs in a worker), resuming its checkpoint; ``theta.json`` and
-    ``history.csv`` written into ``out_dir``. Its evaluation is a task of its own
+    ``history.csv`` written into ``out_dir``; its episodes played here, or on ``workers``
+    processes of its own (the same numbers). Its evaluation is a task of its own
     (:func:`evaluate_episodes`)."""
     from ..control.theta import save_json
+    from ..episodes.runner import make_runner
     from ..problem.files import write_atomic
     from . import CHECKPOINT, LearningRun, learn
     from .checkpoint import history_csv
 
     out = Path(out_dir)
     controller = _controller(scenario, controller_name, options or {}, learned=True)
+    runner = None
     try:
+        if workers > 1:
+            controller.prepare_sensitivity()      # compiled here once, then loaded by the workers
+            runner = make_runner(controller, workers=workers)
         run = LearningRun(rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file())
-        result = learn(scenario, run, controller, progress=False)
+        result = learn(scenario, run, controller, runner=runner, progress=False)
         save_json(out / "theta.json", controller.theta_layout, result.theta,
                   extra={"scenario": scenario.name, "seed": seed, "rl_steps": rl_steps})
         write_atomic(out / "history.csv", history_csv(result))
     finally:
+        if runner is not None:
+            runner.close()
         controller.close()
     return {"seed": seed, "theta": result.theta.tolist(), "J": result.J,
             "accepted_steps": int(sum(d.get("accepted", True) for d in result.diagnostics)),
@@ -173,8 +192,9 @@ def run_protocol(scenario: Scenario, seeds: list[int], rl_steps: int, eval_seeds
     n_parts = max(1, min(workers, len(eval_seeds)))
     size = -(-len(eval_seeds) // n_parts)
     parts = [eval_seeds[i:i + size] for i in range(0, len(eval_seeds), size)]
-    tasks = [(("learn", s), learn_seed, (scenario, s, rl_steps, str(out / f"seed-{s}"), controller, options))
-             for s in seeds]
+    shares = episode_workers(len(seeds), workers)
+    tasks = [(("learn", s), learn_seed, (scenario, s, rl_steps, str(out / f"seed-{s}"), controller, options, n))
+             for s, n in zip(seeds, shares)]
     tasks += [(("evaluate", -1, i), evaluate_episodes, (scenario, None, part, controller, options))
               for i, part in enumerate(parts)]
     learned: dict[int, dict] = {}
