@@ -353,10 +353,11 @@ def _learn(opts: Options, setup: RunSetup, controller, runner, log: Log):
     def on_step(step: int, res: LearningResult) -> None:
         if not log.tty and not log.quiet:
             d = res.diagnostics[-1]
-            refused = d.get("refused_for_failures", 0)
+            refused, risky = d.get("refused_for_failures", 0), d.get("refused_for_risk", 0)
             kept = (f"step kept (J -> {d['J_after']:.2f} on the same seeds)" if d["accepted"]
-                    else "step rejected (J rose on the same seeds)" if not refused
-                    else f"step rejected (J rose, or fell with more failed episodes: {refused} of {d['tries']} tries)")
+                    else "step rejected (J rose on the same seeds)" if not refused and not risky
+                    else f"step rejected (J rose, or fell with more failed episodes ({refused}) or a contact risk "
+                         f"past the bound ({risky}), of {d['tries']} tries)")
             log(f"  RL step {step + 1}/{rl_steps}: J = {d['J']:.2f}, collisions "
                 f"{d['collisions']}/{scenario.learning.episodes_per_step}, {kept}, {d['wall_s']:.1f} s")
 

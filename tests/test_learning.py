@@ -271,3 +271,56 @@ def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
         assert guarded.J == J and guarded.failures == failures
     finally:
         ctrl.close()
+
+
+def test_contact_risk_is_the_normal_tail_of_the_episodes_smallest_clearances():
+    """contact_risk against scipy's normal distribution, and its floor on the spread."""
+    import types
+
+    import scipy.stats
+
+    from scbf_mujoco.learning.optimiser import RISK_SD_FLOOR, contact_risk
+
+    def batch(minima):
+        return [types.SimpleNamespace(metrics={"min_clearance": m}) for m in minima]
+    minima = np.array([0.021, 0.012, 0.030, 0.007, 0.018, 0.025])
+    expected = scipy.stats.norm.cdf(0.0, loc=minima.mean(), scale=minima.std(ddof=1))
+    assert contact_risk(batch(minima)) == pytest.approx(expected, rel=1e-12)
+    same = [0.004] * 5                                   # no spread: the floor's
+    assert contact_risk(batch(same)) == pytest.approx(scipy.stats.norm.cdf(0, 0.004, RISK_SD_FLOOR), rel=1e-12)
+    assert contact_risk(batch([0.0, -0.002, 0.001])) > 0.5          # mean below zero: more likely than not
+    assert contact_risk(batch([0.05])) == 0.0 and contact_risk(batch([-0.01])) == 1.0
+
+
+def test_a_step_that_brings_the_robot_close_enough_for_rare_contacts_is_not_kept():
+    """Tracking without contact penalties, believed radii 0.40 m (true 0.35): a step to 0.35 m
+    lowers J without a contact on its three episodes, so the failure guard keeps it; its
+    episodes pass 5-13 mm from the obstacle, a contact risk of about 2%, past the bound of 1%:
+    the risk guard refuses it and keeps the half step (0.375 m) instead."""
+    from scbf_mujoco.learning.optimiser import contact_risk, parameter_scale
+    sc = load("tracking")
+    sc = sc.replace(episode_steps=80, learning=dataclasses.replace(
+        sc.learning, collision_penalty=0.0, violation_penalty=0.0, episodes_per_step=3, guard_risk=0.01))
+    ctrl = StochasticCbfMpc(sc, isolate=False)
+    try:
+        runner = SerialRunner(ScbfEnv(sc), ctrl)
+        mask = ctrl.theta_layout.mask(["radius"])
+        theta = ctrl.theta0.copy()
+        theta[mask] = 0.40
+        batch = learning.exploring_episodes(runner, sc, theta, 0, 7, sensitivities=False)
+        J, failures, risk = learning.batch_J(batch, sc.learning.discount), learning.failed_episodes(batch), \
+            contact_risk(batch)
+        assert failures == 0 and risk < 1e-6
+        grad = mask.astype(float)                        # descent shrinks both radii
+        t = 0.05 / (parameter_scale(ctrl.theta0)[mask][0] / np.sqrt(2.0))      # the first try: 0.35 m
+        unguarded = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(t, 0.01, 1.0), mask,
+                                         0, 7, sc, failures=failures)
+        np.testing.assert_allclose(unguarded.theta[mask], 0.35, atol=1e-9)
+        assert unguarded.tries == 1 and unguarded.failures == 0 and unguarded.refused_for_risk == 0
+        guarded = learning.line_search(runner, ctrl, theta, grad, J, learning.TrustRegion(t, 0.01, 1.0), mask,
+                                       0, 7, sc, failures=failures, risk=risk)
+        assert guarded.refused_for_risk == 1 and guarded.accepted and guarded.J < J
+        np.testing.assert_allclose(guarded.theta[mask], 0.375, atol=1e-9)
+        assert guarded.risk <= 0.01
+    finally:
+        ctrl.close()

@@ -86,16 +86,19 @@ def resumed_state(out_dir: Path | None, seed: int, theta_names: list[str]) -> tu
 
 def history_csv(result: LearningResult) -> str:
     """One row per RL step: J, collisions (failed episodes of the batch), line-search tries refused
-    for more failed episodes, mean solve time, fallbacks, the solver-health counts
+    for more failed episodes, the batch's contact risk and the tries refused for it, mean solve
+    time, fallbacks, the solver-health counts
     (:func:`~scbf_mujoco.control.controller.solver_health`) and every theta entry."""
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["rl_step", "J", "collisions", "refused_for_failures", "solve_ms_mean",
-                     "fallbacks", *HEALTH_KEYS, *result.theta_names])
+    writer.writerow(["rl_step", "J", "collisions", "refused_for_failures", "contact_risk", "refused_for_risk",
+                     "solve_ms_mean", "fallbacks", *HEALTH_KEYS, *result.theta_names])
     for i, diag in enumerate(result.diagnostics):
         health = diag.get("solver_health", {})
+        risk = diag.get("contact_risk")
         writer.writerow([i + 1, f"{diag['J']:.6g}", diag["collisions"],
-                         diag.get("refused_for_failures", ""), f"{diag['solve_ms_mean']:.4g}",
+                         diag.get("refused_for_failures", ""), "" if risk is None else f"{risk:.4g}",
+                         diag.get("refused_for_risk", ""), f"{diag['solve_ms_mean']:.4g}",
                          diag["fallbacks"], *[health.get(k, "") for k in HEALTH_KEYS],
                          *[f"{v:.8g}" for v in result.thetas[i + 1]]])
     return buffer.getvalue()

@@ -55,7 +55,7 @@ from .checkpoint import LearningResult, resumed_state, write_checkpoint
 from .critic import dpg_gradient
 from .errors import LearningError
 from .exploration import exploration_std, exploring_episodes
-from .optimiser import TrustRegion, batch_J, failed_episodes, line_search
+from .optimiser import TrustRegion, batch_J, contact_risk, failed_episodes, line_search
 
 
 def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion,
@@ -74,14 +74,18 @@ def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarr
         raise LearningError(f"RL step {step}: {err}") from None
     J = batch_J(episodes, gamma)
     failures = failed_episodes(episodes)
+    risk = contact_risk(episodes)
     kept = line_search(runner, controller, theta, grad, J, region, mask, step, seed, scenario,
-                       failures=failures if scenario.learning.guard_failures else None)
+                       failures=failures if scenario.learning.guard_failures else None,
+                       risk=risk if scenario.learning.guard_risk > 0 else None)
     new_theta = kept.theta
     diagnostics = {
         "step": step, "J": J, "J_after": kept.J, "accepted": kept.accepted, "tries": kept.tries,
         "step_length": float(kept.length), "trust_radius": region.radius,
         "collisions": failures, "collisions_after": kept.failures if kept.accepted else failures,
         "refused_for_failures": kept.refused_for_failures,
+        "contact_risk": risk, "contact_risk_after": kept.risk if kept.risk is not None else risk,
+        "refused_for_risk": kept.refused_for_risk,
         **critic,
         "grad_norm": float(np.linalg.norm(grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
         "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),

@@ -1,9 +1,11 @@
 """The update (28): a step along the estimated gradient in scaled coordinates, kept only
-where J, re-measured on common random numbers, falls and no more episodes fail (a trust
-region with a line search)."""
+where J, re-measured on common random numbers, falls, no more episodes fail and, where the
+scenario asks (``[learning] guard_risk``), the estimated contact risk does not rise past a
+bound (a trust region with a line search)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -85,11 +87,30 @@ def failed_episodes(episodes: list[Episode]) -> int:
     return int(sum(ep.metrics["failed"] for ep in episodes))
 
 
+RISK_SD_FLOOR = 1e-3   # m: the spread of a batch whose episodes pass at the same clearance
+
+
+def contact_risk(episodes: list[Episode]) -> float:
+    """P[an episode's smallest true clearance < 0], from a normal fit to the batch's per-episode
+    minima (their sample standard deviation floored at RISK_SD_FLOOR). A batch of a dozen
+    episodes shows a contact of 5% per episode about half the time, but the clearances it does
+    show (a gap of 2 cm, spread 1 cm) already say that the robot passes that close: the estimate
+    rises smoothly as a step brings the robot nearer, where the count of failed episodes jumps.
+    A failed episode counts at its clearance (about zero: MuJoCo's obstacles are solid)."""
+    minima = np.array([ep.metrics["min_clearance"] for ep in episodes], dtype=float)
+    if minima.size < 2:
+        return float(minima.size == 1 and minima[0] <= 0.0)
+    sd = max(float(np.std(minima, ddof=1)), RISK_SD_FLOOR)
+    return 0.5 * math.erfc(float(minima.mean()) / (sd * math.sqrt(2.0)))
+
+
 @dataclass(frozen=True)
 class LineSearchResult:
     """What the line search kept: theta (the old one when rejected), its J, the tries, the step
     length (0 when rejected), the kept theta's failed episodes on the common random numbers (None
-    unguarded), and how many tries lowered J but were refused for more failed episodes."""
+    unguarded), how many tries lowered J but were refused for more failed episodes, the kept
+    theta's contact risk (:func:`contact_risk`; None unguarded) and how many tries were refused
+    for it."""
 
     theta: np.ndarray
     J: float
@@ -97,6 +118,8 @@ class LineSearchResult:
     length: float
     failures: int | None
     refused_for_failures: int
+    risk: float | None = None
+    refused_for_risk: int = 0
 
     @property
     def accepted(self) -> bool:
@@ -105,19 +128,25 @@ class LineSearchResult:
 
 def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, grad: np.ndarray, J: float,
                 region: TrustRegion, mask: np.ndarray, step: int, seed: int,
-                scenario: Scenario | None = None, failures: int | None = None) -> LineSearchResult:
+                scenario: Scenario | None = None, failures: int | None = None,
+                risk: float | None = None) -> LineSearchResult:
     """The update (28) along the scaled gradient, kept only where J, re-measured on RL step
     ``step``'s noise and exploration seeds (common random numbers), falls below the batch's J,
     and, given ``failures`` (the batch's failed episodes at theta), where no more of those
     episodes fail: a lower J bought with contact (a cheaper path that grazes) is not a step a
     safety-critical learner keeps. Fewer contact steps in episodes that fail anyway are not
     asked for: in a batch that touches in every episode, J (its contact and depth costs) is the
-    better guide. Updates the trust region."""
+    better guide. Given ``risk`` (the batch's :func:`contact_risk` at theta), a candidate whose
+    risk on the same episodes exceeds both it and ``[learning] guard_risk`` is refused too: the
+    contacts too rare for the batch to show (a radius learned past the true one a millimetre at a
+    time). Updates the trust region."""
     scenario = scenario or controller.scenario
     gamma = scenario.learning.discount
     direction = region.direction(grad, parameter_scale(controller.theta0))
     direction[~mask] = 0.0
-    tries = refused = 0
+    tries = refused = refused_risk = 0
+    risk_bound = None if risk is None else max(risk, scenario.learning.guard_risk)
+    kept_risk = risk
     for tries, t in enumerate(region.line(), start=1):
         candidate = controller.theta_layout.project(theta - t * direction)
         episodes = exploring_episodes(runner, scenario, candidate, step, seed, sensitivities=False)
@@ -128,8 +157,13 @@ def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.n
         if failures is not None and candidate_failures > failures:
             refused += 1
             continue
+        if risk_bound is not None:
+            kept_risk = contact_risk(episodes)
+            if kept_risk > risk_bound:
+                refused_risk += 1
+                continue
         region.accepted(first_try=tries == 1)
         return LineSearchResult(candidate, J_candidate, tries, t, None if failures is None else candidate_failures,
-                                refused)
+                                refused, kept_risk, refused_risk)
     region.rejected()
-    return LineSearchResult(theta, J, tries, 0.0, failures, refused)
+    return LineSearchResult(theta, J, tries, 0.0, failures, refused, risk, refused_risk)
