@@ -1,6 +1,7 @@
 """The learner: sensitivities against finite differences, the critic against known answers,
 bounds, checkpoints, and a short run that must improve the policy."""
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -244,21 +245,31 @@ def test_short_learning_run_lowers_J_from_several_seeds(tmp_path, seed):
     assert after["closed_loop_cost"] < before["closed_loop_cost"]
 
 
-def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
-    """Tracking without contact penalties, believed radii 0.40 m (true 0.35): shrinking them
-    shortens the detour, so J falls, and brings the robot into contact. Unguarded, the line
-    search keeps that step; guarded (the default), it refuses it on the same episode."""
+@contextlib.contextmanager
+def shrinking_radii(**learning_fields):
+    """Tracking without contact penalties, 80-step episodes, believed radii 0.40 m (true 0.35),
+    where shrinking them shortens the detour: the scenario, controller, runner, the radii's mask,
+    theta and the batch of RL step 0 (learning seed 7)."""
     sc = load("tracking")
     sc = sc.replace(episode_steps=80, learning=dataclasses.replace(
-        sc.learning, collision_penalty=0.0, violation_penalty=0.0, episodes_per_step=1))
-    assert sc.learning.guard_failures
+        sc.learning, collision_penalty=0.0, violation_penalty=0.0, **learning_fields))
     ctrl = StochasticCbfMpc(sc, isolate=False)
     try:
         runner = SerialRunner(ScbfEnv(sc), ctrl)
         mask = ctrl.theta_layout.mask(["radius"])
         theta = ctrl.theta0.copy()
         theta[mask] = 0.40
-        batch = learning.exploring_episodes(runner, sc, theta, 0, 7, sensitivities=False)
+        yield sc, ctrl, runner, mask, theta, learning.exploring_episodes(runner, sc, theta, 0, 7, sensitivities=False)
+    finally:
+        ctrl.close()
+
+
+def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
+    """Shrinking the radii (shrinking_radii) lowers J and brings the robot into contact.
+    Unguarded, the line search keeps that step; guarded (the default), it refuses it on the same
+    episode."""
+    with shrinking_radii(episodes_per_step=1) as (sc, ctrl, runner, mask, theta, batch):
+        assert sc.learning.guard_failures
         J, failures = learning.batch_J(batch, sc.learning.discount), learning.failed_episodes(batch)
         assert failures == 0
         grad = mask.astype(float)                  # descent shrinks both radii
@@ -269,8 +280,6 @@ def test_a_step_that_buys_a_lower_J_with_contact_is_not_kept():
         assert not guarded.accepted and guarded.refused_for_failures >= 1      # it lowered J, and failed
         np.testing.assert_array_equal(guarded.theta, theta)
         assert guarded.J == J and guarded.failures == failures
-    finally:
-        ctrl.close()
 
 
 def test_contact_risk_is_the_normal_tail_of_the_episodes_smallest_clearances():
@@ -293,21 +302,12 @@ def test_contact_risk_is_the_normal_tail_of_the_episodes_smallest_clearances():
 
 
 def test_a_step_that_brings_the_robot_close_enough_for_rare_contacts_is_not_kept():
-    """Tracking without contact penalties, believed radii 0.40 m (true 0.35): a step to 0.35 m
-    lowers J without a contact on its three episodes, so the failure guard keeps it; its
-    episodes pass 5-13 mm from the obstacle, a contact risk of about 2%, past the bound of 1%:
-    the risk guard refuses it and keeps the half step (0.375 m) instead."""
+    """Shrinking the radii (shrinking_radii) to 0.35 m lowers J without a contact on three
+    episodes, so the failure guard keeps it; its episodes pass 5-13 mm from the obstacle, a
+    contact risk of about 2%, past the bound of 1%: the risk guard refuses it and keeps the half
+    step (0.375 m) instead."""
     from scbf_mujoco.learning.optimiser import contact_risk, parameter_scale
-    sc = load("tracking")
-    sc = sc.replace(episode_steps=80, learning=dataclasses.replace(
-        sc.learning, collision_penalty=0.0, violation_penalty=0.0, episodes_per_step=3, guard_risk=0.01))
-    ctrl = StochasticCbfMpc(sc, isolate=False)
-    try:
-        runner = SerialRunner(ScbfEnv(sc), ctrl)
-        mask = ctrl.theta_layout.mask(["radius"])
-        theta = ctrl.theta0.copy()
-        theta[mask] = 0.40
-        batch = learning.exploring_episodes(runner, sc, theta, 0, 7, sensitivities=False)
+    with shrinking_radii(episodes_per_step=3, guard_risk=0.01) as (sc, ctrl, runner, mask, theta, batch):
         J, failures, risk = learning.batch_J(batch, sc.learning.discount), learning.failed_episodes(batch), \
             contact_risk(batch)
         assert failures == 0 and risk < 1e-6
@@ -322,5 +322,3 @@ def test_a_step_that_brings_the_robot_close_enough_for_rare_contacts_is_not_kept
         assert guarded.refused_for_risk == 1 and guarded.accepted and guarded.J < J
         np.testing.assert_allclose(guarded.theta[mask], 0.375, atol=1e-9)
         assert guarded.risk <= 0.01
-    finally:
-        ctrl.close()
