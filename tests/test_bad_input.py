@@ -102,6 +102,14 @@ def test_a_huge_size_is_refused_by_name_not_run(table, key, value, named):
         parse(data, source="huge.toml")
 
 
+@pytest.mark.parametrize("value", [-0.01, 1.5, "high", True])
+def test_a_contact_risk_bound_outside_0_1_is_refused_by_name(value):
+    data = json.loads(json.dumps(BASES["forest_sparse"]))
+    data.setdefault("learning", {})["guard_risk"] = value
+    with pytest.raises(ScenarioError, match=r"learning\.guard_risk"):
+        parse(data, source="risk.toml")
+
+
 def test_a_layout_that_cannot_be_placed_is_a_scenario_error_naming_the_layout():
     data = json.loads(json.dumps(BASES["forest_sparse"]))
     data["layout"].update(count=[40, 40], region=[[1.0, -0.5], [2.0, 0.5]], max_tries=500)

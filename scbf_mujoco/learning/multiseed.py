@@ -90,8 +90,7 @@ def learn_seed(scenario: Scenario, seed: int, rl_steps: int, out_dir: str, contr
     controller = _controller(scenario, controller_name, options or {}, learned=True)
     runner = None
     try:
-        if workers > 1:
-            controller.prepare_sensitivity()      # compiled here once, then loaded by the workers
+        if workers > 1:      # its processes start at the first batch, after learn() has compiled the derivative
             runner = make_runner(controller, workers=workers)
         run = LearningRun(rl_steps=rl_steps, seed=seed, out_dir=out, resume=(out / CHECKPOINT).is_file())
         result = learn(scenario, run, controller, runner=runner, progress=False)

@@ -146,7 +146,6 @@ def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.n
     direction[~mask] = 0.0
     tries = refused = refused_risk = 0
     risk_bound = None if risk is None else max(risk, scenario.learning.guard_risk)
-    kept_risk = risk
     for tries, t in enumerate(region.line(), start=1):
         candidate = controller.theta_layout.project(theta - t * direction)
         episodes = exploring_episodes(runner, scenario, candidate, step, seed, sensitivities=False)
@@ -157,13 +156,12 @@ def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.n
         if failures is not None and candidate_failures > failures:
             refused += 1
             continue
-        if risk_bound is not None:
-            kept_risk = contact_risk(episodes)
-            if kept_risk > risk_bound:
-                refused_risk += 1
-                continue
+        candidate_risk = None if risk_bound is None else contact_risk(episodes)
+        if candidate_risk is not None and candidate_risk > risk_bound:
+            refused_risk += 1
+            continue
         region.accepted(first_try=tries == 1)
         return LineSearchResult(candidate, J_candidate, tries, t, None if failures is None else candidate_failures,
-                                refused, kept_risk, refused_risk)
+                                refused, candidate_risk, refused_risk)
     region.rejected()
     return LineSearchResult(theta, J, tries, 0.0, failures, refused, risk, refused_risk)
