@@ -301,6 +301,21 @@ def test_contact_risk_is_the_normal_tail_of_the_episodes_smallest_clearances():
     assert contact_risk(batch([0.05])) == 0.0 and contact_risk(batch([-0.01])) == 1.0
 
 
+def test_the_risk_guard_works_only_where_the_batch_shows_no_contact():
+    """Tracking files without [learning] get the guard; it bounds the risk only while no episode
+    of the batch fails (there the failure count already sees contacts), and never where the
+    scenario sets guard_risk = 0 (the shipped tracking file)."""
+    from scbf_mujoco.learning.optimiser import guards_risk
+    from scbf_mujoco.problem.scenario import parse, to_dict
+    shipped = load("tracking")
+    raw = to_dict(shipped)
+    del raw["learning"]
+    derived = parse(raw, source="bare.toml")
+    assert derived.learning.guard_risk == 0.01 and shipped.learning.guard_risk == 0.0
+    assert guards_risk(derived, 0) and not guards_risk(derived, 1) and not guards_risk(derived, 6)
+    assert not guards_risk(shipped, 0)
+
+
 def test_a_step_that_brings_the_robot_close_enough_for_rare_contacts_is_not_kept():
     """Shrinking the radii (shrinking_radii) to 0.35 m lowers J without a contact on three
     episodes, so the failure guard keeps it; its episodes pass 5-13 mm from the obstacle, a

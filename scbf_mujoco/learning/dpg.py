@@ -55,7 +55,7 @@ from .checkpoint import LearningResult, resumed_state, write_checkpoint
 from .critic import dpg_gradient
 from .errors import LearningError
 from .exploration import exploration_std, exploring_episodes
-from .optimiser import TrustRegion, batch_J, contact_risk, failed_episodes, line_search
+from .optimiser import TrustRegion, batch_J, contact_risk, failed_episodes, guards_risk, line_search
 
 
 def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion,
@@ -77,7 +77,7 @@ def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarr
     risk = contact_risk(episodes)
     kept = line_search(runner, controller, theta, grad, J, region, mask, step, seed, scenario,
                        failures=failures if scenario.learning.guard_failures else None,
-                       risk=risk if scenario.learning.guard_risk > 0 else None)
+                       risk=risk if guards_risk(scenario, failures) else None)
     new_theta = kept.theta
     diagnostics = {
         "step": step, "J": J, "J_after": kept.J, "accepted": kept.accepted, "tries": kept.tries,

@@ -104,6 +104,12 @@ def contact_risk(episodes: list[Episode]) -> float:
     return 0.5 * math.erfc(float(minima.mean()) / (sd * math.sqrt(2.0)))
 
 
+def guards_risk(scenario: Scenario, failures: int) -> bool:
+    """Whether the line search bounds the contact risk: where the scenario asks
+    (``guard_risk > 0``) and no episode of the batch at theta failed (contacts too rare to count)."""
+    return scenario.learning.guard_risk > 0 and failures == 0
+
+
 @dataclass(frozen=True)
 class LineSearchResult:
     """What the line search kept: theta (the old one when rejected), its J, the tries, the step
@@ -139,7 +145,10 @@ def line_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.n
     better guide. Given ``risk`` (the batch's :func:`contact_risk` at theta), a candidate whose
     risk on the same episodes exceeds both it and ``[learning] guard_risk`` is refused too: the
     contacts too rare for the batch to show (a radius learned past the true one a millimetre at a
-    time). Updates the trust region."""
+    time). An RL step asks for it only where no episode of the batch failed (:func:`guards_risk`): where contacts
+    are common the failure count sees them, and a risk near 1 is too noisy to judge a step by
+    (on bend3_under it refused every step that would have made the robot safe). Updates the
+    trust region."""
     scenario = scenario or controller.scenario
     gamma = scenario.learning.discount
     direction = region.direction(grad, parameter_scale(controller.theta0))

@@ -480,6 +480,7 @@ def _parse_controller(r: _Reader, Ts: float, fixed: int, layout: LayoutConfig | 
 
 
 RARE_EPS = 0.1            # below this eps, contacts are rare enough to need a larger batch
+DERIVED_GUARD_RISK = 0.01  # a tracking learner's bound on the estimated episode contact risk
 
 
 def derived_learning(task: Task, obstacles: tuple[Obstacle, ...], layout: LayoutConfig | None,
@@ -492,9 +493,11 @@ def derived_learning(task: Task, obstacles: tuple[Obstacle, ...], layout: Layout
     the heading rate, 6 episodes a step. Goal tasks (``path_planning``, the forests, ``crossing``):
     rare grazes are invisible to a small batch unless the RL cost sees the clearance, so a
     proximity term with a margin of 15% of the obstacles' median radius (0.05 m on the shipped
-    ones), a low tracking weight, 4 episodes a step. Both: 30 RL steps at a learning rate of 0.05.
-    The contact-risk guard (``guard_risk``) is off: on the held-out suite it kept the learner
-    from the rare contacts of two files and from learning at all on a third (docs/learning.md).
+    ones), a low tracking weight, 4 episodes a step. Tracking has no such term (a reference that
+    passes an obstacle closely is tracked best at the smallest gap), so its learner sees rare
+    contacts through the guard instead: while no episode of the batch fails, no step whose
+    estimated contact risk exceeds 1% and the current theta's (``guard_risk``,
+    learning/optimiser.py: contact_risk). Both: 30 RL steps at a learning rate of 0.05.
     Where eps < RARE_EPS the batch grows as RARE_EPS / eps (rarer violations need more episodes
     to be seen at all), up to DERIVED_BATCH_MAX episodes."""
     d = LearningConfig()
@@ -505,7 +508,8 @@ def derived_learning(task: Task, obstacles: tuple[Obstacle, ...], layout: Layout
     common = dict(rl_steps=30, episodes_per_step=batch, learning_rate=0.05, discount=0.97, exploration_decay=0.97,
                   input_weight=0.01, collision_penalty=50.0, violation_penalty=50.0)
     if task.kind == "tracking":
-        return dataclasses.replace(d, **common, tracking_weight=1.0, exploration_std=(0.05, 0.3), critic_lambda=1.0)
+        return dataclasses.replace(d, **common, tracking_weight=1.0, exploration_std=(0.05, 0.3), critic_lambda=1.0,
+                                   guard_risk=DERIVED_GUARD_RISK)
     return dataclasses.replace(d, **common, tracking_weight=0.1, exploration_std=(0.05, 0.15),
                    proximity_margin=round(0.15 * radius, 3), proximity_penalty=200.0)
 
