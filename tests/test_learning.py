@@ -304,16 +304,17 @@ def test_contact_risk_is_the_normal_tail_of_the_episodes_smallest_clearances():
 def test_the_risk_guard_works_only_where_the_batch_shows_no_contact():
     """Tracking files without [learning] get the guard; it bounds the risk only while no episode
     of the batch fails (there the failure count already sees contacts), and never where the
-    scenario sets guard_risk = 0 (the shipped tracking file)."""
+    scenario sets guard_risk = 0 (the shipped sidewalk file)."""
     from scbf_mujoco.learning.optimiser import guards_risk
     from scbf_mujoco.problem.scenario import parse, to_dict
-    shipped = load("tracking")
-    raw = to_dict(shipped)
+    unguarded = load("sidewalk")
+    raw = to_dict(unguarded)
     del raw["learning"]
     derived = parse(raw, source="bare.toml")
-    assert derived.learning.guard_risk == 0.01 and shipped.learning.guard_risk == 0.0
+    assert derived.learning.guard_risk == 0.01 and unguarded.learning.guard_risk == 0.0
     assert guards_risk(derived, 0) and not guards_risk(derived, 1) and not guards_risk(derived, 6)
-    assert not guards_risk(shipped, 0)
+    assert not guards_risk(unguarded, 0)
+    assert guards_risk(load("tracking"), 0)
 
 
 def test_a_step_that_brings_the_robot_close_enough_for_rare_contacts_is_not_kept():

@@ -127,7 +127,7 @@ def test_the_held_out_suite_is_shipped_with_the_defaults_and_is_runnable(tmp_pat
 
 def test_where_a_file_says_nothing_the_learner_takes_the_shipped_scenarios_settings():
     """The derived defaults are the settings tuned on the shipped scenarios of the same task: equal
-    to tracking's and sidewalk's tables but for the contact-risk guard (theirs were learned
+    to tracking's table, to sidewalk's but for the contact-risk guard (its results were learned
     without it), and to the goal tasks' but for the proximity margin (sized from the obstacles)
     and path planning's smaller batch; a file without [learning] gets them, a file with part of
     one gets them for the rest; small eps grows the batch."""
@@ -135,11 +135,12 @@ def test_where_a_file_says_nothing_the_learner_takes_the_shipped_scenarios_setti
 
     from scbf_mujoco.problem.scenario import derived_learning, parse, to_dict, tomllib
 
-    for name in ("tracking", "sidewalk"):
-        sc = load(name)
-        derived = derived_learning(sc.task, sc.obstacles, sc.layout, sc.epsilon)
-        assert sc.learning.guard_risk == 0.0 and derived.guard_risk == 0.01, name
-        assert dataclasses.replace(derived, guard_risk=0.0) == sc.learning, name
+    tracking = load("tracking")
+    assert derived_learning(tracking.task, tracking.obstacles, tracking.layout, tracking.epsilon) == tracking.learning
+    sidewalk = load("sidewalk")
+    derived = derived_learning(sidewalk.task, sidewalk.obstacles, sidewalk.layout, sidewalk.epsilon)
+    assert sidewalk.learning.guard_risk == 0.0 and derived.guard_risk == 0.01
+    assert dataclasses.replace(derived, guard_risk=0.0) == sidewalk.learning
     for name in ("path_planning", "forest_sparse", "forest_dense", "crossing"):
         sc = load(name)
         derived = dataclasses.asdict(derived_learning(sc.task, sc.obstacles, sc.layout, sc.epsilon))
