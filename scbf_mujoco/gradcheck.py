@@ -11,6 +11,10 @@ step the learner actually takes from each batch (its line search on J with commo
 random numbers decides the sign and length, or rejects), the cosine of that step with
 the descent direction -grad.
 
+With ``--spsa B`` the same is done for B simultaneous-perturbation estimates
+(:mod:`scbf_mujoco.learning.spsa`, ``[learning] gradient = "spsa"``) on the same B batches'
+seeds, so that the two estimators are compared on the same episodes' noise.
+
 Episodes run in parallel worker processes (``--workers``).
 """
 
@@ -48,9 +52,11 @@ def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
     return discounted_cost(ep.costs, scenario.learning.discount)
 
 
-def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) -> tuple[np.ndarray, np.ndarray]:
-    """The learner's DPG estimate from one RL step's batch of exploring episodes, and the step
-    the learner takes with it (its line search on J included; zero when it rejects)."""
+def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int,
+                   estimator: str = "dpg") -> tuple[np.ndarray, np.ndarray]:
+    """The learner's estimate (``"dpg"``, (29), or ``"spsa"``) from one RL step's batch of
+    exploring episodes, and the step the learner takes with it (its line search on J included;
+    zero when it rejects)."""
     from .episodes.runner import SerialRunner
     from .learning import (
         TrustRegion,
@@ -60,12 +66,19 @@ def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int) 
         exploring_episodes,
         failed_episodes,
         line_search,
+        parameter_scale,
     )
+    from .learning.spsa import spsa_gradient
     env, ctrl = _setup(scenario)
     runner = SerialRunner(env, ctrl)
     mask = ctrl.theta_layout.mask(scenario.learning.learn)
-    episodes = exploring_episodes(runner, scenario, theta, step, seed)
-    grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
+    spsa = estimator == "spsa"
+    episodes = exploring_episodes(runner, scenario, theta, step, seed, sensitivities=not spsa)
+    if spsa:
+        grad = spsa_gradient(runner, scenario, ctrl.theta_layout, theta, mask, parameter_scale(ctrl.theta0),
+                             step, seed)[0]
+    else:
+        grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
     J = batch_J(episodes, scenario.learning.discount)
     failures = failed_episodes(episodes) if scenario.learning.guard_failures else None
     new_theta = line_search(runner, ctrl, theta, grad, J, TrustRegion.for_scenario(scenario), mask, step, seed,
@@ -80,8 +93,9 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int = 6, batches: int = 8,
           rel_h: float = 0.05, workers: int = 2, seed: int = 0, progress: bool = True,
-          fd_gradient: dict | None = None) -> dict:
-    """Finite-difference and DPG gradients at theta (default theta0); see the module doc.
+          fd_gradient: dict | None = None, spsa_batches: int = 0) -> dict:
+    """Finite-difference, DPG and (``spsa_batches`` > 0) SPSA gradients at theta (default
+    theta0); see the module doc.
 
     ``fd_gradient`` (name -> value, from an earlier check at the same theta) skips the
     finite differences."""
@@ -103,6 +117,9 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
             jobs.append(("fd", i, -1, up[i] - dn[i], episode_J, (scenario, dn, s)))
     for b in range(batches):
         jobs.append(("dpg", b, 0, 0.0, batch_gradient, (scenario, theta, gradcheck_learning_seed(seed, b), 0)))
+    for b in range(spsa_batches):
+        jobs.append(("spsa", b, 0, 0.0, batch_gradient,
+                     (scenario, theta, gradcheck_learning_seed(seed, b), 0, "spsa")))
     started = time.perf_counter()
     from tqdm.auto import tqdm
 
@@ -126,6 +143,20 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
     taken = [cosine(-d, scaled_fd) for d in (steps / scale)[:, mask] if np.any(d != 0)]
     names = [lay.names[i] for i in entries]
     top = np.argsort(-np.abs(scaled_fd))[:8]
+    spsa = {}
+    if spsa_batches:
+        g_spsa = np.array([results[("spsa", b, 0, 0.0)][0] for b in range(spsa_batches)])
+        s_spsa = np.array([results[("spsa", b, 0, 0.0)][1] for b in range(spsa_batches)])
+        scaled_spsa = (g_spsa * scale)[:, mask]
+        spsa_cos = [cosine(g, scaled_fd) for g in scaled_spsa]
+        spsa_taken = [cosine(-d, scaled_fd) for d in (s_spsa / scale)[:, mask] if np.any(d != 0)]
+        spsa = {"spsa_batches": spsa_batches, "spsa_directions": scenario.learning.spsa_directions,
+                "spsa_size": scenario.learning.spsa_size,
+                "spsa_cosine_per_batch": spsa_cos, "spsa_cosine_mean": float(np.nanmean(spsa_cos)),
+                "spsa_cosine_of_mean": cosine(scaled_spsa.mean(axis=0), scaled_fd),
+                "spsa_step_cosine_per_batch": spsa_taken, "spsa_steps_rejected": int(spsa_batches - len(spsa_taken)),
+                "spsa_step_cosine_mean": float(np.mean(spsa_taken)) if spsa_taken else float("nan"),
+                "spsa_gradients": [{n: float(g[i]) for n, i in zip(names, entries)} for g in g_spsa]}
     return {
         "scenario": scenario.name, "fd_episodes": fd_episodes, "batches": batches,
         "episodes_per_batch": scenario.learning.episodes_per_step, "rel_h": rel_h,
@@ -138,6 +169,7 @@ def check(scenario: Scenario, theta: np.ndarray | None = None, fd_episodes: int 
                                 for j in top},
         "fd_gradient": {n: float(fd[i]) for n, i in zip(names, entries)},
         "dpg_gradients": [{n: float(g[i]) for n, i in zip(names, entries)} for g in dpg],
+        **spsa,
         "wall_s": time.perf_counter() - started,
     }
 
@@ -148,6 +180,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("scenario", nargs="?", default="tracking")
     parser.add_argument("--fd-episodes", type=int, default=6, help="noise seeds per finite difference (default 6)")
     parser.add_argument("--batches", type=int, default=8, help="independent DPG batches (default 8)")
+    parser.add_argument("--spsa", type=int, default=0, metavar="B",
+                        help="also B SPSA estimates on the first B batches' seeds (default 0)")
+    parser.add_argument("--spsa-directions", type=int, metavar="D",
+                        help="SPSA directions per estimate (default: the scenario's [learning] spsa_directions)")
     parser.add_argument("--rel-h", type=float, default=0.05, help="step h as a share of each entry's scale")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
@@ -156,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fd-from", help="reuse the finite-difference gradient of an earlier --json at this theta")
     a = parser.parse_args(argv)
     scenario = load(a.scenario)
+    if a.spsa_directions is not None:
+        if not 1 <= a.spsa_directions <= 100:
+            parser.error(f"--spsa-directions must be between 1 and 100, got {a.spsa_directions}")
+        import dataclasses
+        scenario = scenario.replace(learning=dataclasses.replace(scenario.learning, spsa_directions=a.spsa_directions))
     theta = None
     if a.theta:
         from .control.theta import load_json, theta_layout
@@ -163,12 +204,17 @@ def main(argv: list[str] | None = None) -> int:
     from .problem.files import write_json
 
     fd = json.loads(Path(a.fd_from).read_text())["fd_gradient"] if a.fd_from else None
-    result = check(scenario, theta, a.fd_episodes, a.batches, a.rel_h, a.workers, a.seed, fd_gradient=fd)
+    if a.spsa < 0 or a.spsa > 10:
+        parser.error(f"--spsa must be between 0 and 10 (the batches' seeds), got {a.spsa}")
+    result = check(scenario, theta, a.fd_episodes, a.batches, a.rel_h, a.workers, a.seed, fd_gradient=fd,
+                   spsa_batches=a.spsa)
     if a.json:
         write_json(a.json, result)
     print(json.dumps({k: result[k] for k in ("scenario", "episodes_per_batch", "cosine_per_batch", "cosine_mean",
                                             "cosine_of_mean", "step_cosine_per_batch", "step_cosine_mean",
-                                            "steps_rejected", "sign_agreement_top8", "wall_s")}, indent=2))
+                                            "steps_rejected", "sign_agreement_top8", "wall_s",
+                                            *(k for k in result if k.startswith("spsa_") and k != "spsa_gradients"))
+                      }, indent=2))
     return 0
 
 

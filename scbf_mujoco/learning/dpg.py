@@ -55,21 +55,28 @@ from .checkpoint import LearningResult, resumed_state, write_checkpoint
 from .critic import dpg_gradient
 from .errors import LearningError
 from .exploration import exploration_std, exploring_episodes
-from .optimiser import TrustRegion, batch_J, contact_risk, failed_episodes, guards_risk, line_search
+from .optimiser import TrustRegion, batch_J, contact_risk, failed_episodes, guards_risk, line_search, parameter_scale
+from .spsa import spsa_gradient
 
 
 def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion,
             mask: np.ndarray, step: int, seed: int, scenario: Scenario | None = None
             ) -> tuple[np.ndarray, dict, list[Episode]]:
-    """One RL step: rollouts, critic, gradient (29), and the update (28) kept only where J,
-    re-measured with common random numbers, does not rise (:class:`TrustRegion`)."""
+    """One RL step: rollouts, critic, gradient (29) (or, with ``[learning] gradient = "spsa"``,
+    the simultaneous-perturbation estimate of :mod:`.spsa` on the same seeds), and the update (28)
+    kept only where J, re-measured with common random numbers, does not rise (:class:`TrustRegion`)."""
     scenario = scenario or controller.scenario
     gamma = scenario.learning.discount
     std = exploration_std(scenario, step)
     start = time.perf_counter()
-    episodes = exploring_episodes(runner, scenario, theta, step, seed)
+    spsa = scenario.learning.gradient == "spsa"
+    episodes = exploring_episodes(runner, scenario, theta, step, seed, sensitivities=not spsa)
     try:
-        grad, critic = dpg_gradient(scenario, episodes, std, mask)
+        if spsa:
+            grad, critic = spsa_gradient(runner, scenario, controller.theta_layout, theta, mask,
+                                         parameter_scale(controller.theta0), step, seed)
+        else:
+            grad, critic = dpg_gradient(scenario, episodes, std, mask)
     except LearningError as err:
         raise LearningError(f"RL step {step}: {err}") from None
     J = batch_J(episodes, gamma)
@@ -161,7 +168,8 @@ def learn(scenario: str | Scenario, run: LearningRun | None = None, controller: 
     controller = controller or StochasticCbfMpc(scenario)
     # the world and the controller are the controller's; the learning settings these (with overrides)
     scenario = controller.scenario.replace(learning=scenario.learning)
-    controller.prepare_sensitivity()          # compiled once here, then loaded by every worker
+    if scenario.learning.gradient == "dpg":
+        controller.prepare_sensitivity()      # compiled once here, then loaded by every worker
     own_runner = runner is None
     if own_runner:
         runner = make_runner(controller, workers=1)

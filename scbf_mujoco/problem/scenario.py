@@ -37,6 +37,7 @@ BUDGETS = ("iterations", "cpu", "wall")
 # ones (the benchmark's oracle: the best the controller family does with perfect knowledge).
 RADII = ("believed", "true")
 TASK_KINDS = ("tracking", "goal")
+GRADIENTS = ("dpg", "spsa")     # the learner's estimate of grad J: (29), or learning/spsa.py
 THETA_SHARING = ("per_obstacle", "shared")   # theta per obstacle of a fixed layout, or one set for all
 PHYSICS_MARGIN_MS = 10.0   # of each control period, kept for the physics step and the rest of the loop
 # Sizes that set how much work a solve, a step, an episode or a learning run is. A file past one
@@ -51,6 +52,7 @@ LIMITS = {
     "substeps": 1_000,           # physics steps per control step (Ts / physics.timestep)
     "episode_steps": 10_000_000,
     "rl_steps": 10_000,
+    "spsa_directions": 100,      # SPSA directions of an RL step: two batches of episodes each
     "episodes_per_step": 1_000,
     "max_iter": 10_000,          # a solver's iteration budget
     "net_ms": 60_000.0,          # the CPU-time net of a solve: past it a looping solver is cut
@@ -215,6 +217,9 @@ class LearningConfig:
     critic_lambda: float = 0.0
     guard_failures: bool = True        # keep no step with more failed episodes on its common random numbers
     guard_risk: float = 0.0            # > 0: nor one whose contact risk exceeds this and theta's (optimiser.py)
+    gradient: str = "dpg"              # "dpg": the paper's estimate (29); "spsa": learning/spsa.py
+    spsa_directions: int = 1           # "spsa": random directions per RL step (two batches each)
+    spsa_size: float = 0.05            # "spsa": the perturbation c, in the update's scaled coordinates
     learn: tuple[str, ...] = ("all",)
 
 
@@ -537,6 +542,9 @@ def _parse_learning(r: _Reader, d: LearningConfig | None = None) -> LearningConf
         critic_lambda=r.number("critic_lambda", d.critic_lambda, ge=0.0, le=1.0),
         guard_failures=r.boolean("guard_failures", d.guard_failures),
         guard_risk=r.number("guard_risk", d.guard_risk, ge=0.0, le=1.0),
+        gradient=r.string("gradient", d.gradient, choices=GRADIENTS),
+        spsa_directions=r.integer("spsa_directions", d.spsa_directions, ge=1, le=LIMITS["spsa_directions"]),
+        spsa_size=r.number("spsa_size", d.spsa_size, gt=0.0, le=1.0),
         learn=tuple(learn),
     )
     r.finish()
