@@ -219,3 +219,87 @@ def test_the_learning_progress_is_read_from_the_seeds_checkpoints(tmp_path):
     (tmp_path / "seed-2" / "checkpoint.json").write_text(json.dumps({"next_step": 10}))
     (tmp_path / "seed-1" / "checkpoint.json").write_text(json.dumps({"next_step": 10}))
     assert progress.line() == "  learning: 20/20 RL steps (by seed 1: 10, 2: 10)"
+
+
+def _spawned_children(pid: int) -> list[int]:
+    """The spawned worker processes whose parent is ``pid`` (Linux /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmdline = f.read()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == pid and b"spawn_main" in cmdline:
+            found.append(int(entry))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie no one reaps counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _gone_within(pids: list[int], seconds: float) -> list[int]:
+    """The pids still running after ``seconds``; those are killed (a failed test leaves no orphans)."""
+    import time
+    end = time.monotonic() + seconds
+    while time.monotonic() < end and any(_alive(p) for p in pids):
+        time.sleep(0.1)
+    left = [p for p in pids if _alive(p)]
+    for p in left:
+        os.kill(p, signal.SIGKILL)
+    return left
+
+
+def _start_and_find_workers(script: str, count: int, ready_line: str | None = None) -> tuple[subprocess.Popen, list]:
+    import time
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    if ready_line is not None:
+        assert proc.stdout.readline().strip() == ready_line
+    end = time.monotonic() + 120
+    workers = []
+    while time.monotonic() < end and len(workers) < count:
+        time.sleep(0.2)
+        workers = _spawned_children(proc.pid)
+    assert len(workers) == count, "the workers did not start"
+    return proc, workers
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_killed_caller_takes_its_task_pool_workers_with_it():
+    """A benchmark killed in the middle of its seeds: the pool's workers end with it, instead of
+    running their (here two-minute) tasks to the end as orphans."""
+    script = ("import time\nfrom scbf_mujoco.episodes.runner import run_tasks\n"
+              "run_tasks([(i, time.sleep, (120,)) for i in range(2)], 2)\n")
+    proc, workers = _start_and_find_workers(script, 2)
+    proc.kill()
+    proc.wait()
+    assert _gone_within(workers, 10.0) == []
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's")
+def test_a_killed_caller_takes_its_episode_workers_with_it_mid_episode():
+    """An episode runner's worker killed with its caller in the middle of a long episode, not at
+    its end: a worker only notices a closed pipe between episodes."""
+    script = ("import dataclasses\n"
+              "from scbf_mujoco.control.mpc import StochasticCbfMpc\n"
+              "from scbf_mujoco.episodes.runner import EpisodeJob, ProcessRunner\n"
+              "from scbf_mujoco.problem.scenario import load\n"
+              "ctrl = StochasticCbfMpc(load('tracking'), deadline_ms=2000.0)\n"
+              "runner = ProcessRunner(ctrl.spec, 1)\n"
+              "runner.run([EpisodeJob(seed=1, theta=ctrl.theta0, steps=2)])\n"
+              "print('go', flush=True)\n"
+              "runner.run([EpisodeJob(seed=2, theta=ctrl.theta0, steps=100000)])\n")
+    proc, workers = _start_and_find_workers(script, 1, ready_line="go")
+    proc.kill()
+    proc.wait()
+    assert _gone_within(workers, 10.0) == []

@@ -133,17 +133,21 @@ def _cpu_clock_of(pid: int) -> int | None:
     return None
 
 
-def _die_with_parent() -> None:
-    """Linux: the child gets SIGKILL when its parent dies, even while it hangs in C.
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """Linux: this process gets SIGKILL when its parent dies, even while it hangs in C.
 
-    The kernel sends it when the *thread* that forked the child ends, so it is asked for
-    only by children forked from the main thread; the others end when the pipe closes."""
+    The kernel sends it when the *thread* that started the process ends, so it is asked for
+    only by processes started from the main thread; the others end when their pipe closes.
+    With ``parent_pid``, a parent already gone before the request (the kernel would never
+    send the signal then) ends this process at once."""
     if sys.platform.startswith("linux"):
         try:
             import ctypes
             ctypes.CDLL(None).prctl(1, signal.SIGKILL)          # PR_SET_PDEATHSIG
         except (OSError, AttributeError):
-            pass
+            return
+        if parent_pid is not None and os.getppid() != parent_pid:
+            os._exit(1)
 
 
 class _Buffers:
@@ -186,7 +190,7 @@ def _serve(conn, solver: ca.Function, buffers: _Buffers, lbg: np.ndarray, ubg: n
     With ``warm_up = (x0, p)`` it first solves that request, then says it is ready.
     """
     if from_main_thread:
-        _die_with_parent()
+        die_with_parent()
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
     try:
         os.nice(CHILD_NICENESS)      # a hung solver must not delay its parent's wake-up at the limit

@@ -28,6 +28,7 @@ from __future__ import annotations
 import atexit
 import multiprocessing as mp
 import os
+import threading
 import traceback
 import weakref
 from collections.abc import Callable, Sequence
@@ -37,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from ..control.bounded import die_with_parent
 from ..control.controller import Controller, ControllerSpec
 from ..sim.env import ScbfEnv
 from .rollout import Episode, run_episode
@@ -156,10 +158,21 @@ class SerialRunner(EpisodeRunner):
 # ----------------------------------------------------------------------------- processes
 
 
-def _worker_main(spec: ControllerSpec, conn: Connection, core: int | None = None) -> None:
+def _starter_pid() -> int | None:
+    """This process's pid where the caller is its main thread, else None: a process started
+    here is asked to die with it (:func:`~scbf_mujoco.control.bounded.die_with_parent`) only
+    then, since the kernel's signal follows the starting thread, not the process."""
+    return os.getpid() if threading.current_thread() is threading.main_thread() else None
+
+
+def _worker_main(spec: ControllerSpec, conn: Connection, core: int | None = None,
+                 parent_pid: int | None = None) -> None:
     """A worker process: build the controller and env once, then play the jobs it is sent.
 
-    With ``core`` it stays on that core, and so do its solver processes (forked from it)."""
+    With ``core`` it stays on that core, and so do its solver processes (forked from it). With
+    ``parent_pid`` it dies with that parent, even in the middle of an episode."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     stay_on_core(core)
     try:
         controller = spec.build()
@@ -189,7 +202,7 @@ class _Worker:
         self.core = core
         self.conn, child = ctx.Pipe()
         # not a daemon: its controller runs its solvers in child processes of its own
-        self.process = ctx.Process(target=_worker_main, args=(spec, child, core), daemon=False)
+        self.process = ctx.Process(target=_worker_main, args=(spec, child, core, _starter_pid()), daemon=False)
         self.process.start()
         child.close()
         self.job: int | None = None          # index of the job it is playing
@@ -416,9 +429,14 @@ def make_runner(controller: Controller, env: ScbfEnv | None = None, backend: str
     return RayRunner(spec, workers, ray_address)
 
 
-def _take_core(cores) -> None:
-    """Task-pool initializer: this worker stays on the next core of the queue."""
-    stay_on_core(cores.get())
+def _start_pool_worker(cores, parent_pid: int | None) -> None:
+    """Task-pool initializer: this worker dies with the caller (a killed benchmark's workers
+    otherwise ran their task to its end, minutes later) and, given a queue of ``cores``, stays
+    on the next core of it."""
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
+    if cores is not None:
+        stay_on_core(cores.get())
 
 
 def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: int,
@@ -448,13 +466,14 @@ def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: i
     import concurrent.futures as cf
 
     ctx = mp.get_context("spawn")
-    initializer, initargs = None, ()
+    cores = None
     if pin_cores:
         cores = ctx.Queue()
         for core in worker_cores(max(1, workers)):
             cores.put(core)
-        initializer, initargs = _take_core, (cores,)
-    with cf.ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=initializer, initargs=initargs) as pool:
+    # the pool starts its workers from the thread that submits, this one
+    with cf.ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=_start_pool_worker,
+                                initargs=(cores, _starter_pid())) as pool:
         futures: dict = {}
 
         def submit(more) -> set:
