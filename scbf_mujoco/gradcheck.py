@@ -55,35 +55,17 @@ def episode_J(scenario: Scenario, theta: np.ndarray, seed: int) -> float:
 def batch_gradient(scenario: Scenario, theta: np.ndarray, seed: int, step: int,
                    estimator: str = "dpg") -> tuple[np.ndarray, np.ndarray]:
     """The learner's estimate (``"dpg"``, (29), or ``"spsa"``) from one RL step's batch of
-    exploring episodes, and the step the learner takes with it (its line search on J included;
-    zero when it rejects)."""
+    exploring episodes, and the step the learner takes with it (its line search on J and its
+    guards included; zero when it rejects): the learner's own code
+    (:func:`scbf_mujoco.learning.dpg.estimate_and_search`)."""
     from .episodes.runner import SerialRunner
-    from .learning import (
-        TrustRegion,
-        batch_J,
-        dpg_gradient,
-        exploration_std,
-        exploring_episodes,
-        failed_episodes,
-        line_search,
-        parameter_scale,
-    )
-    from .learning.spsa import spsa_gradient
+    from .learning import TrustRegion
+    from .learning.dpg import estimate_and_search
     env, ctrl = _setup(scenario)
-    runner = SerialRunner(env, ctrl)
     mask = ctrl.theta_layout.mask(scenario.learning.learn)
-    spsa = estimator == "spsa"
-    episodes = exploring_episodes(runner, scenario, theta, step, seed, sensitivities=not spsa)
-    if spsa:
-        grad = spsa_gradient(runner, scenario, ctrl.theta_layout, theta, mask, parameter_scale(ctrl.theta0),
-                             step, seed)[0]
-    else:
-        grad = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)[0]
-    J = batch_J(episodes, scenario.learning.discount)
-    failures = failed_episodes(episodes) if scenario.learning.guard_failures else None
-    new_theta = line_search(runner, ctrl, theta, grad, J, TrustRegion.for_scenario(scenario), mask, step, seed,
-                            failures=failures).theta
-    return grad, new_theta - theta
+    est = estimate_and_search(SerialRunner(env, ctrl), ctrl, theta, TrustRegion.for_scenario(scenario), mask,
+                              step, seed, scenario, gradient=estimator)
+    return est.grad, est.kept.theta - theta
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> float:

@@ -115,3 +115,33 @@ def test_bad_spsa_settings_are_refused_naming_the_key(table, message):
     data["learning"] = {**data.get("learning", {}), **tomllib.loads(table)}
     with pytest.raises(ScenarioError, match=message):
         parse(data, "test.toml")
+
+
+@pytest.mark.parametrize(("fields", "message"), [
+    ({"gradient": "sspa"}, "learning.gradient must be one of dpg, spsa"),
+    ({"spsa_directions": 0}, "spsa_directions"),
+    ({"spsa_size": 1.5}, "spsa_size"),
+])
+def test_bad_settings_from_python_are_refused_too(fields, message):
+    """A LearningConfig built in Python, not read from TOML: a misspelt estimate was DPG without a
+    word; now the config, and learn() with it as an override, refuse it."""
+    sc = load("path_planning")
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(sc.learning, **fields)
+    with pytest.raises(learning.LearningError, match=message):
+        learning.learn(sc, learning.LearningRun.of(rl_steps=1, overrides=fields), progress=False)
+
+
+def test_the_gradient_check_takes_the_learners_own_step():
+    """gradcheck.batch_gradient is the RL step's estimate and kept step, guards included, on the
+    same seeds (one function for both, learning/dpg.py: estimate_and_search)."""
+    from scbf_mujoco import gradcheck
+    sc = crawling_toy(gradient="spsa", spsa_directions=1, spsa_size=0.1)
+    ctrl = StochasticCbfMpc(sc, compiled=False)
+    grad, step = gradcheck.batch_gradient(sc, ctrl.theta0, 4, 0, "spsa")
+    mask = ctrl.theta_layout.mask(sc.learning.learn)
+    new_theta, diag, _ = learning.rl_step(SerialRunner(ScbfEnv(sc), ctrl), ctrl, ctrl.theta0,
+                                          learning.TrustRegion.for_scenario(sc), mask, 0, 4, sc)
+    assert np.linalg.norm(step) > 0                    # a step taken, not two rejections
+    np.testing.assert_array_equal(step, new_theta - ctrl.theta0)
+    assert np.linalg.norm(grad) == diag["grad_norm"]

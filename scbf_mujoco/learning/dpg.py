@@ -50,13 +50,64 @@ from ..control.mpc import StochasticCbfMpc
 from ..episodes.rollout import Episode
 from ..episodes.runner import EpisodeRunner, make_runner
 from ..episodes.seeds import learning_seed
-from ..problem.scenario import Scenario, load
+from ..problem.scenario import GRADIENTS, Scenario, load
 from .checkpoint import LearningResult, resumed_state, write_checkpoint
 from .critic import dpg_gradient
 from .errors import LearningError
 from .exploration import exploration_std, exploring_episodes
-from .optimiser import TrustRegion, batch_J, contact_risk, failed_episodes, guards_risk, line_search, parameter_scale
+from .optimiser import (
+    LineSearchResult,
+    TrustRegion,
+    batch_J,
+    contact_risk,
+    failed_episodes,
+    guards_risk,
+    line_search,
+    parameter_scale,
+)
 from .spsa import spsa_gradient
+
+
+@dataclass(frozen=True)
+class StepEstimate:
+    """What one RL step measured and kept: its batch, the gradient estimate, and the line search."""
+
+    episodes: list[Episode]
+    grad: np.ndarray
+    critic: dict                 # the estimate's own diagnostics (the critic's fit, or SPSA's J+- )
+    J: float
+    failures: int
+    risk: float
+    kept: LineSearchResult
+
+
+def estimate_and_search(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray,
+                        region: TrustRegion, mask: np.ndarray, step: int, seed: int, scenario: Scenario,
+                        gradient: str | None = None) -> StepEstimate:
+    """RL step ``step``'s batch at theta, the estimate of grad J from it (``gradient``: "dpg", (29),
+    or "spsa", :mod:`.spsa` on the same seeds; default the scenario's), and the update (28) kept by
+    the line search with the failure and risk guards: the learner's step, and the gradient
+    check's (:mod:`scbf_mujoco.gradcheck`), from one place."""
+    gradient = gradient or scenario.learning.gradient
+    if gradient not in GRADIENTS:
+        raise LearningError(f"gradient must be one of {', '.join(GRADIENTS)}, got {gradient!r}")
+    spsa = gradient == "spsa"
+    episodes = exploring_episodes(runner, scenario, theta, step, seed, sensitivities=not spsa)
+    try:
+        if spsa:
+            grad, critic = spsa_gradient(runner, scenario, controller.theta_layout, theta, mask,
+                                         parameter_scale(controller.theta0), step, seed)
+        else:
+            grad, critic = dpg_gradient(scenario, episodes, exploration_std(scenario, step), mask)
+    except LearningError as err:
+        raise LearningError(f"RL step {step}: {err}") from None
+    J = batch_J(episodes, scenario.learning.discount)
+    failures = failed_episodes(episodes)
+    risk = contact_risk(episodes)
+    kept = line_search(runner, controller, theta, grad, J, region, mask, step, seed, scenario,
+                       failures=failures if scenario.learning.guard_failures else None,
+                       risk=risk if guards_risk(scenario, failures) else None)
+    return StepEstimate(episodes, grad, critic, J, failures, risk, kept)
 
 
 def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarray, region: TrustRegion,
@@ -66,35 +117,20 @@ def rl_step(runner: EpisodeRunner, controller: StochasticCbfMpc, theta: np.ndarr
     the simultaneous-perturbation estimate of :mod:`.spsa` on the same seeds), and the update (28)
     kept only where J, re-measured with common random numbers, does not rise (:class:`TrustRegion`)."""
     scenario = scenario or controller.scenario
-    gamma = scenario.learning.discount
     std = exploration_std(scenario, step)
     start = time.perf_counter()
-    spsa = scenario.learning.gradient == "spsa"
-    episodes = exploring_episodes(runner, scenario, theta, step, seed, sensitivities=not spsa)
-    try:
-        if spsa:
-            grad, critic = spsa_gradient(runner, scenario, controller.theta_layout, theta, mask,
-                                         parameter_scale(controller.theta0), step, seed)
-        else:
-            grad, critic = dpg_gradient(scenario, episodes, std, mask)
-    except LearningError as err:
-        raise LearningError(f"RL step {step}: {err}") from None
-    J = batch_J(episodes, gamma)
-    failures = failed_episodes(episodes)
-    risk = contact_risk(episodes)
-    kept = line_search(runner, controller, theta, grad, J, region, mask, step, seed, scenario,
-                       failures=failures if scenario.learning.guard_failures else None,
-                       risk=risk if guards_risk(scenario, failures) else None)
+    est = estimate_and_search(runner, controller, theta, region, mask, step, seed, scenario)
+    kept, episodes, failures, risk = est.kept, est.episodes, est.failures, est.risk
     new_theta = kept.theta
     diagnostics = {
-        "step": step, "J": J, "J_after": kept.J, "accepted": kept.accepted, "tries": kept.tries,
+        "step": step, "J": est.J, "J_after": kept.J, "accepted": kept.accepted, "tries": kept.tries,
         "step_length": float(kept.length), "trust_radius": region.radius,
         "collisions": failures, "collisions_after": kept.failures if kept.accepted else failures,
         "refused_for_failures": kept.refused_for_failures,
         "contact_risk": risk, "contact_risk_after": kept.risk if kept.risk is not None else risk,
         "refused_for_risk": kept.refused_for_risk,
-        **critic,
-        "grad_norm": float(np.linalg.norm(grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
+        **est.critic,
+        "grad_norm": float(np.linalg.norm(est.grad)), "step_norm": float(np.linalg.norm(new_theta - theta)),
         "solve_ms_mean": float(np.mean([s.solve_ms for ep in episodes for s in ep.stats])),
         "fallbacks": int(sum(ep.metrics["fallbacks"] for ep in episodes)),
         "solver_health": solver_health(s for ep in episodes for s in ep.stats),
@@ -163,6 +199,8 @@ def learn(scenario: str | Scenario, run: LearningRun | None = None, controller: 
             scenario = scenario.replace(learning=dataclasses.replace(scenario.learning, **overrides))
         except TypeError as err:
             raise LearningError(f"unknown learning setting: {err}") from None
+        except ValueError as err:
+            raise LearningError(str(err)) from None
     steps = scenario.learning.rl_steps if rl_steps is None else int(rl_steps)
     learning_seed(seed, max(steps - 1, 0), scenario.learning.episodes_per_step - 1)   # in bounds, or a ValueError now
     controller = controller or StochasticCbfMpc(scenario)

@@ -222,6 +222,17 @@ class LearningConfig:
     spsa_size: float = 0.05            # "spsa": the perturbation c, in the update's scaled coordinates
     learn: tuple[str, ...] = ("all",)
 
+    def __post_init__(self) -> None:
+        # The TOML reader checks every field; these are the ones a Python caller's typo would
+        # otherwise turn into another learner without a word.
+        if self.gradient not in GRADIENTS:
+            raise ValueError(f"learning.gradient must be one of {', '.join(GRADIENTS)}, got {self.gradient!r}")
+        if not 1 <= self.spsa_directions <= LIMITS["spsa_directions"]:
+            raise ValueError(f"learning.spsa_directions must be in [1, {LIMITS['spsa_directions']}], "
+                             f"got {self.spsa_directions!r}")
+        if not 0 < self.spsa_size <= 1:
+            raise ValueError(f"learning.spsa_size must be in (0, 1], got {self.spsa_size!r}")
+
 
 @dataclass(frozen=True)
 class Scenario:
