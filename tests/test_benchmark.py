@@ -245,7 +245,10 @@ def test_the_report_says_whether_learning_beats_the_best_baseline_and_how_far_th
     text = comparison("sidewalk", cells, goal=False)
     assert "`scbf-learned` beats the best non-learned controller, `cbf`" in text
     assert "the intervals do not overlap" in text and "(1.04x)" in text
-    assert "learned/oracle tracking RMSE 1.67x, more than 1.2x" in text
+    assert "learned/oracle tracking RMSE 1.67x, more than 1.2x: safe, but far from the best" in text
+    unsafe_oracle = {**cells, "oracle": row(0.12, 100, 0.30)}   # the sidewalk's: slower, but safer than it
+    assert "1.67x, more than 1.2x, with fewer failures than the oracle's (2.0% against 12%)" in \
+        comparison("sidewalk", unsafe_oracle, goal=False)
     slower = {**cells, "scbf-learned": {**learned, "tracking_rmse": 0.60}}
     assert "does not beat the best non-learned controller, `cbf` (its tracking RMSE is 1.25x)" in \
         comparison("sidewalk", slower, goal=False)

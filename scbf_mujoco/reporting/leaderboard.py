@@ -183,7 +183,11 @@ def comparison(name: str, cells: dict, goal: bool) -> str | None:
                  f"{_fmt(oracle, key, 2)}; learned/oracle {what} {o_ratio:.2f}x")
         if np.isfinite(o_ratio) and o_ratio > FAR_FROM_ORACLE:
             text += f", more than {FAR_FROM_ORACLE:.1f}x"
-            if rate <= max(o_rate, SAFE_RATE):
+            if rate < o_rate:
+                # Not like for like: a margin that buys safety costs time, the oracle's too
+                # (docs/learning.md, "Safe but slow on the sidewalk").
+                text += f", with fewer failures than the oracle's ({_pct(rate)} against {_pct(o_rate)})"
+            elif rate <= SAFE_RATE:
                 text += ": safe, but far from the best this controller can do"
         text += "."
     return text
