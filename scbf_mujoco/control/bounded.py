@@ -184,13 +184,14 @@ class _DirectCall:
 
 
 def _serve(conn, solver: ca.Function, buffers: _Buffers, lbg: np.ndarray, ubg: np.ndarray,
-           warm_up: tuple[np.ndarray, np.ndarray] | None, from_main_thread: bool) -> None:
+           warm_up: tuple[np.ndarray, np.ndarray] | None, parent_pid: int | None) -> None:
     """The child's loop: one message in, one solve, one message out, until the pipe closes.
 
-    With ``warm_up = (x0, p)`` it first solves that request, then says it is ready.
+    With ``warm_up = (x0, p)`` it first solves that request, then says it is ready. With
+    ``parent_pid`` (forked from the parent's main thread) it dies with that parent.
     """
-    if from_main_thread:
-        die_with_parent()
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C is the parent's to handle
     try:
         os.nice(CHILD_NICENESS)      # a hung solver must not delay its parent's wake-up at the limit
@@ -276,7 +277,7 @@ class BoundedSolver:
         parent, child = mp.get_context("fork").Pipe()
         process = mp.get_context("fork").Process(
             target=_serve, args=(child, self.solver, buffers, self.lbg, self.ubg, self._warm_up if warm else None,
-                  threading.current_thread() is threading.main_thread()),
+                  os.getpid() if threading.current_thread() is threading.main_thread() else None),
             name=f"scbf-{self.name}-solver", daemon=True)
         process.start()
         child.close()
