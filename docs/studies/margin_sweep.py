@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
@@ -22,6 +21,7 @@ import scbf_mujoco  # noqa: F401  (before mujoco: the package sets the renderer 
 from scbf_mujoco.control.mpc import StochasticCbfMpc
 from scbf_mujoco.control.theta import load_json
 from scbf_mujoco.episodes.rollout import run_episode
+from scbf_mujoco.episodes.runner import run_tasks
 from scbf_mujoco.episodes.seeds import evaluation_seeds
 from scbf_mujoco.problem.scenario import load
 from scbf_mujoco.sim.env import ScbfEnv
@@ -59,8 +59,9 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     a = p.parse_args()
     scales = [float(s) for s in a.scales.split(",")]
-    with ProcessPoolExecutor(a.workers) as pool:
-        rows = list(pool.map(one_scale, *zip(*[(a.scenario, a.theta, a.oracle, s, a.episodes) for s in scales])))
+    # the package's task pool: its workers end with this command if it is killed
+    results = run_tasks([(s, one_scale, (a.scenario, a.theta, a.oracle, s, a.episodes)) for s in scales], a.workers)
+    rows = [results[s] for s in scales]
     print("| radius_scale | failure | tracking RMSE (m) | median | at rest (s) | worst five RMSE |")
     print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
