@@ -17,7 +17,7 @@ from scbf_mujoco.control.theta import save_json, theta_layout
 from scbf_mujoco.episodes.metrics import clustered_interval, wilson_interval
 from scbf_mujoco.episodes.rollout import run_episode
 from scbf_mujoco.learning.calibration import fit_path
-from scbf_mujoco.problem.scenario import load, parse, to_dict
+from scbf_mujoco.problem.scenario import dumps_toml, load, parse, to_dict
 from scbf_mujoco.sim.env import ScbfEnv
 
 SLOW_OK = {"compiled": False, "deadline_ms": 5000.0, "isolate": False}   # solutions, not timing
@@ -154,6 +154,33 @@ def test_a_cached_fit_of_another_method_is_a_one_line_error(tmp_path, capsys):
     assert code == 2 and len(err) == 1
     assert "is a fit by method frequency, bound pairs; this run asks for monotone, episodes" in err[0]
     assert not list((out / "calibration").glob("path_planning/*.json"))
+
+
+def test_a_folder_of_another_version_of_a_scenario_is_refused_before_any_cell(tmp_path, capsys):
+    """Cells, learned seeds and fits are found by scenario name: a run whose scenario of that name
+    was edited since the folder was written must not mix the old results in. The first run
+    records each scenario under ``out/scenarios/``; a later one with other weights exits naming
+    the key, before any cell or learning; the description alone changes no number and passes."""
+    out = tmp_path / "bench"
+    data = to_dict(load("path_planning"))
+    data["controller"]["Q"] = [10.0, 10.0, 0.3]
+    edited = tmp_path / "path_planning.toml"
+    edited.write_text(dumps_toml(data))
+    args = ["--scenarios", str(edited), "--controllers", "distance", "--episodes", "1", "--episode-steps", "5",
+            "--out", str(out), "--workers", "1", "-q"]
+    assert benchmark.main(args) == 0
+    assert load(out / "scenarios" / "path_planning.toml").controller.Q == (10.0, 10.0, 0.3)
+    data["description"] = "the same weights, said otherwise"
+    edited.write_text(dumps_toml(data))
+    assert benchmark.main(args) == 0
+    (out / "cells" / "path_planning" / "distance.json").unlink()
+    data["controller"]["Q"] = [10.0, 10.0, 1.0]
+    edited.write_text(dumps_toml(data))
+    with pytest.raises(SystemExit) as refused:
+        benchmark.main(args)
+    assert "another version of scenario 'path_planning' (controller.Q [10.0, 10.0, 0.3] there, " \
+           "[10.0, 10.0, 1.0] here" in str(refused.value)
+    assert not (out / "cells" / "path_planning" / "distance.json").exists()
 
 
 def test_learned_is_a_source_of_theta_for_a_learnable_controller():
