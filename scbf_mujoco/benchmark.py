@@ -417,20 +417,6 @@ def _check_identity(out: Path, plan: Plan) -> None:
     write_json(path, mine)
 
 
-# what a scenario file may change without changing a number
-UNSCORED_SCENARIO_KEYS = ("description", "tags")
-
-
-def _flat(data: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def _check_scenarios(out: Path, scenarios: dict) -> None:
     """``out/scenarios/<name>.toml``: each scenario as the first run into ``out`` read it. Cells,
     learned seeds and conformal fits are found by the scenario's name, so a later run whose
@@ -438,22 +424,16 @@ def _check_scenarios(out: Path, scenarios: dict) -> None:
     new table: it is refused, naming the keys that differ. A folder written before this record
     existed gets it from its next run."""
     from .problem.files import write_atomic
-    from .problem.scenario import load, to_dict, to_toml
+    from .problem.scenario import describe_differences, differences, load, to_toml
 
     for name, sc in scenarios.items():
         path = out / "scenarios" / f"{name}.toml"
-        mine = {k: v for k, v in _flat(to_dict(sc)).items() if k not in UNSCORED_SCENARIO_KEYS}
-        if path.is_file():
-            theirs = {k: v for k, v in _flat(to_dict(load(path))).items() if k not in UNSCORED_SCENARIO_KEYS}
-            differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-            if differ:
-                shown = "; ".join(f"{k} {theirs.get(k)} there, {mine.get(k)} here" for k in differ[:4])
-                more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
-                raise SystemExit(f"python -m scbf_mujoco.benchmark: {out} holds results of another version of "
-                                 f"scenario {name!r} ({shown}{more}; its file: {path}); give another --out")
-        else:
+        if not path.is_file():
             path.parent.mkdir(parents=True, exist_ok=True)
             write_atomic(path, to_toml(sc))
+        elif found := differences(load(path), sc):
+            raise SystemExit(f"python -m scbf_mujoco.benchmark: {out} holds results of another version of scenario "
+                             f"{name!r} ({describe_differences(found)}; its file: {path}); give another --out")
 
 
 def _pending(plan: Plan, scenarios: dict) -> int:

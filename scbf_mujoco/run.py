@@ -233,8 +233,33 @@ def _load_setup(opts: Options) -> RunSetup:
         if not parent.is_dir() or not os.access(parent, os.W_OK):
             raise UsageError(f"cannot write --json {target}: {parent} is not a writable folder")
     # last: nothing is created for bad input; a --seeds protocol may continue in its own folder
-    out = _writable_folder(out, fresh=not (opts.resume or (opts.seeds and (out / "config.toml").is_file())))
+    continues = bool(opts.seeds) and (out / "config.toml").is_file()
+    if continues:
+        _check_continued_protocol(out, scenario, rl_steps, opts)
+    out = _writable_folder(out, fresh=not (opts.resume or continues))
     return RunSetup(scenario, seed, rl_steps, theta_file, out)
+
+
+def _check_continued_protocol(out: Path, scenario: Scenario, rl_steps: int, opts: Options) -> None:
+    """A ``--seeds`` rerun into a protocol's folder continues it: the learned seeds there are kept,
+    so the scenario and the protocol's sizes must be those that learned them."""
+    from .problem.scenario import ScenarioError, describe_differences, differences, parse, tomllib
+
+    try:
+        data = tomllib.loads((out / "config.toml").read_text())
+        run_table = data.pop("run", {})
+        theirs = parse(data, source=str(out / "config.toml"))
+    except (OSError, tomllib.TOMLDecodeError, ScenarioError) as err:
+        raise UsageError(f"{out} holds a run this command cannot continue ({err}); give another --out") from None
+    found = differences(theirs, scenario)
+    for key, option, mine in (("rl_steps", "--rl-steps", rl_steps),
+                              ("eval_episodes", "--eval-episodes", opts.eval_episodes),
+                              ("evaluation_seed", "--seed", opts.seed)):
+        if key in run_table and run_table[key] != mine:
+            found.append((option, run_table[key], mine))
+    if found:
+        raise UsageError(f"{out} holds a protocol of another scenario or size ({describe_differences(found)}); "
+                         "give another --out")
 
 
 class Log:

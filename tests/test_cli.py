@@ -170,7 +170,7 @@ def test_bad_protocol_options_exit_2(tmp_path, extra):
     assert not out.exists()
 
 
-def test_seeds_protocol_writes_per_seed_and_aggregate_metrics(tmp_path):
+def test_seeds_protocol_writes_per_seed_and_aggregate_metrics(tmp_path, capsys):
     out = tmp_path / "seeds"
     assert run.main(["path_planning", "--seeds", "1-2", "--rl-steps", "1", "--episode-steps", "6",
                      "--eval-episodes", "2", "--workers", "2", "--out", str(out), "-q"]) == 0
@@ -187,6 +187,13 @@ def test_seeds_protocol_writes_per_seed_and_aggregate_metrics(tmp_path):
     for a, b in zip(again["per_seed"], metrics["per_seed"]):       # timings aside, the same run
         assert a["J"] == b["J"]
         assert a["learned"]["closed_loop_cost"] == b["learned"]["closed_loop_cost"]
+    # another scenario or size in its folder would mix its seeds with these: refused, saying why
+    for other, said in ((["--episode-steps", "7", "--rl-steps", "1"], "episode_steps 6 there, 7 here"),
+                        (["--episode-steps", "6", "--rl-steps", "2"], "--rl-steps 1 there, 2 here")):
+        assert run.main(["path_planning", "--seeds", "1-2", *other, "--eval-episodes", "2", "--workers", "2",
+                         "--out", str(out), "-q"]) == 2
+        assert said in capsys.readouterr().err
+    assert json.loads((out / "metrics.json").read_text()) == again
 
 
 @pytest.mark.parametrize("command", ["benchmark", "soak", "calibration", "solverbench", "gradcheck"])

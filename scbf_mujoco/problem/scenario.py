@@ -703,6 +703,32 @@ def to_dict(scenario: Scenario) -> dict[str, Any]:
     return _plain(d)
 
 
+# what a scenario file may change without changing a number
+UNSCORED_KEYS = ("description", "tags")
+
+
+def differences(theirs: Scenario, mine: Scenario) -> list[tuple[str, Any, Any]]:
+    """The keys (dotted, as in a scenario file) in which two scenarios differ, with both values:
+    what makes results of one not results of the other (:data:`UNSCORED_KEYS` left out)."""
+    def flat(data: dict, prefix: str = "") -> dict:
+        out = {}
+        for key, value in data.items():
+            if isinstance(value, dict):
+                out.update(flat(value, f"{prefix}{key}."))
+            elif f"{prefix}{key}" not in UNSCORED_KEYS:
+                out[f"{prefix}{key}"] = value
+        return out
+
+    a, b = flat(to_dict(theirs)), flat(to_dict(mine))
+    return [(k, a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def describe_differences(found: list[tuple[str, Any, Any]], shown: int = 4) -> str:
+    """``key X there, Y here; ...`` for the first ``shown`` of :func:`differences`."""
+    text = "; ".join(f"{k} {there} there, {here} here" for k, there, here in found[:shown])
+    return text + (f" and {len(found) - shown} more" if len(found) > shown else "")
+
+
 def _plain(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _plain(v) for k, v in value.items()}
