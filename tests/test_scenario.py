@@ -128,7 +128,7 @@ def test_the_held_out_suite_is_shipped_with_the_defaults_and_is_runnable(tmp_pat
 def test_where_a_file_says_nothing_the_learner_takes_the_shipped_scenarios_settings():
     """The derived defaults are the settings tuned on the shipped scenarios of the same task: equal
     to tracking's table, to sidewalk's but for the contact-risk guard (its results were learned
-    without it), and to the goal tasks' but for the proximity margin (sized from the obstacles)
+    without it) and its proximity term, and to the goal tasks' but for the proximity margin (sized from the obstacles)
     and path planning's smaller batch; a file without [learning] gets them, a file with part of
     one gets them for the rest; small eps grows the batch."""
     import dataclasses
@@ -140,7 +140,9 @@ def test_where_a_file_says_nothing_the_learner_takes_the_shipped_scenarios_setti
     sidewalk = load("sidewalk")
     derived = derived_learning(sidewalk.task, sidewalk.obstacles, sidewalk.layout, sidewalk.epsilon)
     assert sidewalk.learning.guard_risk == 0.0 and derived.guard_risk == 0.01
-    assert dataclasses.replace(derived, guard_risk=0.0) == sidewalk.learning
+    assert (derived.proximity_margin, derived.proximity_penalty) == (0.0, 0.0)
+    assert dataclasses.replace(derived, guard_risk=0.0, proximity_margin=0.05, proximity_penalty=50.0) \
+        == sidewalk.learning
     for name in ("path_planning", "forest_sparse", "forest_dense", "crossing"):
         sc = load(name)
         derived = dataclasses.asdict(derived_learning(sc.task, sc.obstacles, sc.layout, sc.epsilon))
