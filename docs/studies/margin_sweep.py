@@ -1,13 +1,17 @@
-"""The radius margin's price: failures, tracking RMSE and time at rest against radius_scale.
+"""The radius margin's price: failures, tracking RMSE and time at rest against one entry of theta.
 
-    python docs/studies/margin_sweep.py sidewalk --scales 1.0,1.05,1.1,1.15 --oracle
+    python docs/studies/margin_sweep.py sidewalk --values 1.0,1.05,1.1,1.15 --oracle --set Q_psi=1,P_psi=1
     python docs/studies/margin_sweep.py sidewalk --theta runs/benchmark/learned/sidewalk/seed-5/theta.json \
-        --scales 1.2,1.25,1.3,1.4
+        --values 1.2,1.25,1.3,1.4
+    python docs/studies/margin_sweep.py sidewalk --parameter radius_margin --values 0,0.03,0.05,0.07 \
+        --set radius_scale=1.25 --evaluation-seed 1
 
-Every other entry of theta stays as given (default the nominal theta0); ``--oracle`` tells the
-controller the true radii. The episodes are the benchmark's held-out ones (evaluation seed 0),
-so a scale of 1 reproduces its ``oracle`` or ``scbf-cantelli`` cell. Study of docs/learning.md,
-"Safe but slow on the sidewalk".
+``--parameter`` (default ``radius_scale``) takes each of ``--values``; ``--set`` fixes other
+entries; the rest of theta stays as given (default the nominal theta0). ``--oracle`` tells the
+controller the true radii. The episodes are the held-out ones of ``--evaluation-seed``: 0, the
+benchmark's, so that a scale of 1 reproduces its ``oracle`` or ``scbf-cantelli`` cell; 1, layouts
+no table reports, on which the sidewalk's weights were chosen. Study of docs/learning.md, "The
+sidewalk".
 """
 
 from __future__ import annotations
@@ -29,22 +33,24 @@ from scbf_mujoco.sim.env import ScbfEnv
 AT_REST = 0.05   # m/s: a step slower than this counts as standing
 
 
-def one_scale(scenario_name: str, theta_file: str | None, oracle: bool, scale: float, episodes: int) -> dict:
-    """Every held-out episode at one radius_scale: the means the study prints."""
+def one_value(scenario_name: str, theta_file: str | None, oracle: bool, fixed: dict[str, float], parameter: str,
+              value: float, episodes: int, evaluation_seed: int) -> dict:
+    """Every held-out episode at one value of ``parameter``: the means the study prints."""
     scenario = load(scenario_name)
     if oracle:
         scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, radii="true"))
     controller, env = StochasticCbfMpc(scenario), ScbfEnv(scenario)
     theta = controller.theta0.copy() if theta_file is None else load_json(theta_file, controller.theta_layout)
-    theta[controller.theta_names.index("radius_scale")] = scale
+    for name, fixed_value in {**fixed, parameter: value}.items():
+        theta[controller.theta_names.index(name)] = fixed_value
     rmse, failed, rest = [], [], []
-    for seed in evaluation_seeds(0, episodes):
+    for seed in evaluation_seeds(evaluation_seed, episodes):
         ep = run_episode(env, controller, theta, seed=seed)
         speed = np.linalg.norm(np.diff(ep.poses[:, :2], axis=0), axis=1) / scenario.Ts
         rmse.append(ep.metrics["tracking_rmse"])
         failed.append(ep.metrics["failed"])
         rest.append(float((speed < AT_REST).sum() * scenario.Ts))
-    return {"scale": scale, "failure": float(np.mean(failed)), "rmse": float(np.mean(rmse)),
+    return {"value": value, "failure": float(np.mean(failed)), "rmse": float(np.mean(rmse)),
             "rmse_median": float(np.median(rmse)), "at_rest_s": float(np.mean(rest)),
             "worst_rmse": sorted(rmse)[-5:]}
 
@@ -52,20 +58,25 @@ def one_scale(scenario_name: str, theta_file: str | None, oracle: bool, scale: f
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("scenario")
-    p.add_argument("--scales", required=True, help="comma list of radius_scale values")
+    p.add_argument("--values", required=True, help="comma list of the values of --parameter")
+    p.add_argument("--parameter", default="radius_scale", help="the entry of theta swept (default radius_scale)")
+    p.add_argument("--set", default="", metavar="NAME=V,...", help="entries of theta fixed for every value")
+    p.add_argument("--evaluation-seed", type=int, default=0, help="held-out episodes of this seed (default 0)")
     p.add_argument("--theta", help="theta.json whose other entries to keep (default theta0)")
     p.add_argument("--oracle", action="store_true", help="tell the controller the true radii")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=2)
     a = p.parse_args()
-    scales = [float(s) for s in a.scales.split(",")]
+    values = [float(v) for v in a.values.split(",")]
+    fixed = {k: float(v) for k, v in (item.split("=") for item in a.set.split(",") if item)}
     # the package's task pool: its workers end with this command if it is killed
-    results = run_tasks([(s, one_scale, (a.scenario, a.theta, a.oracle, s, a.episodes)) for s in scales], a.workers)
-    rows = [results[s] for s in scales]
-    print("| radius_scale | failure | tracking RMSE (m) | median | at rest (s) | worst five RMSE |")
+    results = run_tasks([(v, one_value, (a.scenario, a.theta, a.oracle, fixed, a.parameter, v, a.episodes,
+                                         a.evaluation_seed)) for v in values], a.workers)
+    rows = [results[v] for v in values]
+    print(f"| {a.parameter} | failure | tracking RMSE (m) | median | at rest (s) | worst five RMSE |")
     print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['scale']:.2f} | {r['failure']:.0%} | {r['rmse']:.3f} | {r['rmse_median']:.3f} | "
+        print(f"| {r['value']:g} | {r['failure']:.0%} | {r['rmse']:.3f} | {r['rmse_median']:.3f} | "
               f"{r['at_rest_s']:.2f} | {', '.join(f'{v:.2f}' for v in r['worst_rmse'])} |")
 
 
