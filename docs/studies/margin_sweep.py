@@ -5,9 +5,14 @@
         --values 1.2,1.25,1.3,1.4
     python docs/studies/margin_sweep.py sidewalk --parameter radius_margin --values 0,0.03,0.05,0.07 \
         --set radius_scale=1.25 --evaluation-seed 1
+    python docs/studies/margin_sweep.py sidewalk --theta runs/sw/seed-2/theta.json --average 10-30 \
+        --evaluation-seed 1
 
 ``--parameter`` (default ``radius_scale``) takes each of ``--values``; ``--set`` fixes other
-entries; the rest of theta stays as given (default the nominal theta0). ``--oracle`` tells the
+entries; the rest of theta stays as given (default the nominal theta0). ``--average FIRST-LAST``
+replaces the given theta by the mean of the iterates of RL steps FIRST..LAST in the
+``history.csv`` beside it (an average of the learner's walk, where the learner returns its last
+iterate); without ``--values`` the study then evaluates that theta alone. ``--oracle`` tells the
 controller the true radii. The episodes are the held-out ones of ``--evaluation-seed``: 0, the
 benchmark's, so that a scale of 1 reproduces its ``oracle`` or ``scbf-cantelli`` cell; 1, layouts
 no table reports, on which the sidewalk's weights were chosen. Study of docs/learning.md, "The
@@ -17,7 +22,10 @@ sidewalk".
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 
@@ -33,15 +41,34 @@ from scbf_mujoco.sim.env import ScbfEnv
 AT_REST = 0.05   # m/s: a step slower than this counts as standing
 
 
+def averaged_iterates(theta_file: str, steps: str) -> dict[str, float]:
+    """The mean of theta over RL steps FIRST..LAST (1-based, both included) of the history.csv beside
+    ``theta_file``: its rows are the iterates after each RL step, named as in theta.json."""
+    first, last = (int(v) for v in steps.split("-"))
+    rows = list(csv.DictReader(open(Path(theta_file).parent / "history.csv")))
+    rows = [r for r in rows if first <= int(r["rl_step"]) <= last]
+    if not rows:
+        raise SystemExit(f"--average {steps}: no RL step of that range in the history beside {theta_file}")
+    names = [n for n in rows[0] if n in load_names(theta_file)]
+    return {n: float(np.mean([float(r[n]) for r in rows])) for n in names}
+
+
+def load_names(theta_file: str) -> list[str]:
+    """The entries of theta a theta.json names."""
+    data = json.loads(Path(theta_file).read_text())
+    return list(data.get("theta", data))
+
+
 def one_value(scenario_name: str, theta_file: str | None, oracle: bool, fixed: dict[str, float], parameter: str,
-              value: float, episodes: int, evaluation_seed: int) -> dict:
-    """Every held-out episode at one value of ``parameter``: the means the study prints."""
+              value: float | None, episodes: int, evaluation_seed: int) -> dict:
+    """Every held-out episode at one value of ``parameter`` (None: theta as given, with ``fixed``):
+    the means the study prints."""
     scenario = load(scenario_name)
     if oracle:
         scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, radii="true"))
     controller, env = StochasticCbfMpc(scenario), ScbfEnv(scenario)
     theta = controller.theta0.copy() if theta_file is None else load_json(theta_file, controller.theta_layout)
-    for name, fixed_value in {**fixed, parameter: value}.items():
+    for name, fixed_value in {**fixed, **({} if value is None else {parameter: value})}.items():
         theta[controller.theta_names.index(name)] = fixed_value
     rmse, failed, rest = [], [], []
     for seed in evaluation_seeds(evaluation_seed, episodes):
@@ -58,17 +85,23 @@ def one_value(scenario_name: str, theta_file: str | None, oracle: bool, fixed: d
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("scenario")
-    p.add_argument("--values", required=True, help="comma list of the values of --parameter")
+    p.add_argument("--values", help="comma list of the values of --parameter (default: theta as given)")
     p.add_argument("--parameter", default="radius_scale", help="the entry of theta swept (default radius_scale)")
     p.add_argument("--set", default="", metavar="NAME=V,...", help="entries of theta fixed for every value")
     p.add_argument("--evaluation-seed", type=int, default=0, help="held-out episodes of this seed (default 0)")
     p.add_argument("--theta", help="theta.json whose other entries to keep (default theta0)")
+    p.add_argument("--average", metavar="FIRST-LAST",
+                   help="the mean of --theta's iterates over these RL steps (its history.csv) instead of it")
     p.add_argument("--oracle", action="store_true", help="tell the controller the true radii")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--workers", type=int, default=2)
     a = p.parse_args()
-    values = [float(v) for v in a.values.split(",")]
+    values = [float(v) for v in a.values.split(",")] if a.values else [None]
     fixed = {k: float(v) for k, v in (item.split("=") for item in a.set.split(",") if item)}
+    if a.average:
+        if not a.theta:
+            raise SystemExit("--average needs --theta (the theta.json whose history.csv to average)")
+        fixed = {**averaged_iterates(a.theta, a.average), **fixed}
     # the package's task pool: its workers end with this command if it is killed
     results = run_tasks([(v, one_value, (a.scenario, a.theta, a.oracle, fixed, a.parameter, v, a.episodes,
                                          a.evaluation_seed)) for v in values], a.workers)
@@ -76,7 +109,8 @@ def main() -> None:
     print(f"| {a.parameter} | failure | tracking RMSE (m) | median | at rest (s) | worst five RMSE |")
     print("| --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['value']:g} | {r['failure']:.0%} | {r['rmse']:.3f} | {r['rmse_median']:.3f} | "
+        value = "as given" if r["value"] is None else f"{r['value']:g}"
+        print(f"| {value} | {r['failure']:.0%} | {r['rmse']:.3f} | {r['rmse_median']:.3f} | "
               f"{r['at_rest_s']:.2f} | {', '.join(f'{v:.2f}' for v in r['worst_rmse'])} |")
 
 
