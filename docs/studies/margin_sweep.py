@@ -5,8 +5,8 @@
         --values 1.2,1.25,1.3,1.4
     python docs/studies/margin_sweep.py sidewalk --parameter radius_margin --values 0,0.03,0.05,0.07 \
         --set radius_scale=1.25 --evaluation-seed 1
-    python docs/studies/margin_sweep.py sidewalk --theta runs/sw/seed-2/theta.json --average 10-30 \
-        --evaluation-seed 1
+    python docs/studies/margin_sweep.py sidewalk --theta runs/benchmark/learned/sidewalk/seed-2/theta.json \
+        --average 10-30 --evaluation-seed 1
 
 ``--parameter`` (default ``radius_scale``) takes each of ``--values``; ``--set`` fixes other
 entries; the rest of theta stays as given (default the nominal theta0). ``--average FIRST-LAST``
@@ -44,19 +44,17 @@ AT_REST = 0.05   # m/s: a step slower than this counts as standing
 def averaged_iterates(theta_file: str, steps: str) -> dict[str, float]:
     """The mean of theta over RL steps FIRST..LAST (1-based, both included) of the history.csv beside
     ``theta_file``: its rows are the iterates after each RL step, named as in theta.json."""
-    first, last = (int(v) for v in steps.split("-"))
-    rows = list(csv.DictReader(open(Path(theta_file).parent / "history.csv")))
-    rows = [r for r in rows if first <= int(r["rl_step"]) <= last]
+    try:
+        first, last = (int(v) for v in steps.split("-"))
+    except ValueError:
+        raise SystemExit(f"--average takes FIRST-LAST, two RL steps, e.g. 10-30; got {steps!r}") from None
+    data = json.loads(Path(theta_file).read_text())
+    names = list(data.get("theta", data))
+    with open(Path(theta_file).parent / "history.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if first <= int(r["rl_step"]) <= last]
     if not rows:
         raise SystemExit(f"--average {steps}: no RL step of that range in the history beside {theta_file}")
-    names = [n for n in rows[0] if n in load_names(theta_file)]
     return {n: float(np.mean([float(r[n]) for r in rows])) for n in names}
-
-
-def load_names(theta_file: str) -> list[str]:
-    """The entries of theta a theta.json names."""
-    data = json.loads(Path(theta_file).read_text())
-    return list(data.get("theta", data))
 
 
 def one_value(scenario_name: str, theta_file: str | None, oracle: bool, fixed: dict[str, float], parameter: str,
@@ -68,7 +66,8 @@ def one_value(scenario_name: str, theta_file: str | None, oracle: bool, fixed: d
         scenario = scenario.replace(controller=dataclasses.replace(scenario.controller, radii="true"))
     controller, env = StochasticCbfMpc(scenario), ScbfEnv(scenario)
     theta = controller.theta0.copy() if theta_file is None else load_json(theta_file, controller.theta_layout)
-    for name, fixed_value in {**fixed, **({} if value is None else {parameter: value})}.items():
+    settings = dict(fixed) if value is None else {**fixed, parameter: value}
+    for name, fixed_value in settings.items():
         theta[controller.theta_names.index(name)] = fixed_value
     rmse, failed, rest = [], [], []
     for seed in evaluation_seeds(evaluation_seed, episodes):
