@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .episodes.runner import BACKENDS, RAY_ADDRESS_ENV, import_ray, usable_cores
-from .problem.files import reports_os_errors
+from .problem.files import EXIT_INTERRUPTED, reports_os_errors
 from .problem.scenario import BACKOFF_KINDS
 
 if TYPE_CHECKING:
@@ -29,7 +29,6 @@ if TYPE_CHECKING:
     from .problem.scenario import Scenario
 
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
 
 
 class UsageError(Exception):
@@ -180,7 +179,7 @@ class RunSetup:
 def _load_setup(opts: Options) -> RunSetup:
     """Scenario, run options and output folder, all validated before anything is written."""
     from .control.theta import ThetaError, load_json, theta_layout
-    from .problem.scenario import ScenarioError, load, parse, tomllib
+    from .problem.scenario import ScenarioError, load, tomllib
 
     run_table: dict = {}
     try:
@@ -189,9 +188,7 @@ def _load_setup(opts: Options) -> RunSetup:
             config = folder / "config.toml"
             if not (folder / "checkpoint.json").is_file() or not config.is_file():
                 raise UsageError(f"{folder} has no checkpoint.json and config.toml to resume from")
-            data = tomllib.loads(config.read_text())
-            run_table = data.pop("run", {})
-            scenario = parse(data, source=str(config))
+            scenario, run_table = _read_run_config(config)
         else:
             scenario = load(opts.scenario)
     except ScenarioError as err:
@@ -240,15 +237,23 @@ def _load_setup(opts: Options) -> RunSetup:
     return RunSetup(scenario, seed, rl_steps, theta_file, out)
 
 
+def _read_run_config(config: Path) -> tuple[Scenario, dict]:
+    """The scenario and the ``[run]`` table of a run's ``config.toml`` (OSError, a TOML error or
+    ScenarioError where it cannot be read)."""
+    from .problem.scenario import parse, tomllib
+
+    data = tomllib.loads(config.read_text())
+    run_table = data.pop("run", {})
+    return parse(data, source=str(config)), run_table
+
+
 def _check_continued_protocol(out: Path, scenario: Scenario, rl_steps: int, opts: Options) -> None:
     """A ``--seeds`` rerun into a protocol's folder continues it: the learned seeds there are kept,
     so the scenario and the protocol's sizes must be those that learned them."""
-    from .problem.scenario import ScenarioError, describe_differences, differences, parse, tomllib
+    from .problem.scenario import ScenarioError, describe_differences, differences, tomllib
 
     try:
-        data = tomllib.loads((out / "config.toml").read_text())
-        run_table = data.pop("run", {})
-        theirs = parse(data, source=str(out / "config.toml"))
+        theirs, run_table = _read_run_config(out / "config.toml")
     except (OSError, tomllib.TOMLDecodeError, ScenarioError) as err:
         raise UsageError(f"{out} holds a run this command cannot continue ({err}); give another --out") from None
     found = differences(theirs, scenario)

@@ -303,3 +303,43 @@ def test_a_killed_caller_takes_its_episode_workers_with_it_mid_episode():
     proc.kill()
     proc.wait()
     assert _gone_within(workers, 10.0) == []
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="process groups and /proc are Linux's here")
+def test_ctrl_c_ends_a_command_and_its_task_pool_at_once():
+    """Ctrl-C (SIGINT to the terminal's process group) in the middle of a pool's tasks: the command
+    ends within seconds, with one line and exit status 130, and its workers with it, instead of
+    running every queued task to the end with its result thrown away (an interrupted
+    10,000-episode soak did, for its remaining episodes)."""
+    import time
+
+    from scbf_mujoco.problem.files import EXIT_INTERRUPTED
+
+    script = ("import signal, time\n"
+              "signal.signal(signal.SIGINT, signal.default_int_handler)\n"     # as started from a terminal
+              "from scbf_mujoco.episodes.runner import run_tasks\n"
+              "from scbf_mujoco.problem.files import reports_os_errors\n"
+              "@reports_os_errors('pool', resume='the same command resumes from them')\n"
+              "def main(argv=None):\n"
+              "    run_tasks([(i, time.sleep, (0.5,)) for i in range(200)], 2,\n"
+              "              on_done=lambda key, value: print(key, flush=True))\n"
+              "    return 0\n"
+              "raise SystemExit(main())\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        for _ in range(2):                          # the pool is at work
+            assert proc.stdout.readline().strip().isdigit()
+        workers = _spawned_children(proc.pid)
+        assert len(workers) == 2
+        os.killpg(proc.pid, signal.SIGINT)
+        sent = time.monotonic()
+        _, err = proc.communicate(timeout=60)      # the queued tasks alone would take 49 s more
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert took < 10.0, f"{took:.1f} s after Ctrl-C"
+    assert proc.returncode == EXIT_INTERRUPTED, err[-2000:]
+    assert "Traceback" not in err and "pool: interrupted" in err and "the same command resumes" in err, err[-2000:]
+    assert _gone_within(workers, 5.0) == []

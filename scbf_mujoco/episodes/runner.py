@@ -28,6 +28,7 @@ from __future__ import annotations
 import atexit
 import multiprocessing as mp
 import os
+import signal
 import threading
 import traceback
 import weakref
@@ -432,7 +433,9 @@ def make_runner(controller: Controller, env: ScbfEnv | None = None, backend: str
 def _start_pool_worker(cores, parent_pid: int | None) -> None:
     """Task-pool initializer: this worker dies with the caller (a killed benchmark's workers
     otherwise ran their task to its end, minutes later) and, given a queue of ``cores``, stays
-    on the next core of it."""
+    on the next core of it. It ignores Ctrl-C, which reaches the terminal's whole process group:
+    the caller ends its workers then (:func:`_stop_pool`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if parent_pid is not None:
         die_with_parent(parent_pid)
     if cores is not None:
@@ -480,17 +483,35 @@ def run_tasks(tasks: Sequence[tuple[Any, Callable[..., Any], tuple]], workers: i
             new = {pool.submit(fn, *args): key for key, fn, args in more}
             futures.update(new)
             return set(new)
-        pending = submit(queue)
-        while pending:
-            finished, pending = cf.wait(pending, timeout=wait_s if on_wait is not None else None,
-                                        return_when=cf.FIRST_COMPLETED)
-            if not finished:
-                on_wait()
-            for future in finished:
-                key = futures[future]
-                results[key] = future.result()
-                if on_done is not None:
-                    on_done(key, results[key])
-                if follow is not None:
-                    pending |= submit(follow(key, results[key]))
+        try:
+            pending = submit(queue)
+            while pending:
+                finished, pending = cf.wait(pending, timeout=wait_s if on_wait is not None else None,
+                                            return_when=cf.FIRST_COMPLETED)
+                if not finished:
+                    on_wait()
+                for future in finished:
+                    key = futures[future]
+                    results[key] = future.result()
+                    if on_done is not None:
+                        on_done(key, results[key])
+                    if follow is not None:
+                        pending |= submit(follow(key, results[key]))
+        except BaseException:
+            _stop_pool(pool)
+            raise
     return results
+
+
+def _stop_pool(pool) -> None:
+    """Drop the tasks not started and end the workers now. Leaving the pool's ``with`` block on
+    an exception (Ctrl-C, a task's error) otherwise waits for every queued task to run, its
+    result thrown away: an interrupted 10,000-episode soak ran on, unrecorded, for its remaining
+    episodes. The executor has no way to end its workers but their processes."""
+    workers = list((getattr(pool, "_processes", None) or {}).values())     # shutdown forgets them
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers:
+        try:
+            process.kill()      # their solver processes die with them (die_with_parent)
+        except (OSError, ValueError):
+            pass

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -30,7 +31,8 @@ START_S = 30.0        # at most this long to wait for the probes to start (a spa
 def _probe(cpu: int, path: str, parent: int, started) -> None:
     """Sleep SLEEP_S at a time on ``cpu``; append every wake-up more than STALL_MS later than
     the sleep alone explains to ``path`` as ``{"cpu", "start", "end"}``; set ``started`` once
-    measuring; end when the parent is gone."""
+    measuring; end when the parent is gone. Ctrl-C is the parent's to handle (it ends the probes)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         os.sched_setaffinity(0, {cpu})
     except (AttributeError, OSError):

@@ -63,24 +63,28 @@ def write_json(path: str | Path, data: Any, indent: int | None = 2) -> Path:
 
 
 EXIT_IO_ERROR = 74       # EX_IOERR of sysexits.h
+EXIT_INTERRUPTED = 130   # 128 + SIGINT, as a shell reports a command ended by Ctrl-C
 
 
 def reports_os_errors(prog: str, resume: str = "") -> Callable[[Callable[..., int]], Callable[..., int]]:
     """For a command's ``main(argv)``: an ``OSError`` (a full disk, a read-only output folder, a
     file that cannot be read) ends the command with one line on stderr naming the file, and exit
-    status EXIT_IO_ERROR, instead of a traceback. Every file is written atomically, so what was
-    written before (the last checkpoint, finished cells) is complete; ``resume`` says how the
-    command continues from it."""
+    status EXIT_IO_ERROR, instead of a traceback; Ctrl-C ends it with one line and EXIT_INTERRUPTED.
+    Every file is written atomically, so what was written before (the last checkpoint, finished
+    cells) is complete; ``resume`` says how the command continues from it."""
     def wrap(main: Callable[..., int]) -> Callable[..., int]:
         @functools.wraps(main)
         def guarded(argv=None) -> int:
+            then = f"; {resume}" if resume else ""
             try:
                 return main(argv)
             except OSError as err:
                 where = f": {err.filename}" if err.filename else ""
-                then = f"; {resume}" if resume else ""
                 print(f"{prog}: stopped: {err.strerror or err}{where} (the files written before are complete{then})",
                       file=sys.stderr)
                 return EXIT_IO_ERROR
+            except KeyboardInterrupt:
+                print(f"\n{prog}: interrupted (the files written before are complete{then})", file=sys.stderr)
+                return EXIT_INTERRUPTED
         return guarded
     return wrap
