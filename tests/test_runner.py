@@ -64,6 +64,20 @@ def test_evaluation_does_not_depend_on_the_backend(controller):
     assert deterministic(serial) == deterministic(parallel)
 
 
+def _wait_until_ready(runner: ProcessRunner, seconds: float = 120.0) -> None:
+    """Start the runner's workers and wait until each has built its controller."""
+    import time
+
+    runner.run([])
+    end = time.monotonic() + seconds
+    while not all(w.ready for w in runner._pool):
+        assert time.monotonic() < end, "the workers did not start"
+        for worker in runner._pool:
+            if not worker.ready:
+                runner._receive(worker, {}, None)
+        time.sleep(0.05)
+
+
 def test_a_killed_worker_costs_only_its_episode(controller):
     sc = controller.scenario
     jobs = [EpisodeJob(seed=100 + i, theta=controller.theta0) for i in range(6)]
@@ -79,6 +93,7 @@ def test_a_killed_worker_costs_only_its_episode(controller):
                 killed.append(busy[0].job)
 
     with runner:
+        _wait_until_ready(runner)       # else one worker may play every episode while the other starts
         episodes = runner.run(jobs, on_done=kill_a_busy_worker)
         assert killed and runner.restarts == 1
         same_episodes(expected, episodes)
