@@ -511,3 +511,32 @@ def test_the_interpreted_policy_jacobian_is_built_once_and_loaded_from_the_cache
     (tmp_path / "a-file").write_text("")
     unwritable = tmp_path / "a-file" / "cache"                      # no folder can be made there
     np.testing.assert_array_equal(derivative(unwritable, builds=True), expected)
+
+
+def test_at_rest_at_the_goal_a_solve_needs_at_most_15_iterations():
+    """The speed target at rest (docs/speed.md): once the robot stands at the goal of forest_sparse,
+    v = 0 and, in the paper's model, the noise of (37) and with it every chance row's sqrt(C Sigma
+    C^T) vanish, where the square root's slope is infinite. With the noise held at its speed floor
+    the solves at rest take a median of at most 15 FATROP iterations and none needs IPOPT; the
+    paper's model (floor 0) is the control that shows the check can fail (a median of 24-28, with
+    IPOPT rescues, on these episodes)."""
+    import dataclasses
+
+    from scbf_mujoco.episodes.seeds import evaluation_seeds
+
+    def at_rest(floor: float) -> tuple[list[int], set[str]]:
+        sc = load("forest_sparse")
+        sc = sc.replace(controller=dataclasses.replace(sc.controller, noise_speed_floor=floor))
+        controller = StochasticCbfMpc(sc, compiled=False)
+        try:
+            episode = run_episode(ScbfEnv(sc), controller, seed=evaluation_seeds(9, 1)[0])
+        finally:
+            controller.close()
+        rest = [s.iterations for u, s in zip(episode.inputs, episode.stats) if abs(u[0]) < 0.02]
+        return rest, {s.solver for s in episode.stats}
+
+    rest, solvers = at_rest(load("forest_sparse").controller.noise_speed_floor)
+    assert len(rest) >= 30                               # the robot stands at the goal for 3 s or more
+    assert np.median(rest) <= 15 and solvers == {"fatrop"}
+    paper_rest, paper_solvers = at_rest(0.0)
+    assert np.median(paper_rest) > 15 and "ipopt" in paper_solvers
