@@ -4,7 +4,7 @@ fits at the smaller eps, judged against the default fits on an evaluation seed n
     python docs/studies/pooled_fit.py crossing runs/pooled-crossing.json 8
 
 (arguments: scenario, the study's record, evaluation seed; the default fits' betas are read from
-``runs/benchmark-calibration/calibration/fits/``, the folder of ``--preset calibration``; 28 min on
+``runs/benchmark-calibration/calibration/fits/``, the folder of ``--preset calibration``; 24 min on
 2 cores for crossing). eps is taken in ascending order. eps 0.05 replays the default fit exactly
 (rounds 0-5 of calibration seed 0 from the Gaussian beta), so its beta must equal the default's.
 Each later eps plays 6 rounds of its own on fresh calibration rounds (6k .. 6k + 5), its first
