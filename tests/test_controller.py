@@ -519,7 +519,7 @@ def test_at_rest_at_the_goal_a_solve_needs_at_most_15_iterations():
     C^T) vanish, where the square root's slope is infinite. With the noise held at its speed floor
     the solves at rest take a median of at most 15 FATROP iterations and none needs IPOPT; the
     paper's model (floor 0) is the control that shows the check can fail (a median of 24-28, with
-    IPOPT rescues, on these episodes)."""
+    IPOPT rescues, on the first three episodes of evaluation seed 9)."""
     import dataclasses
 
     from scbf_mujoco.episodes.seeds import evaluation_seeds
