@@ -65,7 +65,8 @@ def make_solver(hessian: str, nlp_solver: str, work: Path, fast_qp: bool = False
 
     x, s, u = ca.SX.sym("x", 3), ca.SX.sym("S", 6), ca.SX.sym("u", 2)
     p = ca.SX.sym("p", 9)                                   # two obstacles (cx, cy, r), the reference pose
-    sigma = ca.vertcat(ca.horzcat(s[0], s[1], s[2]), ca.horzcat(s[1], s[3], s[4]), ca.horzcat(s[2], s[4], s[5]))
+    sigma = ca.vertcat(ca.horzcat(s[0], s[1], s[2]), ca.horzcat(s[1], s[3], s[4]),
+                       ca.horzcat(s[2], s[4], s[5]))
     x_next = step(x, u)
     a, b = ca.jacobian(x_next, x), ca.jacobian(x_next, u)
     noise = ca.diag(ca.vertcat((0.1 * u[0]) ** 2 + 0.05 ** 2, 0.05 ** 2))       # (36-37), floored
@@ -73,12 +74,13 @@ def make_solver(hessian: str, nlp_solver: str, work: Path, fast_qp: bool = False
     rows = []
     for i in range(2):
         centre, radius = p[3 * i: 3 * i + 2], p[3 * i + 2]
-        h = lambda z: ca.sumsqr(z[:2] - centre) - radius ** 2                      # noqa: E731
+        h = lambda z, c=centre, r=radius: ca.sumsqr(z[:2] - c) - r ** 2            # noqa: E731
         gx, gu = ca.jacobian(h(x_next), x), ca.jacobian(h(x_next), u)
         std = ca.sqrt(gx @ sigma @ gx.T + gu @ noise @ gu.T + 1e-8)
         rows.append(h(x_next) - h(x) + GAMMA * h(x) - BETA * std)                  # (7a) with (19)
     model = AcadosModel()
-    model.name = f"probe_{hessian.lower()}_{nlp_solver.lower()}" + ("_fast" if fast_qp else "") + ("_ls" if line_search else "")
+    model.name = (f"probe_{hessian.lower()}_{nlp_solver.lower()}" + ("_fast" if fast_qp else "")
+                  + ("_ls" if line_search else ""))
     model.x, model.u, model.p = ca.vertcat(x, s), u, p
     model.disc_dyn_expr = ca.vertcat(x_next, s_next[0, 0], s_next[0, 1], s_next[0, 2], s_next[1, 1],
                                      s_next[1, 2], s_next[2, 2])
@@ -90,7 +92,8 @@ def make_solver(hessian: str, nlp_solver: str, work: Path, fast_qp: bool = False
     ocp.model = model
     ocp.dims.N = N
     ocp.cost.cost_type = ocp.cost.cost_type_e = "EXTERNAL"
-    ocp.constraints.lbu, ocp.constraints.ubu, ocp.constraints.idxbu = np.array([0.0, -1.5]), np.array([1.0, 1.5]), np.arange(2)
+    ocp.constraints.lbu, ocp.constraints.ubu = np.array([0.0, -1.5]), np.array([1.0, 1.5])
+    ocp.constraints.idxbu = np.arange(2)
     ocp.constraints.lh, ocp.constraints.uh = np.zeros(2), 1e6 * np.ones(2)
     ocp.constraints.idxsh = np.arange(2)                                           # the slacks of (21)
     ocp.cost.zl = ocp.cost.zu = 1e3 * np.ones(2)
