@@ -513,8 +513,6 @@ def run(plan: Plan, quiet: bool = False) -> int:
     log(f"{pending} of {total_cells} cells to run (the rest are in {out})")
     grid = [(s, c) for s in scenario_names for c in controller_names]
     results: dict = {s: {} for s in scenario_names}
-    # one bar for the whole run: grid and calibration cells, with the time left estimated from the
-    # cells run so far in this invocation
     def controller_options(base: str, sc) -> dict:
         """What building ``base`` on ``sc`` needs besides the scenario: a conformal controller's
         beta, fitted at the scenario's eps (cached under ``out``)."""
@@ -527,14 +525,16 @@ def run(plan: Plan, quiet: bool = False) -> int:
                                    calibration.fit_method if calibration else METHODS[0],
                                    calibration.fit_bound if calibration else BOUNDS[0])["beta"]}
 
-    bar = tqdm(total=total_cells, desc="benchmark", unit="cell", disable=quiet, smoothing=0.0)
+    # one bar for the whole run: grid and calibration cells. The cells found on disk are its start
+    # (initial), so the time left is estimated from the cells run in this invocation alone.
+    bar = tqdm(total=total_cells, initial=total_cells - pending, desc="benchmark", unit="cell", disable=quiet,
+               smoothing=0.0)
     try:
         for scenario_name, controller in grid:
             sc = scenarios[scenario_name]
             path = cell_path(out, scenario_name, controller)
             if path.is_file():
                 results[scenario_name][controller] = json.loads(path.read_text())
-                bar.update(1)
                 continue
             bar.set_postfix_str(f"{scenario_name} / {controller}")
             path.parent.mkdir(parents=True, exist_ok=True)

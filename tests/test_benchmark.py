@@ -244,7 +244,12 @@ def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*.json")} == stamps
 
     (out / "cells" / "tracking" / "distance.json").unlink()
-    assert benchmark.main(args) == 0
+    capsys.readouterr()
+    assert benchmark.main(args[:-1]) == 0
+    # the cells on disk are the bar's start, so its rate (and the time left) is of this run's cells
+    bar = capsys.readouterr().err
+    assert "1 of 4 cells to run" in bar and "3/4 [00:00<?, ?cell/s" in bar and "4/4 [" in bar
+    assert "0/4 [" not in bar and "1/4 [" not in bar and "2/4 [" not in bar
     rerun = {p: p.stat().st_mtime_ns for p in out.rglob("*.json")}
     assert rerun[out / "cells" / "tracking" / "oracle.json"] == stamps[out / "cells" / "tracking" / "oracle.json"]
     assert rerun[out / "calibration" / "tracking" / "scbf-cantelli-eps-0.3.json"] == \

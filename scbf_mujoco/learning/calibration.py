@@ -765,7 +765,8 @@ def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: 
     """Every (controller, scenario, eps) cell, one atomic file each under ``out/calibration/``
     (resumable); the conformal controller's fits are cached beside them. ``scenarios``: names or
     :class:`~scbf_mujoco.problem.scenario.Scenario` objects (e.g. with shortened episodes);
-    ``code_version`` is written into each new cell. ``learned(scenario, row)``: for a row whose
+    ``code_version`` is written into each new cell, and ``on_cell()`` is called as each new cell
+    ends (not for those found on disk). ``learned(scenario, row)``: for a row whose
     theta is learned, its controller and theta per learning seed (None for any other row); such a
     row is calibrated at the scenario's eps, a file per seed and the seeds pooled
     (:func:`pooled_cell`)."""
@@ -821,6 +822,6 @@ def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: 
                             row["code_version"] = code_version
                         write_json(path, row)
                         rows.append(row)
-                if on_cell is not None:
-                    on_cell()
+                    if on_cell is not None:
+                        on_cell()
     return rows
