@@ -446,6 +446,90 @@ def _pending(plan: Plan, scenarios: dict) -> int:
     return n
 
 
+# An RL step of ``episodes_per_step`` episodes costs about this many times their plain closed loops
+# (the exploration batch with its sensitivities, the line search's batches, the critic): 14-18 on
+# crossing and forest_dense (the full preset's learning against its grid cells, 2026-12-25).
+LEARNING_STEP_COST = 4
+
+
+def _work_left(plan: Plan, scenarios: dict) -> tuple[float, float]:
+    """(all, left): the plan's work in closed-loop episodes, and what of it is not on disk yet:
+    the cells' episodes, the learning of each learned seed (:data:`LEARNING_STEP_COST`) and the
+    rounds of each conformal fit (a fit stopped midway counts the rounds it has not played). An
+    estimate for the time left, which the cells' counts alone cannot give: a cell with a fit or a
+    learning protocol behind it costs tens of times a plain one."""
+    from .learning.calibration import curve_path, fit_path, rounds_path
+
+    out, cal = plan.out, plan.calibration
+    total = left = 0.0
+    fits: set = set()
+    learned: set = set()
+
+    def add(amount: float, done: bool) -> None:
+        nonlocal total, left
+        total += amount
+        left += 0.0 if done else amount
+
+    def fit(sc, eps: float) -> None:
+        method = cal.fit_method if cal is not None else METHODS[0]
+        episodes = cal.fit_episodes if cal is not None else FIT_EPISODES
+        if method == "curve":
+            key, path = (sc.name, "curve"), curve_path(out, sc.name)
+            rounds = cal.fit_rounds or CURVE_ROUNDS_PER_EPS * len(cal.epsilons)
+        else:
+            key, path = (sc.name, eps), fit_path(out, sc.name, eps)
+            rounds = cal.fit_rounds if cal is not None and cal.fit_rounds else ROUNDS
+        if key in fits:
+            return
+        fits.add(key)
+        played = 0
+        if not path.is_file() and rounds_path(path).is_file():
+            try:
+                played = min(len(json.loads(rounds_path(path).read_text())["rounds"]), rounds)
+            except (OSError, ValueError, KeyError, TypeError):
+                played = 0
+        add(played * episodes, True)
+        add((rounds - played) * episodes, path.is_file())
+
+    def learning(sc, base: str) -> None:
+        if (sc.name, base) in learned:
+            return
+        learned.add((sc.name, base))
+        name = sc.name if base == "scbf-cantelli" else f"{sc.name}-{base}"
+        folder = dict(plan.learned_dirs).get(sc.name) or out / "learned" / name
+        steps = plan.rl_steps or sc.learning.rl_steps
+        for s in plan.learning_seeds:
+            add(steps * sc.learning.episodes_per_step * LEARNING_STEP_COST,
+                (folder / f"seed-{s}" / "theta.json").is_file())
+
+    for name, sc in scenarios.items():
+        for controller in plan.controllers:
+            base, is_learned = row_controller(controller)
+            path = cell_path(out, name, controller)
+            if base == "scbf-conformal":
+                fit(sc, float(sc.epsilon))
+            if is_learned:
+                learning(sc, base)
+                for s in plan.learning_seeds:
+                    add(plan.episodes, path.is_file() or path.with_name(f"{controller}-seed-{s}.json").is_file())
+            else:
+                add(plan.episodes, path.is_file())
+    if cal is not None:
+        for name, controller, eps in _calibration_cells(plan, scenarios):
+            sc = scenarios[name]
+            base, is_learned = row_controller(controller)
+            path = out / "calibration" / name / f"{controller}-eps-{eps:g}.json"
+            if base == "scbf-conformal":
+                fit(sc, eps)
+            if is_learned:
+                learning(sc, base)
+                for s in plan.learning_seeds:
+                    add(cal.episodes, path.is_file() or path.with_name(f"{path.stem}-seed-{s}.json").is_file())
+            else:
+                add(cal.episodes, path.is_file())
+    return total, left
+
+
 def _calibrated(plan: Plan, scenario: str | None = None) -> list[str]:
     """The rows of the calibration study (on ``scenario``: its learned rows only where
     ``plan.calibration_learned_on`` admits it)."""
@@ -475,9 +559,14 @@ def run(plan: Plan, quiet: bool = False) -> int:
     from .problem.scenario import load
     from .problem.versions import code_version, software_versions
 
+    bar = None
+
     def log(message: str) -> None:
         if not quiet:
             tqdm.write(message, file=sys.stderr)
+        if bar is not None:             # a fit's round or a learned seed may have just been written
+            bar.n = round(work - _work_left(plan, scenarios)[1])
+            bar.refresh()
 
     controller_names = list(plan.controllers)
     out, workers, backend, calibration = plan.out, plan.workers, plan.backend, plan.calibration
@@ -525,10 +614,22 @@ def run(plan: Plan, quiet: bool = False) -> int:
                                    calibration.fit_method if calibration else METHODS[0],
                                    calibration.fit_bound if calibration else BOUNDS[0])["beta"]}
 
-    # one bar for the whole run: grid and calibration cells. The cells found on disk are its start
-    # (initial), so the time left is estimated from the cells run in this invocation alone.
-    bar = tqdm(total=total_cells, initial=total_cells - pending, desc="benchmark", unit="cell", disable=quiet,
-               smoothing=0.0)
+    # one bar for the whole run, in closed-loop episodes (_work_left: a cell with a fit or a learning
+    # protocol behind it weighs what they cost); the work found on disk is its start, so the time
+    # left is estimated from the work of this invocation alone
+    work, work_left = _work_left(plan, scenarios)
+    bar = tqdm(total=round(work), initial=round(work - work_left), desc="benchmark", unit=" episodes",
+               disable=quiet, smoothing=0.0, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} episodes "
+               "[{elapsed}<{remaining}{postfix}]")
+    cells_done = total_cells - pending
+
+    def advance(what: str = "") -> None:
+        nonlocal cells_done
+        cells_done += 1
+        bar.n = round(work - _work_left(plan, scenarios)[1])
+        bar.set_postfix_str(f"{cells_done}/{total_cells} cells" + (f", {what}" if what else ""))   # refreshes
+
+    bar.set_postfix_str(f"{cells_done}/{total_cells} cells")
     try:
         for scenario_name, controller in grid:
             sc = scenarios[scenario_name]
@@ -536,7 +637,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
             if path.is_file():
                 results[scenario_name][controller] = json.loads(path.read_text())
                 continue
-            bar.set_postfix_str(f"{scenario_name} / {controller}")
+            bar.set_postfix_str(f"{cells_done}/{total_cells} cells, {scenario_name} / {controller}")
             path.parent.mkdir(parents=True, exist_ok=True)
             base, learned = row_controller(controller)
             options = controller_options(base, sc)
@@ -563,7 +664,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
             results[scenario_name][controller] = row
             log(f"{scenario_name} / {controller}: failure {100 * row['failure_rate']:.0f}%, "
                 f"solve median {row['solve_ms_median']:.2f} ms, {row.get('wall_s', 0):.0f} s")
-            bar.update(1)
+            advance()
         report: dict = {"scenarios": scenario_names, "controllers": controller_names, "episodes": episodes,
                         "evaluation_seeds": [seeds[0], seeds[-1]], "learning_seeds": learning_seeds,
                         "goal_tasks": {n: sc.task.kind == "goal" for n, sc in scenarios.items()},
@@ -586,7 +687,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
                 row for n in scenario_names
                 for row in study(out, [scenarios[n]], _calibrated(plan, n), calibration.epsilons,
                                  calibration.episodes, seed, workers, calibration.fit_episodes, log,
-                                 on_cell=lambda: bar.update(1), code_version=version,
+                                 on_cell=lambda: advance("calibration"), code_version=version,
                                  fit_rounds=calibration.fit_rounds, fit_method=calibration.fit_method,
                                  fit_bound=calibration.fit_bound, learned=learned_source)]
     finally:

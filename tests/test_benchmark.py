@@ -246,10 +246,12 @@ def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(
     (out / "cells" / "tracking" / "distance.json").unlink()
     capsys.readouterr()
     assert benchmark.main(args[:-1]) == 0
-    # the cells on disk are the bar's start, so its rate (and the time left) is of this run's cells
+    # the bar counts closed-loop episodes (here one a cell), and the work on disk is its start, so
+    # its rate, and the time left, is of this run's work alone
     bar = capsys.readouterr().err
-    assert "1 of 4 cells to run" in bar and "3/4 [00:00<?, ?cell/s" in bar and "4/4 [" in bar
-    assert "0/4 [" not in bar and "1/4 [" not in bar and "2/4 [" not in bar
+    assert "1 of 4 cells to run" in bar and "3/4 episodes [00:00<?, 3/4 cells" in bar
+    assert "4/4 episodes [" in bar and ", 4/4 cells" in bar
+    assert "0/4 episodes" not in bar and "1/4 episodes" not in bar and "2/4 episodes" not in bar
     rerun = {p: p.stat().st_mtime_ns for p in out.rglob("*.json")}
     assert rerun[out / "cells" / "tracking" / "oracle.json"] == stamps[out / "cells" / "tracking" / "oracle.json"]
     assert rerun[out / "calibration" / "tracking" / "scbf-cantelli-eps-0.3.json"] == \
@@ -449,3 +451,34 @@ def test_a_learned_row_is_shown_seed_by_seed_beside_the_oracle():
     assert lines[at + 4] == "| 1 | 13% (5-30%) | 0.033 | 0.92x |"
     assert lines[at + 5] == "| 2 | 0% (0-11%) | 0.035 | 0.96x |"
     assert sum(line.startswith("| 1 |") for line in lines) == 1      # no seed table for a row without seeds
+
+
+def test_the_time_left_weighs_each_cell_by_the_fits_and_learning_behind_it(tmp_path):
+    """The bar's work, counted by hand for one scenario: the cells' episodes, each learned seed's
+    RL steps at their weight, each conformal fit's rounds; what is on disk (a cell, a learned
+    theta, some rounds of a fit stopped midway) is taken off what is left, and nothing else is."""
+    sc = load("crossing")
+    cal = benchmark.Calibration(epsilons=(0.1,), episodes=100, fit_episodes=100, fit_rounds=6)
+    plan = benchmark.Plan(scenarios=("crossing",), controllers=("scbf-cantelli", "scbf-conformal", "scbf-learned"),
+                          out=tmp_path, episodes=50, learning_seeds=(1, 2, 3, 4, 5), calibration=cal,
+                          calibration_controllers=("scbf-conformal",))
+    learning = sc.learning.rl_steps * sc.learning.episodes_per_step * benchmark.LEARNING_STEP_COST
+    fit = 6 * 100
+    expected = 50 + 50 + 5 * 50 + 5 * learning + fit + 100 + fit      # the fits at 0.3 (the grid's) and 0.1
+    scenarios = {"crossing": sc}
+    assert benchmark._work_left(plan, scenarios) == (expected, expected)
+
+    (tmp_path / "cells" / "crossing").mkdir(parents=True)
+    (tmp_path / "cells" / "crossing" / "scbf-cantelli.json").write_text("{}")
+    (tmp_path / "cells" / "crossing" / "scbf-learned-seed-2.json").write_text("{}")
+    (tmp_path / "learned" / "crossing" / "seed-4").mkdir(parents=True)
+    (tmp_path / "learned" / "crossing" / "seed-4" / "theta.json").write_text("{}")
+    rounds = fit_path(tmp_path, "crossing", 0.3).with_name("crossing-eps-0.3.rounds.json")
+    rounds.parent.mkdir(parents=True)
+    rounds.write_text(json.dumps({"identity": {}, "rounds": [{}, {}]}))
+    assert benchmark._work_left(plan, scenarios) == (expected, expected - 50 - 50 - learning - 2 * 100)
+
+    fit_path(tmp_path, "crossing", 0.1).write_text("{}")                # a whole fit: all its rounds done
+    (tmp_path / "calibration" / "crossing").mkdir(parents=True)
+    (tmp_path / "calibration" / "crossing" / "scbf-conformal-eps-0.1.json").write_text("{}")
+    assert benchmark._work_left(plan, scenarios)[1] == expected - 50 - 50 - learning - 2 * 100 - fit - 100
