@@ -159,6 +159,14 @@ def run_cell(scenario, controller_name: str, seeds: list[int], workers: int, the
     return row
 
 
+def learned_folder(out: Path, scenario: str, controller: str, learned_dir: Path | None = None) -> Path:
+    """Where the learned seeds of ``controller`` on ``scenario`` are: a given ``run --seeds`` folder,
+    or ``out/learned/<scenario>/`` (the paper's controller) or ``out/learned/<scenario>-<controller>/``."""
+    if learned_dir is not None:
+        return learned_dir
+    return out / "learned" / (scenario if controller == "scbf-cantelli" else f"{scenario}-{controller}")
+
+
 def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: list[int], out: Path, workers: int,
                    log, options: dict | None = None, rl_steps: int | None = None) -> dict:
     """theta per learning seed of ``controller``: read from a ``run --seeds`` folder
@@ -167,8 +175,7 @@ def learned_thetas(scenario, controller: str, learned_dir: Path | None, seeds: l
     (resumable)."""
     from .control.theta import load_json, theta_layout
 
-    name = scenario.name if controller == "scbf-cantelli" else f"{scenario.name}-{controller}"
-    folder = learned_dir if learned_dir is not None else out / "learned" / name
+    folder = learned_folder(out, scenario.name, controller, learned_dir)
     missing = [s for s in seeds if not (folder / f"seed-{s}" / "theta.json").is_file()]
     if missing:
         if learned_dir is not None:
@@ -438,10 +445,12 @@ def _check_scenarios(out: Path, scenarios: dict) -> None:
 
 def _pending(plan: Plan, scenarios: dict) -> int:
     """How many cells (grid cells, calibration cells) are not on disk yet."""
+    from .learning.calibration import cell_file
+
     out = plan.out
     n = sum(not cell_path(out, s, c).is_file() for s in scenarios for c in plan.controllers)
     if plan.calibration is not None:
-        n += sum(not (out / "calibration" / s / f"{c}-eps-{eps:g}.json").is_file()
+        n += sum(not cell_file(out, s, c, eps).is_file()
                  for s, c, eps in _calibration_cells(plan, scenarios))
     return n
 
@@ -458,7 +467,7 @@ def _work_left(plan: Plan, scenarios: dict) -> tuple[float, float]:
     rounds of each conformal fit (a fit stopped midway counts the rounds it has not played). An
     estimate for the time left, which the cells' counts alone cannot give: a cell with a fit or a
     learning protocol behind it costs tens of times a plain one."""
-    from .learning.calibration import curve_path, fit_path, rounds_path
+    from .learning.calibration import cell_file, curve_path, fit_path, rounds_path
 
     out, cal = plan.out, plan.calibration
     total = left = 0.0
@@ -495,8 +504,7 @@ def _work_left(plan: Plan, scenarios: dict) -> tuple[float, float]:
         if (sc.name, base) in learned:
             return
         learned.add((sc.name, base))
-        name = sc.name if base == "scbf-cantelli" else f"{sc.name}-{base}"
-        folder = dict(plan.learned_dirs).get(sc.name) or out / "learned" / name
+        folder = learned_folder(out, sc.name, base, dict(plan.learned_dirs).get(sc.name))
         steps = plan.rl_steps or sc.learning.rl_steps
         for s in plan.learning_seeds:
             add(steps * sc.learning.episodes_per_step * LEARNING_STEP_COST,
@@ -518,7 +526,7 @@ def _work_left(plan: Plan, scenarios: dict) -> tuple[float, float]:
         for name, controller, eps in _calibration_cells(plan, scenarios):
             sc = scenarios[name]
             base, is_learned = row_controller(controller)
-            path = out / "calibration" / name / f"{controller}-eps-{eps:g}.json"
+            path = cell_file(out, name, controller, eps)
             if base == "scbf-conformal":
                 fit(sc, eps)
             if is_learned:

@@ -716,6 +716,11 @@ def fit_path(out: Path, scenario: str, eps: float) -> Path:
     return out / "calibration" / "fits" / f"{scenario}-eps-{eps:g}.json"
 
 
+def cell_file(out: Path, scenario: str, row: str, eps: float) -> Path:
+    """Where the calibration study keeps its cell of (scenario, row, eps)."""
+    return out / "calibration" / scenario / f"{row}-eps-{eps:g}.json"
+
+
 def rounds_path(fit_file: Path) -> Path:
     """Where a fit writing ``fit_file`` records its rounds as they end (removed once it is whole)."""
     return fit_file.with_name(fit_file.stem + ".rounds.json")
@@ -802,7 +807,7 @@ def study(out: Path, scenarios: Sequence, controllers: Sequence[str], epsilons: 
         for controller in controllers:
             source = learned(scenario, controller) if learned is not None else None
             for eps in cell_epsilons(scenario, source is not None, epsilons):
-                path = folder / scenario.name / f"{controller}-eps-{eps:g}.json"
+                path = cell_file(out, scenario.name, controller, eps)
                 if path.is_file():
                     rows.append(json.loads(path.read_text()))
                 else:
