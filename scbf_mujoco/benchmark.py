@@ -461,23 +461,30 @@ def _pending(plan: Plan, scenarios: dict) -> int:
 LEARNING_STEP_COST = 4
 
 
-def _work_left(plan: Plan, scenarios: dict) -> tuple[float, float]:
-    """(all, left): the plan's work in closed-loop episodes, and what of it is not on disk yet:
-    the cells' episodes, the learning of each learned seed (:data:`LEARNING_STEP_COST`) and the
-    rounds of each conformal fit (a fit stopped midway counts the rounds it has not played). An
-    estimate for the time left, which the cells' counts alone cannot give: a cell with a fit or a
-    learning protocol behind it costs tens of times a plain one."""
+@dataclass(frozen=True)
+class _Part:
+    """A piece of a plan's work: ``work`` closed-loop episodes of ``kind`` (learning, fits, grid,
+    calibration), on disk or not; once it is, ``record`` holds its wall time under ``wall_key``, a
+    ``share`` of the run's cores busy for it (a learned seed: its processes of the workers)."""
+    kind: str
+    work: float
+    done: bool
+    record: Path | None = None
+    wall_key: str = "wall_s"
+    share: float = 1.0
+
+
+def _parts(plan: Plan, scenarios: dict) -> list[_Part]:
+    """Every piece of the plan's work, each counted once: the cells' episodes, the learning of each
+    learned seed (:data:`LEARNING_STEP_COST`) and the rounds of each conformal fit (a fit stopped
+    midway: the rounds it played, done, and those it has not)."""
     from .learning.calibration import cell_file, curve_path, fit_path, rounds_path
+    from .learning.multiseed import episode_workers
 
     out, cal = plan.out, plan.calibration
-    total = left = 0.0
+    parts: list[_Part] = []
     fits: set = set()
     learned: set = set()
-
-    def add(amount: float, done: bool) -> None:
-        nonlocal total, left
-        total += amount
-        left += 0.0 if done else amount
 
     def fit(sc, eps: float) -> None:
         method = cal.fit_method if cal is not None else METHODS[0]
@@ -497,45 +504,72 @@ def _work_left(plan: Plan, scenarios: dict) -> tuple[float, float]:
                 played = min(len(json.loads(rounds_path(path).read_text())["rounds"]), rounds)
             except (OSError, ValueError, KeyError, TypeError):
                 played = 0
-        add(played * episodes, True)
-        add((rounds - played) * episodes, path.is_file())
+        parts.append(_Part("fits", played * episodes, True))
+        parts.append(_Part("fits", (rounds - played) * episodes, path.is_file(), path))
 
     def learning(sc, base: str) -> None:
         if (sc.name, base) in learned:
             return
         learned.add((sc.name, base))
-        folder = learned_folder(out, sc.name, base, dict(plan.learned_dirs).get(sc.name))
+        given = dict(plan.learned_dirs).get(sc.name)          # learned elsewhere: not this run's time
+        folder = learned_folder(out, sc.name, base, given)
         steps = plan.rl_steps or sc.learning.rl_steps
-        for s in plan.learning_seeds:
-            add(steps * sc.learning.episodes_per_step * LEARNING_STEP_COST,
-                (folder / f"seed-{s}" / "theta.json").is_file())
+        seeds = list(plan.learning_seeds)
+        for s, processes in zip(seeds, episode_workers(len(seeds), plan.workers)):
+            parts.append(_Part("learning", steps * sc.learning.episodes_per_step * LEARNING_STEP_COST,
+                               (folder / f"seed-{s}" / "theta.json").is_file(),
+                               None if given else folder / f"seed-{s}" / "metrics.json", "learning_wall_s",
+                               processes / max(plan.workers, 1)))
+
+    def cells(kind: str, path: Path, base: str, is_learned: bool, episodes: int, sc) -> None:
+        if is_learned:
+            learning(sc, base)
+            for s in plan.learning_seeds:
+                seed_path = path.with_name(f"{path.stem}-seed-{s}.json")
+                parts.append(_Part(kind, episodes, path.is_file() or seed_path.is_file(), seed_path))
+        else:
+            parts.append(_Part(kind, episodes, path.is_file(), path))
 
     for name, sc in scenarios.items():
         for controller in plan.controllers:
             base, is_learned = row_controller(controller)
-            path = cell_path(out, name, controller)
             if base == "scbf-conformal":
                 fit(sc, float(sc.epsilon))
-            if is_learned:
-                learning(sc, base)
-                for s in plan.learning_seeds:
-                    add(plan.episodes, path.is_file() or path.with_name(f"{controller}-seed-{s}.json").is_file())
-            else:
-                add(plan.episodes, path.is_file())
+            cells("grid", cell_path(out, name, controller), base, is_learned, plan.episodes, sc)
     if cal is not None:
         for name, controller, eps in _calibration_cells(plan, scenarios):
             sc = scenarios[name]
             base, is_learned = row_controller(controller)
-            path = cell_file(out, name, controller, eps)
             if base == "scbf-conformal":
                 fit(sc, eps)
-            if is_learned:
-                learning(sc, base)
-                for s in plan.learning_seeds:
-                    add(cal.episodes, path.is_file() or path.with_name(f"{path.stem}-seed-{s}.json").is_file())
-            else:
-                add(cal.episodes, path.is_file())
-    return total, left
+            cells("calibration", cell_file(out, name, controller, eps), base, is_learned, cal.episodes, sc)
+    return parts
+
+
+def _work_left(plan: Plan, scenarios: dict) -> tuple[float, float]:
+    """(all, left): the plan's work in closed-loop episodes (:func:`_parts`), and what of it is not
+    on disk yet. An estimate for the time left, which the cells' counts alone cannot give: a cell
+    with a fit or a learning protocol behind it costs tens of times a plain one."""
+    parts = _parts(plan, scenarios)
+    return sum(p.work for p in parts), sum(p.work for p in parts if not p.done)
+
+
+def _recorded_wall(plan: Plan, scenarios: dict) -> dict[str, float]:
+    """The wall seconds of the run's cores that the parts on disk record, by kind (learning, fits,
+    grid, calibration), whichever invocation made them: what a run resumed over several invocations
+    cost, where no single clock saw it. A learned seed counts at its share of the cores (the
+    protocol learns seeds side by side); a fit resumed from recorded rounds records only the rounds
+    of its last invocation."""
+    wall: dict[str, float] = {}
+    for part in _parts(plan, scenarios):
+        if not part.done or part.record is None:
+            continue
+        try:
+            seconds = float(json.loads(part.record.read_text())[part.wall_key])
+        except (OSError, ValueError, KeyError, TypeError):      # a part made before its time was recorded
+            continue
+        wall[part.kind] = wall.get(part.kind, 0.0) + seconds * part.share
+    return wall
 
 
 def _calibrated(plan: Plan, scenario: str | None = None) -> list[str]:
@@ -602,6 +636,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
         report = json.loads((out / "benchmark.json").read_text())
         if report.get("plan") == _plan_record(plan):
             log(f"nothing to do: every cell of this plan is in {out} (delete a cell's file to run it again)")
+            report.setdefault("recorded_wall_s", _recorded_wall(plan, scenarios))   # a report of before it was kept
             _publish(plan, report, scenarios)
             print(out)
             return 0
@@ -702,7 +737,8 @@ def run(plan: Plan, quiet: bool = False) -> int:
         bar.close()
     report.update(plan=_plan_record(plan), command=plan.command, code_version=version,
                   cell_code_versions=_cell_versions(report), computed_cells=pending, total_cells=total_cells,
-                  cores=usable_cores(), wall_s=time.perf_counter() - started, versions=software_versions())
+                  cores=usable_cores(), wall_s=time.perf_counter() - started,
+                  recorded_wall_s=_recorded_wall(plan, scenarios), versions=software_versions())
     (out / "figures").mkdir(exist_ok=True)
     _figures(out / "figures", report, scenarios)
     write_json(out / "benchmark.json", report)

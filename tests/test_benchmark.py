@@ -257,6 +257,13 @@ def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(
     assert rerun[out / "calibration" / "tracking" / "scbf-cantelli-eps-0.3.json"] == \
         stamps[out / "calibration" / "tracking" / "scbf-cantelli-eps-0.3.json"]
     assert json.loads((out / "benchmark.json").read_text())["computed_cells"] == 1
+    # the header gives what the cells of every invocation recorded, not this invocation's time alone
+    recorded = sum(json.loads(p.read_text())["wall_s"] for p in [*(out / "cells").rglob("*.json"),
+                                                                   *(out / "calibration" / "tracking").glob("*.json")])
+    header = (f"This invocation ran 1 of the 4 cells; the others were on disk from earlier invocations of the "
+              f"command (it resumes), and their time is not in this figure. The wall times that the learned "
+              f"seeds, fits and cells on disk record add up to {recorded:.0f} s (grid cells ")
+    assert header in (docs / "leaderboard.md").read_text()
 
     with pytest.raises(SystemExit, match="holds a benchmark of another plan .*episodes 1 there, 2 here"):
         benchmark.main([*args, "--episodes", "2"])
@@ -482,3 +489,52 @@ def test_the_time_left_weighs_each_cell_by_the_fits_and_learning_behind_it(tmp_p
     (tmp_path / "calibration" / "crossing").mkdir(parents=True)
     (tmp_path / "calibration" / "crossing" / "scbf-conformal-eps-0.1.json").write_text("{}")
     assert benchmark._work_left(plan, scenarios)[1] == expected - 50 - 50 - learning - 2 * 100 - fit - 100
+
+
+def test_a_resumed_run_adds_up_the_wall_times_its_parts_record(tmp_path):
+    """What a run resumed over several invocations cost, from the files of its parts, counted by
+    hand: each cell's and fit's wall time, a learned seed's at its share of the cores (on 2
+    workers, seeds 1-4 learn side by side on one process each, seed 5 alone on both), nothing for
+    a part not on disk or one whose file predates the record."""
+    sc = load("crossing")
+    cal = benchmark.Calibration(epsilons=(0.3,), episodes=100, fit_episodes=100, fit_rounds=6)
+    plan = benchmark.Plan(scenarios=("crossing",), controllers=("scbf-cantelli", "scbf-conformal", "scbf-learned"),
+                          out=tmp_path, episodes=50, learning_seeds=(1, 2, 3, 4, 5), calibration=cal,
+                          calibration_controllers=("scbf-conformal",), workers=2)
+    scenarios = {"crossing": sc}
+    assert benchmark._recorded_wall(plan, scenarios) == {}
+
+    def write(path, record):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(record))
+
+    cells = tmp_path / "cells" / "crossing"
+    write(cells / "scbf-cantelli.json", {"wall_s": 30.0})
+    write(cells / "scbf-conformal.json", {})                              # made before wall times were kept
+    for s in (1, 2, 5):
+        write(cells / f"scbf-learned-seed-{s}.json", {"wall_s": 10.0 * s})
+    write(cells / "scbf-learned.json", {"wall_s": 999.0})                 # the average of the seeds' rows
+    for s, wall in ((1, 400.0), (2, 600.0), (5, 300.0)):
+        write(tmp_path / "learned" / "crossing" / f"seed-{s}" / "theta.json", {})
+        write(tmp_path / "learned" / "crossing" / f"seed-{s}" / "metrics.json", {"learning_wall_s": wall})
+    write(tmp_path / "learned" / "crossing" / "seed-3" / "metrics.json", {"learning_wall_s": 1e6})  # no theta
+    write(fit_path(tmp_path, "crossing", 0.3), {"wall_s": 200.0})         # the grid's fit, the study's too
+    write(tmp_path / "calibration" / "crossing" / "scbf-conformal-eps-0.3.json", {"wall_s": 40.0})
+    assert benchmark._recorded_wall(plan, scenarios) == pytest.approx(
+        {"grid": 30 + 10 + 20 + 50, "learning": 400 / 2 + 600 / 2 + 300, "fits": 200, "calibration": 40})
+
+
+def test_a_document_of_cells_made_at_another_code_version_says_so():
+    from scbf_mujoco.reporting.leaderboard import document
+
+    row = {"failure_rate": 0.0, "failure_rate_ci95": [0.0, 0.07], "tracking_rmse": 0.1, "episodes": 50}
+    report = {"cells": {"tracking": {"distance": row}}, "goal_tasks": {"tracking": False}, "episodes": 50,
+              "evaluation_seeds": [0, 49], "learning_seeds": [1], "wall_s": 5.0, "code_version": "bbbbbbbbbbbb",
+              "cell_code_versions": {"aaaaaaaaaaaa": 1}, "computed_cells": 0, "total_cells": 1,
+              "recorded_wall_s": {"grid": 7200.0, "learning": 3600.0}}
+    text = document(report, {"tracking": load("tracking")})
+    assert "Every cell was made at code version `aaaaaaaaaaaa`." in text
+    assert "This invocation ran 0 of the 1 cells" in text
+    assert "record add up to 3.0 h (learning 60 min, grid cells 2.0 h;" in text
+    same = {**report, "cell_code_versions": {"bbbbbbbbbbbb": 1}}
+    assert "Every cell was made" not in document(same, {"tracking": load("tracking")})

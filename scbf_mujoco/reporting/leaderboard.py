@@ -60,6 +60,11 @@ def _fmt(row: dict, key: str, digits: int = 3) -> str:
     return text
 
 
+# the kinds of work a benchmark's parts record their wall time for (benchmark._recorded_wall)
+RECORDED_PARTS = {"learning": "learning", "fits": "conformal fits", "grid": "grid cells",
+                  "calibration": "calibration cells"}
+
+
 def _duration(seconds: float) -> str:
     minutes = seconds / 60
     return f"{seconds:.0f} s" if minutes < 2 else (f"{minutes:.0f} min" if minutes < 120 else f"{minutes / 60:.1f} h")
@@ -236,10 +241,19 @@ def document(report: dict, scenarios: dict, calibration_text: str = "", title: s
     if computed is not None and total is not None and computed < total:
         made += (f" This invocation ran {computed} of the {total} cells; the others were on disk from earlier "
                  "invocations of the command (it resumes), and their time is not in this figure.")
+        recorded = report.get("recorded_wall_s") or {}
+        if recorded:
+            by_part = ", ".join(f"{name} {_duration(recorded[k])}" for k, name in RECORDED_PARTS.items()
+                                if k in recorded)
+            made += (f" The wall times that the learned seeds, fits and cells on disk record add up to "
+                     f"{_duration(sum(recorded.values()))} ({by_part}; a learned seed at its share of the "
+                     "cores, as the protocol learns seeds side by side).")
     cell_versions = report.get("cell_code_versions", {})
     if len(cell_versions) > 1:
         made += " The cells come from several code versions: " + ", ".join(
             f"`{v}` ({n} cells)" for v, n in cell_versions.items()) + "."
+    elif cell_versions and set(cell_versions) != {report.get("code_version")}:
+        made += f" Every cell was made at code version `{next(iter(cell_versions))}`."
     grid = any(report["cells"].values())
     header = [f"# {title}" if title else "# Leaderboard" if grid else "# The calibration of epsilon", "",
               "<!-- generated from benchmark.json by the benchmark command; do not edit -->", "",
