@@ -22,6 +22,7 @@ TIMING_FIELDS = frozenset({
     "solve_ms_median", "solve_ms_p95", "solve_ms_p99", "solve_ms_max", "solve_ms_mean",   # per control step
     "wall_s",              # a command's, a cell's or a fit's wall time
     "learning_wall_s",     # a learning seed's wall time (the multi-seed protocol)
+    "recorded_wall_s",     # benchmark.json: the wall times its parts record, by part
     "deadline_misses",     # steps past their deadline on the wall clock
     "solve_ms",            # a soak record's per-step solve times
     "misses",              # a soak record's late steps: [step, started, solve_ms]
