@@ -456,8 +456,9 @@ def _pending(plan: Plan, scenarios: dict) -> int:
 
 
 # An RL step of ``episodes_per_step`` episodes costs about this many times their plain closed loops
-# (the exploration batch with its sensitivities, the line search's batches, the critic): 14-18 on
-# crossing and forest_dense (the full preset's learning against its grid cells, 2026-12-25).
+# (the exploration batch with its sensitivities, the line search's batches, the critic): 2.3-7.9,
+# median 3.6, over the full preset's 30 learned seeds (a seed's learning core-seconds per episode of
+# its RL steps against its scenario's scbf-cantelli cell per episode, 2026-12-25).
 LEARNING_STEP_COST = 4
 
 
