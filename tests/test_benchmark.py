@@ -374,6 +374,14 @@ def test_the_promise_table_gives_each_cell_its_verdict():
     assert cantelli.endswith("| 2% / 2% | 80% |")
     assert "paper, Cantelli back-off (13): 1 above, 1 on the diagonal" in lines[-1]
 
+    # a cell whose violations come from a few episodes: Wilson's interval lies above eps, the one
+    # clustered by episode (the one recorded beside it) holds eps, and it is the one that judges
+    trapped = row("scbf-conformal", 0.05, 14, 142, violation_active_ci95_episodes=[0.018, 0.39])
+    assert trapped["violation_active_ci95"][0] > 0.05
+    table = promise_table([trapped])
+    assert "| 9.9% (1.8-39.0) of 142 |" in table and "above" not in table
+    assert "`scbf-conformal`: 1 on the diagonal" in table
+
 
 def test_the_calibration_study_alone_writes_its_own_docs_and_readme_block(tmp_path):
     """--calibration-only with --docs and --readme: DIR/calibration.md and its figure (not the

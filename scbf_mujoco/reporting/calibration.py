@@ -1,5 +1,6 @@
 """The calibration study's table and figure: realised violation frequency on active steps
-against the promised eps, with Wilson intervals (:mod:`scbf_mujoco.learning.calibration`)."""
+against the promised eps, with Wilson intervals and intervals clustered by episode
+(:mod:`scbf_mujoco.learning.calibration`)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ def calibration_table(rows: list[dict]) -> str:
     if clustered:
         lines += ["Clustered by episode: the interval of the active-pair violations at the effective sample size "
                   "of pairs that come in episodes (a design effect from the per-episode counts, never narrower than "
-                  "Wilson's; `episodes/metrics.py: clustered_interval`).", ""]
+                  "Wilson's; `episodes/metrics.py: clustered_interval`). It is the one that judges the promise: the "
+                  "pairs of one episode share its layout and noise, and are not independent.", ""]
     for scenario in dict.fromkeys(r["scenario"] for r in rows):
         goal = any("success_rate" in r for r in rows if r["scenario"] == scenario)
         task = "success | time to goal (s)" if goal else "tracking RMSE (m)"
@@ -121,9 +123,19 @@ def curve_lines(fit: dict) -> list[str]:
     return lines
 
 
+def promise_interval(row: dict) -> tuple[float, float]:
+    """The 95% interval a cell's promise is judged by: its active pairs' violation frequency
+    clustered by episode where the cell records the per-episode counts, else Wilson's. The pairs of
+    one episode share its layout and its noise, so they are not independent: where a few
+    episodes carry most violations Wilson's interval is too narrow (``tests/test_calibration.py``,
+    the clustered interval's Monte Carlo: Wilson's covers the pooled rate in under 85% of draws)."""
+    lo, hi = row.get("violation_active_ci95_episodes") or row["violation_active_ci95"]
+    return float(lo), float(hi)
+
+
 def calibration_figure(path: Path, rows: list[dict]) -> Path:
-    """One panel per scenario: promised eps against the violation frequency on active pairs (Wilson
-    95% intervals), every controller, and the diagonal."""
+    """One panel per scenario: promised eps against the violation frequency on active pairs (95%
+    intervals, clustered by episode: :func:`promise_interval`), every controller, and the diagonal."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -131,7 +143,7 @@ def calibration_figure(path: Path, rows: list[dict]) -> Path:
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
     fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 4.2), squeeze=False)
-    top = max([0.5] + [r["violation_active_ci95"][1] for r in rows if np.isfinite(r["violation_active"])])
+    top = max([0.5] + [promise_interval(r)[1] for r in rows if np.isfinite(r["violation_active"])])
     for ax, scenario in zip(axes[0], scenarios):
         for n, controller in enumerate(controllers):
             cell = sorted((r for r in rows if r["scenario"] == scenario and r["controller"] == controller),
@@ -140,8 +152,8 @@ def calibration_figure(path: Path, rows: list[dict]) -> Path:
                 continue
             eps = np.array([r["eps"] for r in cell]) * (1 + 0.03 * (n - len(controllers) / 2))   # side by side
             y = np.array([r["violation_active"] for r in cell])
-            ci = np.array([r["violation_active_ci95"] for r in cell])
-            yerr = np.maximum([y - ci[:, 0], ci[:, 1] - y], 0.0)     # Wilson's lower end at 0 is 0 up to rounding
+            ci = np.array([promise_interval(r) for r in cell])
+            yerr = np.maximum([y - ci[:, 0], ci[:, 1] - y], 0.0)     # a lower end at 0 is 0 up to rounding
             # the same colour in every panel
             ax.errorbar(eps, y, yerr=yerr, fmt="-o", ms=4, capsize=3, color=f"C{n}", label=controller)
         ax.plot([0, 0.5], [0, 0.5], "k:", label="promised: eps")
@@ -167,9 +179,10 @@ PROMISE_ORDER = ("scbf-gaussian", "scbf-cantelli", "scbf-onestep", "scbf-conform
 
 
 def promise_verdict(eps: float, lower: float, upper: float) -> str:
-    """Whether a cell keeps the promise of (12), from the Wilson interval of its violation frequency
-    on active pairs: "above" (the interval lies above eps: the promise is broken), "far below"
-    (kept, but its upper end is under eps / 2: more margin than asked for), else "on the diagonal"."""
+    """Whether a cell keeps the promise of (12), from the interval of its violation frequency on
+    active pairs (:func:`promise_interval`): "above" (the interval lies above eps: the promise is
+    broken), "far below" (kept, but its upper end is under eps / 2: more margin than asked for),
+    else "on the diagonal"."""
     if lower > eps:
         return "above"
     if upper < eps / 2:
@@ -179,7 +192,7 @@ def promise_verdict(eps: float, lower: float, upper: float) -> str:
 
 def promise_table(rows: list[dict]) -> str:
     """The study in one table (the README's): a line per scenario and controller, the violation
-    frequency on active pairs at every eps with its Wilson interval and verdict
+    frequency on active pairs at every eps with its interval (:func:`promise_interval`) and verdict
     (:func:`promise_verdict`, in bold where it is not on the diagonal), then the episode failures
     at every eps and the task metric's range; a learned row (pooled over its seeds) at its eps only."""
     epsilons = sorted({float(r["eps"]) for r in rows})
@@ -215,7 +228,7 @@ def promise_table(rows: list[dict]) -> str:
                 if not r["active_pairs"]:
                     cells.append("no active pair")
                     continue
-                lo, hi = r["violation_active_ci95"]
+                lo, hi = promise_interval(r)
                 verdict = promise_verdict(e, lo, hi)
                 counts.setdefault(label, {}).setdefault(verdict, 0)
                 counts[label][verdict] += 1
