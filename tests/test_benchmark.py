@@ -230,6 +230,8 @@ def test_a_preset_writes_the_docs_and_the_readme_block_and_a_rerun_does_nothing(
     text = (docs / "leaderboard.md").read_text()
     assert f"Made by `{report['command']}` at code version `{report['code_version']}`" in text
     assert "| oracle |" in text and "## Calibration of epsilon" in text
+    verdicts = text.split("Every cell's verdict")[1].split("### tracking")[0]
+    assert "| tracking | paper, Cantelli back-off (13) |" in verdicts and "Cells by verdict" in verdicts
     assert (docs / "leaderboard" / "pareto.png").stat().st_size > 10_000
     assert (docs / "leaderboard" / "calibration.png").stat().st_size > 10_000
     block = readme.read_text()

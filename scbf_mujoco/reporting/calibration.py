@@ -10,7 +10,8 @@ import numpy as np
 
 
 def calibration_table(rows: list[dict]) -> str:
-    """The study as markdown, a table per scenario."""
+    """The study as markdown: every cell's verdict in one table (:func:`promise_table`), then a
+    table per scenario."""
     lines = ["## Calibration of epsilon", "",
              "Violation: the realised stage-0 condition (7a) < 0 at the MuJoCo poses, per (step, obstacle) with a "
              "solved plan; active: the stage-0 row of (21d) at its bound. Wilson 95% intervals. Promised: at most "
@@ -23,6 +24,11 @@ def calibration_table(rows: list[dict]) -> str:
                   "of pairs that come in episodes (a design effect from the per-episode counts, never narrower than "
                   "Wilson's; `episodes/metrics.py: clustered_interval`). It is the one that judges the promise: the "
                   "pairs of one episode share its layout and noise, and are not independent.", ""]
+    lines += ["Every cell's verdict, by the interval of its active pairs' violations "
+              + ("clustered by episode where recorded" if clustered else "(Wilson's)")
+              + ": **above** when it lies above eps (the promise broken), **far below** when its upper end is "
+              "under eps / 2 (kept with more margin than asked).", "",
+              promise_table(rows), ""]
     for scenario in dict.fromkeys(r["scenario"] for r in rows):
         goal = any("success_rate" in r for r in rows if r["scenario"] == scenario)
         task = "success | time to goal (s)" if goal else "tracking RMSE (m)"
