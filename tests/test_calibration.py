@@ -585,3 +585,29 @@ def test_curve_command_rejects_bad_input_with_one_line(capsys):
         with pytest.raises(SystemExit):
             command.main(["curve", "path_planning", *bad])
         assert message in capsys.readouterr().err
+
+
+def test_the_calibration_figure_of_six_scenarios_is_two_rows_of_three_with_every_controller_in_its_legend(
+        tmp_path, monkeypatch):
+    """The full preset's six scenarios: a panel each, three to a row; a controller drawn on a later
+    panel only (a learned row) is still in the legend."""
+    import matplotlib.image
+    import matplotlib.pyplot as plt
+
+    from scbf_mujoco.episodes.metrics import wilson_interval
+
+    closed = []
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig: (closed.append(fig), close(fig)))
+
+    rows = [{"scenario": f"s{i}", "controller": "a", "eps": 0.1, "violation_active": 0.1,
+             "violation_active_ci95": list(wilson_interval(10, 100))} for i in range(6)]
+    rows.append({**rows[-1], "controller": "a@learned"})
+    one_row = calibration_figure(tmp_path / "three.png", rows[:3])
+    two_rows = calibration_figure(tmp_path / "six.png", rows)
+    height3, width3 = matplotlib.image.imread(one_row).shape[:2]
+    height6, width6 = matplotlib.image.imread(two_rows).shape[:2]
+    assert width6 == width3 and height6 == pytest.approx(2 * height3, rel=0.02)
+    legend = [t.get_text() for t in closed[-1].axes[0].get_legend().get_texts()]
+    assert set(legend) == {"a", "a@learned", "promised: eps"}
+    assert sum(ax.get_visible() for ax in closed[-1].axes) == 6 and not plt.get_fignums()

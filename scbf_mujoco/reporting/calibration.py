@@ -148,9 +148,13 @@ def calibration_figure(path: Path, rows: list[dict]) -> Path:
 
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     controllers = list(dict.fromkeys(r["controller"] for r in rows))
-    fig, axes = plt.subplots(1, len(scenarios), figsize=(4.6 * len(scenarios), 4.2), squeeze=False)
+    columns = min(3, len(scenarios))                 # six scenarios (the full preset): two rows of three
+    rows_of_panels = -(-len(scenarios) // columns)
+    fig, axes = plt.subplots(rows_of_panels, columns, figsize=(4.6 * columns, 4.2 * rows_of_panels), squeeze=False)
+    for ax in axes.flat[len(scenarios):]:
+        ax.set_visible(False)
     top = max([0.5] + [promise_interval(r)[1] for r in rows if np.isfinite(r["violation_active"])])
-    for ax, scenario in zip(axes[0], scenarios):
+    for ax, scenario in zip(axes.flat, scenarios):
         for n, controller in enumerate(controllers):
             cell = sorted((r for r in rows if r["scenario"] == scenario and r["controller"] == controller),
                           key=lambda r: r["eps"])
@@ -169,7 +173,11 @@ def calibration_figure(path: Path, rows: list[dict]) -> Path:
         ax.set_ylabel("violations on active steps")
         ax.set_title(scenario)
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7)
+    legend: dict = {}                                # every controller, though the first panel may lack one
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(label, handle)
+    axes[0, 0].legend(list(legend.values()), list(legend), fontsize=7)
     fig.suptitle("calibration of the chance constraint (12)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
