@@ -383,6 +383,16 @@ def test_the_promise_table_gives_each_cell_its_verdict():
     table = promise_table([trapped])
     assert "| 9.9% (1.8-39.0) of 142 |" in table and "above" not in table
     assert "`scbf-conformal`: 1 on the diagonal" in table
+    assert "Kept, and unsafe" not in promise_table(rows) + table
+
+    # a scenario whose cells all keep the promise far below eps and fail in most episodes (the
+    # radii it believes are wrong) is named; one safe cell among them, or one on the diagonal, is not
+    def wrong_radii(controller, eps, violated, failure_rate):
+        return {**row(controller, eps, violated, 5000), "scenario": "sidewalk", "failure_rate": failure_rate}
+    unsafe = [wrong_radii("scbf-cantelli", 0.1, 40, 1.0), wrong_radii("scbf-conformal", 0.1, 90, 1.0)]
+    assert "**Kept, and unsafe:** on sidewalk every cell is far below eps" in promise_table(rows + unsafe)
+    assert "Kept, and unsafe" not in promise_table(unsafe[:1] + [wrong_radii("scbf-conformal", 0.1, 90, 0.0)])
+    assert "Kept, and unsafe" not in promise_table(unsafe[:1] + [wrong_radii("scbf-conformal", 0.1, 400, 1.0)])
 
 
 def test_the_calibration_study_alone_writes_its_own_docs_and_readme_block(tmp_path):

@@ -217,8 +217,13 @@ def promise_table(rows: list[dict]) -> str:
              + " / ".join(f"{e:g}" for e in epsilons) + f" | {task_head} |",
              "|" + " --- |" * (len(epsilons) + 4)]
     counts: dict[str, dict[str, int]] = {}
+    kept_and_unsafe = []                             # scenarios whose every cell is far below eps and fails often
     for scenario in dict.fromkeys(r["scenario"] for r in rows):
         mine = [r for r in rows if r["scenario"] == scenario]
+        judged = [r for r in mine if r["active_pairs"] and "learning_seeds" not in r]
+        if judged and all(r["failure_rate"] >= 0.5 and promise_verdict(r["eps"], *promise_interval(r)) == "far below"
+                          for r in judged):
+            kept_and_unsafe.append(scenario)
         names = list(dict.fromkeys(r["controller"] for r in mine))
         names.sort(key=lambda n: ("learning_seeds" in _first(mine, n),
                                   PROMISE_ORDER.index(n) if n in PROMISE_ORDER else len(PROMISE_ORDER)))
@@ -255,7 +260,13 @@ def promise_table(rows: list[dict]) -> str:
                          + " / ".join(failures) + f" | {task} |")
     summary = "; ".join(f"{label}: " + ", ".join(f"{n} {verdict}" for verdict, n in sorted(c.items()))
                         for label, c in counts.items())
-    return "\n".join(lines) + f"\n\nCells by verdict: {summary}.\n"
+    text = "\n".join(lines) + f"\n\nCells by verdict: {summary}.\n"
+    if kept_and_unsafe:
+        text += (f"\n**Kept, and unsafe:** on {' and '.join(kept_and_unsafe)} every cell is far below eps and fails "
+                 "in at least half of its episodes. (12) promises about h as the controller computes it, from the "
+                 "obstacle radii it believes: an error in those radii is outside the promise, and no back-off on "
+                 "the state's noise sees it.\n")
+    return text
 
 
 def _first(rows: list[dict], controller: str) -> dict:
