@@ -604,11 +604,14 @@ def run(plan: Plan, quiet: bool = False) -> int:
 
     bar = None
 
+    def count_work_on_disk() -> None:
+        bar.n = round(work - _work_left(plan, scenarios)[1])
+
     def log(message: str) -> None:
         if not quiet:
             tqdm.write(message, file=sys.stderr)
         if bar is not None:             # a fit's round or a learned seed may have just been written
-            bar.n = round(work - _work_left(plan, scenarios)[1])
+            count_work_on_disk()
             bar.refresh()
 
     controller_names = list(plan.controllers)
@@ -670,7 +673,7 @@ def run(plan: Plan, quiet: bool = False) -> int:
     def advance(what: str = "") -> None:
         nonlocal cells_done
         cells_done += 1
-        bar.n = round(work - _work_left(plan, scenarios)[1])
+        count_work_on_disk()
         bar.set_postfix_str(f"{cells_done}/{total_cells} cells" + (f", {what}" if what else ""))   # refreshes
 
     bar.set_postfix_str(f"{cells_done}/{total_cells} cells")

@@ -278,10 +278,14 @@ def test_a_fit_moves_beta_towards_the_root_and_resumes_from_its_rounds(tmp_path,
     beta is finite and in [0, BETA_MAX]. A fit stopped after its first round and started again
     plays only the second, and ends with the same record. The monotone fit keeps every round's
     bound and plays its model's root; with no active pair it takes less margin; the benchmark's
-    cache hands its record back and refuses another method's."""
+    cache hands its record back and refuses another method's. A round's line is logged once the
+    round is on disk (the benchmark's progress bar counts the rounds on disk at each line)."""
     progress = tmp_path / "fit.rounds.json"
     how = {} if method is None else {"method": method, "bound": "pairs"}
-    record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, log=print, progress=progress, **how)
+    on_disk: list[int] = []
+    record = calibration.fit(PASSING, 0.2, episodes=6, rounds=2, workers=1, progress=progress, **how,
+                             log=lambda line: on_disk.append(len(json.loads(progress.read_text())["rounds"])))
+    assert on_disk == [1, 2]
     recorded = json.loads(progress.read_text())
     assert len(recorded["rounds"]) == 2
     recorded["rounds"] = recorded["rounds"][:1]                 # as if killed during round 1
@@ -542,7 +546,10 @@ def test_a_curve_fit_in_mujoco_resumes_and_the_scenario_reads_its_eps(tmp_path):
     same record; the benchmark's cache gives each eps its beta; a scenario naming the file
     reads the beta of its own eps and refuses another."""
     progress = tmp_path / "curve.rounds.json"
-    record = calibration.fit_curve(PASSING, (0.3, 0.1), episodes=3, rounds=3, log=print, progress=progress)
+    on_disk: list[int] = []                    # a round's line is logged once the round is on disk
+    record = calibration.fit_curve(PASSING, (0.3, 0.1), episodes=3, rounds=3, progress=progress,
+                                   log=lambda line: on_disk.append(len(json.loads(progress.read_text())["rounds"])))
+    assert on_disk == [1, 2, 3]
     assert [r["eps"] for r in record["rounds"]] == [0.1, 0.3, 0.1]
     assert all(b["beta"] == a["next_beta"] for a, b in zip(record["rounds"], record["rounds"][1:]))
     assert record["rounds"][0]["beta"] == pytest.approx(1.2816, abs=1e-4)      # the Gaussian quantile of 0.1

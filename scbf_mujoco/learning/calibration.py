@@ -452,13 +452,15 @@ def fit_frequency(scenario, eps: float, episodes: int = FIT_EPISODES, rounds: in
             history[-1]["upper"] = [[float(g), float(u)] for g, u in zip(grid, upper)]
         else:
             history[-1]["logistic"] = [a, b]
-        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {int(violated.sum())} of {violated.size} "
-            f"active pairs violated; v(beta) = eps at {root:.3f} -> next beta {proposal:.3f}"
-            + (" (recorded before)" if r < len(played) else ""))
-        if progress is not None and r >= len(played):
+        recorded_before = r < len(played)
+        if progress is not None and not recorded_before:
             played.append({"entry": history[-1], "violated": [int(v) for v in violated],
                            "episode": [int(e) for e in episode_of]})
             write_json(progress, {"identity": identity, "rounds": played})
+        # after the round is on disk: the benchmark's progress bar, refreshed on each line, counts it
+        log(f"fit {sc.name} eps = {eps:g}, round {r}: beta {beta:.3f}: {int(violated.sum())} of {violated.size} "
+            f"active pairs violated; v(beta) = eps at {root:.3f} -> next beta {proposal:.3f}"
+            + (" (recorded before)" if recorded_before else ""))
         beta = proposal
     fitted = float(np.clip(root, 0.0, BETA_MAX)) if np.isfinite(root) else beta
     return {"scenario": sc.name, "eps": eps, "beta": fitted,
@@ -538,13 +540,14 @@ def fit_curve(scenario, epsilons: Sequence[float] = CURVE_EPSILONS, episodes: in
                         "violation_active": float(violated.mean()) if violated.size else math.nan,
                         "violation_active_ci95": list(wilson_interval(int(violated.sum()), int(violated.size))),
                         "next_eps": upcoming, "next_beta": proposal})
-        log(f"curve {sc.name}, round {r} (eps {target:g}): beta {beta:.3f}: {int(violated.sum())} of "
-            f"{violated.size} active pairs violated -> next beta {proposal:.3f} (eps {upcoming:g})"
-            + (" (recorded before)" if r < len(played) else ""))
-        if progress is not None and r >= len(played):
+        recorded_before = r < len(played)
+        if progress is not None and not recorded_before:
             played.append({"entry": history[-1], "violated": [int(v) for v in violated],
                            "episode": [int(e) for e in episode_of]})
             write_json(progress, {"identity": identity, "rounds": played})
+        log(f"curve {sc.name}, round {r} (eps {target:g}): beta {beta:.3f}: {int(violated.sum())} of "
+            f"{violated.size} active pairs violated -> next beta {proposal:.3f} (eps {upcoming:g})"
+            + (" (recorded before)" if recorded_before else ""))
         history[-1].update(violated=[int(v) for v in violated], episode=[int(e) for e in episode_of])
         beta = proposal
     fitted, sides = {}, {}
