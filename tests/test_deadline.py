@@ -143,17 +143,29 @@ def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
         ctrl.close()
 
 
+
+def core_share(probe_s: float = 0.2) -> float:
+    """The share of a core this process gets now (at most 1): a busy loop's CPU time over its
+    wall time."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    while time.process_time() - cpu < probe_s:
+        pass
+    return min(1.0, (time.process_time() - cpu) / (time.perf_counter() - wall))
+
 def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
     d = hang_inputs
-    # 3 s on the wall clock, IPOPT's share 0.9 s: at 600 ms the interpreted IPOPT ran out of it on a
-    # machine whose two cores four other processes shared (2026-12-16), at 1.5 s beside a 5-seed
-    # protocol and its solver processes (2026-12-23); what is tested is the rescue, not the speed
-    ctrl = StochasticCbfMpc(captured(), compiled=False, deadline_ms=3000.0, budget="wall")
+    # 3 s of a whole core, IPOPT's share 0.9 s; on the wall clock 3 s over the core's share this
+    # process gets now: a fixed deadline ran out at 600 ms on a machine whose two cores four other
+    # processes shared (2026-12-16), at 1.5 s beside a 5-seed protocol (2026-12-23), at 3 s beside
+    # a benchmark and a README run (2026-12-25). What is tested is the rescue, not the speed.
+    deadline_ms = 3000.0 / core_share()
+    ctrl = StochasticCbfMpc(captured(), compiled=False, deadline_ms=deadline_ms, budget="wall")
     try:
-        solution = within(10, ctrl.solve, d["x"], float(d["t"]), d["theta"], warm_start=d["guess"])
+        solution = within(10 + deadline_ms / 1000, ctrl.solve, d["x"], float(d["t"]), d["theta"],
+                          warm_start=d["guess"])
         st = solution.stats
         assert st.attempts == ("fatrop:timeout", "ipopt:success") and st.success and st.solver == "ipopt"
-        assert st.solve_ms <= 3000.0
+        assert st.solve_ms <= deadline_ms
     finally:
         ctrl.close()
 
