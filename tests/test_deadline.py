@@ -143,7 +143,6 @@ def test_the_iteration_budget_nets_the_captured_hang_and_counts_it(hang_inputs):
         ctrl.close()
 
 
-
 def core_share(probe_s: float = 0.2) -> float:
     """The share of a core this process gets now (at most 1): a busy loop's CPU time over its
     wall time."""
@@ -151,6 +150,7 @@ def core_share(probe_s: float = 0.2) -> float:
     while time.process_time() - cpu < probe_s:
         pass
     return min(1.0, (time.process_time() - cpu) / (time.perf_counter() - wall))
+
 
 def test_given_more_time_ipopt_rescues_the_captured_hang(hang_inputs):
     d = hang_inputs
