@@ -220,10 +220,7 @@ def promise_table(rows: list[dict]) -> str:
     kept_and_unsafe = []                             # scenarios whose every cell is far below eps and fails often
     for scenario in dict.fromkeys(r["scenario"] for r in rows):
         mine = [r for r in rows if r["scenario"] == scenario]
-        judged = [r for r in mine if r["active_pairs"] and "learning_seeds" not in r]
-        if judged and all(r["failure_rate"] >= 0.5 and promise_verdict(r["eps"], *promise_interval(r)) == "far below"
-                          for r in judged):
-            kept_and_unsafe.append(scenario)
+        kept_unsafe_cells = []                       # per judged non-learned cell: far below and failing often
         names = list(dict.fromkeys(r["controller"] for r in mine))
         names.sort(key=lambda n: ("learning_seeds" in _first(mine, n),
                                   PROMISE_ORDER.index(n) if n in PROMISE_ORDER else len(PROMISE_ORDER)))
@@ -251,6 +248,8 @@ def promise_table(rows: list[dict]) -> str:
                 verdict = promise_verdict(e, lo, hi)
                 counts.setdefault(label, {}).setdefault(verdict, 0)
                 counts[label][verdict] += 1
+                if "learning_seeds" not in r:
+                    kept_unsafe_cells.append(verdict == "far below" and r["failure_rate"] >= 0.5)
                 text = f"{100 * r['violation_active']:.1f}% ({100 * lo:.1f}-{100 * hi:.1f}) of {r['active_pairs']}"
                 cells.append(text if verdict == "on the diagonal" else f"**{text}: {verdict}**")
             low, high = ((f"{100 * min(tasks):.0f}", f"{100 * max(tasks):.0f}") if goal
@@ -258,6 +257,8 @@ def promise_table(rows: list[dict]) -> str:
             task = (low if low == high else f"{low}-{high}") + ("%" if goal else "")
             lines.append(f"| {scenario if i == 0 else ''} | {label} | " + " | ".join(cells) + " | "
                          + " / ".join(failures) + f" | {task} |")
+        if kept_unsafe_cells and all(kept_unsafe_cells):
+            kept_and_unsafe.append(scenario)
     summary = "; ".join(f"{label}: " + ", ".join(f"{n} {verdict}" for verdict, n in sorted(c.items()))
                         for label, c in counts.items())
     text = "\n".join(lines) + f"\n\nCells by verdict: {summary}.\n"
